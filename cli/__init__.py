@@ -1,0 +1,1 @@
+"""The rangekit command line: thin Typer commands over the library."""

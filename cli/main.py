@@ -1,0 +1,24 @@
+"""Entry point of the ``rangekit`` command."""
+from __future__ import annotations
+
+import typer
+
+from . import inspect_cmd
+
+app = typer.Typer(
+    name="rangekit",
+    help="Range-image LiDAR datasets for range-view 3D detectors: read KITTI and Waymo, "
+    "estimate laser intrinsics, assemble range images with box targets, write shards.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(inspect_cmd.app, name="inspect")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,28 @@
+"""rangekit: range-image LiDAR datasets for range-view 3D detectors."""
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from . import conventions
+from .boxes import Boxes, points_in_boxes
+from .conventions import CHANNELS
+from .errors import ConfigError, EstimationError, InputError, RangekitError
+from .frame import Frame
+from .io import kitti
+from .range_image import RangeImage
+from .sensor import LaserIntrinsics
+
+__all__ = [
+    "Boxes",
+    "CHANNELS",
+    "ConfigError",
+    "EstimationError",
+    "Frame",
+    "InputError",
+    "LaserIntrinsics",
+    "RangeImage",
+    "RangekitError",
+    "conventions",
+    "kitti",
+    "points_in_boxes",
+]

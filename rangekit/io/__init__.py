@@ -1,0 +1,1 @@
+"""Dataset readers: one module per format, each with plain functions and a dataset class."""
