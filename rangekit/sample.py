@@ -1,0 +1,37 @@
+"""Sample: the unit that targets, augmentation, shards and data loaders share.
+
+A sample is a flat mapping of names to numpy arrays plus JSON-serialisable
+metadata. Names group with ``/`` (``target/class``, ``layers/mask``). The
+names and their meaning are listed in ``docs/targets.md``; shards store the
+arrays as one safetensors blob and ``meta`` as JSON, so nothing here may be a
+Python object that needs pickle.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Sample:
+    """Named numpy arrays (``tensors``) and JSON-serialisable ``meta`` for one frame."""
+
+    tensors: dict[str, np.ndarray]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.tensors[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.tensors
+
+    def copy(self) -> "Sample":
+        """A deep copy: arrays copied, metadata copied through JSON."""
+        return Sample({k: v.copy() for k, v in self.tensors.items()}, json.loads(json.dumps(self.meta)))
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{k}: {v.dtype}{list(v.shape)}" for k, v in sorted(self.tensors.items()))
+        return f"Sample({self.meta.get('frame_id', '?')!r}; {inner})"
