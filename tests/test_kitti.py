@@ -1,6 +1,7 @@
 """KITTI readers against the three real frames in ../shared/data and against broken copies."""
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -136,7 +137,12 @@ def test_dataset_without_labels_reads_points_only(kitti_root, tmp_path):
 
 
 def test_ply_and_pcd_read_through_open3d(kitti_root, tmp_path):
-    import open3d as o3d
+    try:
+        import open3d as o3d
+    except (ImportError, OSError) as exc:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip(f"open3d cannot load here ({exc}); on Debian: apt-get install libusb-1.0-0")
 
     points = kitti.read_velodyne(kitti_root / "training" / "velodyne" / "000000.bin")[:5000]
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points[:, :3]))

@@ -80,7 +80,10 @@ def read_velodyne(path: str | Path, drop_nonfinite: bool = False) -> np.ndarray:
 
 
 def _read_open3d(path: Path) -> np.ndarray:
-    import open3d as o3d
+    try:
+        import open3d as o3d
+    except (ImportError, OSError) as exc:  # open3d's native libraries need e.g. libusb-1.0
+        raise InputError(f"reading {path.suffix} needs open3d, which failed to load: {exc}", path) from None
 
     cloud = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in cloud.point:
