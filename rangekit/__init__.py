@@ -11,6 +11,7 @@ from .frame import Frame
 from .io import kitti
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
+from . import synth
 
 __all__ = [
     "Boxes",
