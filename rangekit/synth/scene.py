@@ -129,6 +129,11 @@ class _StreetBuilder:
                 params = [x + length / 2.0, cy, self.ground_z + height / 2.0, length, depth, height, rng.normal(0.0, 0.02)]
                 self._place_structure(params, float(rng.uniform(0.25, 0.6)))
                 x += length
+            back = front + side * rng.uniform(30.0, 45.0)  # the next block, seen through the gaps
+            for bx in np.arange(-110.0, 110.0, 25.0):
+                height = rng.uniform(6.0, 30.0)
+                params = [bx + 12.5, back + side * 10.0, self.ground_z + height / 2.0, 22.0, 20.0, height, 0.0]
+                self._place_structure(params, float(rng.uniform(0.25, 0.6)))
             kerb = side * (road_half + 0.4)
             for px in np.arange(-80.0, 80.0, rng.uniform(12.0, 25.0)) + rng.uniform(0.0, 10.0):
                 h = rng.uniform(3.0, 8.0)
