@@ -1,0 +1,176 @@
+"""``ShardDataset``: converted shards as a map-style and a streaming dataset.
+
+``ds[i]`` reads frame ``i`` (manifest order) by random access and returns a
+dict of numpy arrays plus ``"meta"``; ``ds.stream()`` iterates shard by
+shard, split across DataLoader workers and distributed ranks. Both work with
+PyTorch's ``DataLoader`` without rangekit importing torch.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..sample import Sample
+from .manifest import Manifest
+from .reader import ShardReader
+
+Augment = Callable[[Sample, np.random.Generator], Sample]
+
+
+def _as_item(sample: Sample, index: int) -> dict[str, Any]:
+    item: dict[str, Any] = dict(sample.tensors)
+    item["meta"] = {**sample.meta, "index": index}
+    return item
+
+
+class ShardDataset:
+    """The frames of a shard folder written by ``rangekit convert``.
+
+    ``augment`` is one augmentation policy or a sequence of them, each called
+    as ``policy(sample, rng)`` and returning a new sample; ``rng`` is seeded
+    from (``seed``, epoch, frame index), so runs repeat and epochs differ
+    (``set_epoch``). Items are ``{tensor name: np.ndarray, ..., "meta": dict}``.
+    """
+
+    def __init__(self, root: str | Path, augment: Augment | Sequence[Augment] | None = None, seed: int = 0):
+        self.root = Path(root)
+        self.manifest = Manifest.load(self.root)
+        self.readers = [ShardReader(self.root / entry.file) for entry in self.manifest.shards]
+        for entry, reader in zip(self.manifest.shards, self.readers):
+            if len(reader) != entry.frames:
+                raise InputError(f"shard holds {len(reader)} frames, the manifest says {entry.frames}", reader.path)
+        self._locations = [(f.shard, f.position) for f in self.manifest.frames]
+        self.augment: list[Augment] = [] if augment is None else [augment] if callable(augment) else list(augment)
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self._locations)
+
+    @property
+    def frame_ids(self) -> list[str]:
+        return [f.frame_id for f in self.manifest.frames]
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation draws (call once per epoch, like a DistributedSampler)."""
+        self.epoch = int(epoch)
+
+    def sample(self, index: int) -> Sample:
+        """Frame ``index`` as a :class:`Sample`, before augmentation."""
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"frame index {index} out of range for {len(self)} frames")
+        shard, position = self._locations[index]
+        return self.readers[shard][position]
+
+    def _finish(self, sample: Sample, index: int) -> dict[str, Any]:
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, index])
+            for policy in self.augment:
+                sample = policy(sample, rng)
+        return _as_item(sample, index)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        index = index + len(self) if index < 0 else index
+        return self._finish(self.sample(index), index)
+
+    def stream(self, shuffle: bool = False, rank: int | None = None, world_size: int | None = None) -> "ShardStream":
+        """An iterable over the frames, shard by shard, split across workers and ranks."""
+        return ShardStream(self, shuffle, rank, world_size)
+
+    def __repr__(self) -> str:
+        return f"ShardDataset({str(self.root)!r}, {len(self)} frames in {len(self.readers)} shards)"
+
+
+def _worker() -> tuple[int, int]:
+    """(worker id, number of workers) of the current torch DataLoader worker, else (0, 1)."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return 0, 1
+    info = torch.utils.data.get_worker_info()
+    return (0, 1) if info is None else (info.id, info.num_workers)
+
+
+def _rank() -> tuple[int, int]:
+    """(rank, world size) from an initialised torch.distributed, else RANK / WORLD_SIZE, else (0, 1)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+
+
+class ShardStream:
+    """Iterate a :class:`ShardDataset` shard by shard, each consumer taking its own part.
+
+    Consumers are (rank, DataLoader worker) pairs. With at least as many
+    shards as consumers each takes whole shards (round robin), which reads
+    each file sequentially; otherwise each takes every n-th frame. With
+    ``shuffle`` the shard order and the frame order inside each shard are
+    permuted from (seed, epoch). Every frame is yielded by exactly one consumer.
+    """
+
+    def __init__(self, dataset: ShardDataset, shuffle: bool = False, rank: int | None = None, world_size: int | None = None):
+        self.dataset = dataset
+        self.shuffle = shuffle
+        self.rank = rank
+        self.world_size = world_size
+
+    def consumer(self) -> tuple[int, int]:
+        """(this consumer's id, number of consumers)."""
+        rank, world = _rank()
+        rank = rank if self.rank is None else self.rank
+        world = world if self.world_size is None else self.world_size
+        worker, workers = _worker()
+        return rank * workers + worker, world * workers
+
+    def indices(self) -> list[int]:
+        """The frame indices this consumer yields, in order."""
+        ds = self.dataset
+        rng = np.random.default_rng([ds.seed, ds.epoch])
+        starts = np.cumsum([0] + [e.frames for e in ds.manifest.shards])
+        shard_order = rng.permutation(len(ds.readers)) if self.shuffle else np.arange(len(ds.readers))
+        per_shard = []
+        for s in shard_order:
+            frames = np.arange(starts[s], starts[s + 1])
+            per_shard.append(rng.permutation(frames) if self.shuffle else frames)
+        me, consumers = self.consumer()
+        if len(per_shard) >= consumers:
+            mine = per_shard[me::consumers]
+            return [int(i) for part in mine for i in part]
+        flat = np.concatenate(per_shard) if per_shard else np.zeros(0, dtype=np.int64)
+        return [int(i) for i in flat[me::consumers]]
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        for index in self.indices():
+            yield self.dataset[index]
+
+    def __len__(self) -> int:
+        return len(self.indices())
+
+    def as_torch(self):
+        """This stream as a ``torch.utils.data.IterableDataset`` (imports torch here, not earlier)."""
+        from torch.utils.data import IterableDataset
+
+        stream = self
+
+        class _TorchShardStream(IterableDataset):
+            def __iter__(self):
+                return iter(stream)
+
+        return _TorchShardStream()
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batch items: tensors of equal shape are stacked, others (box lists) kept as lists; meta as a list."""
+    out: dict[str, Any] = {}
+    for name in items[0]:
+        values = [item[name] for item in items]
+        if name != "meta" and all(isinstance(v, np.ndarray) and v.shape == values[0].shape for v in values):
+            out[name] = np.stack(values)
+        else:
+            out[name] = values
+    return out

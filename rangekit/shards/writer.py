@@ -1,0 +1,150 @@
+"""Write one shard: an MCAP file, one zstd-compressed chunk per frame, atomically.
+
+Each frame is one message on the ``/rangekit/frame`` channel whose payload is
+a safetensors blob (:mod:`rangekit.shards.codec`). A message's log and
+publish time are the frame's index in the whole dataset, so nothing in a
+shard depends on the wall clock. The file is written under a ``.partial``
+name, flushed to disk and renamed only when complete.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from .. import __version__
+from ..sample import Sample
+from .codec import cast_for_storage, encode_tensors, image_shape_of, is_per_pixel
+
+TOPIC = "/rangekit/frame"
+SCHEMA_NAME = "rangekit.Frame"
+SCHEMA_ENCODING = "rangekit-tensors+json"
+MESSAGE_ENCODING = "safetensors"
+SHARD_METADATA = "rangekit.shard"
+PARTIAL_SUFFIX = ".partial"
+
+
+def tensor_spec(tensors: dict[str, np.ndarray], image_shape: tuple[int, int] | None) -> dict[str, dict]:
+    """Name -> {dtype, shape} for a frame; ``None`` marks the varying axis of non-image tensors."""
+    spec = {}
+    for name in sorted(tensors):
+        array = tensors[name]
+        shape: list[int | None] = list(array.shape)
+        if array.ndim and not is_per_pixel(array, image_shape):
+            shape[0] = None
+        spec[name] = {"dtype": str(array.dtype), "shape": shape}
+    return spec
+
+
+def merge_specs(a: dict[str, dict], b: dict[str, dict]) -> dict[str, dict]:
+    """Union of two specs; axes that differ become ``None``, dtypes must agree."""
+    out = dict(a)
+    for name, entry in b.items():
+        if name not in out:
+            out[name] = entry
+            continue
+        old = out[name]
+        if old["dtype"] != entry["dtype"] or len(old["shape"]) != len(entry["shape"]):
+            raise ValueError(f"tensor {name!r} changes dtype or rank between frames: {old} vs {entry}")
+        out[name] = {"dtype": old["dtype"], "shape": [x if x == y else None for x, y in zip(old["shape"], entry["shape"])]}
+    return dict(sorted(out.items()))
+
+
+def _canonical(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
+
+
+def sha256_file(path: str | Path, block: int = 1 << 22) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(block):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class ShardWriter:
+    """Context manager writing frames to ``path`` (an ``.mcap`` file), atomically.
+
+    ``add(sample, frame_index)`` appends a frame; leaving the ``with`` block
+    normally finishes the file and renames it into place (``sha256`` and
+    ``size`` are then set); an exception removes the partial file.
+    ``dtype`` is the storage dtype of per-pixel float tensors (``codec``).
+    ``channel_metadata`` is extra key/value text stored on the channel.
+    """
+
+    def __init__(self, path: str | Path, dtype: str = "float32", channel_metadata: dict[str, str] | None = None):
+        self.path = Path(path)
+        self.partial = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self.dtype = dtype
+        self.channel_metadata = dict(channel_metadata or {})
+        self.frame_ids: list[str] = []
+        self.frame_indices: list[int] = []
+        self.spec: dict[str, dict] = {}
+        self.sha256: str | None = None
+        self.size: int | None = None
+        self._file = None
+        self._writer: Writer | None = None
+        self._channel_id = 0
+
+    def __enter__(self) -> "ShardWriter":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.partial, "wb")
+        self._writer = Writer(self._file, chunk_size=1, compression=CompressionType.ZSTD)
+        self._writer.start(profile="rangekit", library=f"rangekit/{__version__}")
+        return self
+
+    def _register(self, spec: dict[str, dict]) -> None:
+        schema = _canonical({"encoding": MESSAGE_ENCODING, "tensors": spec, "meta": "JSON in __metadata__['meta']"})
+        schema_id = self._writer.register_schema(SCHEMA_NAME, SCHEMA_ENCODING, schema.encode())
+        metadata = {"tensors": _canonical(spec), "storage_dtype": self.dtype, **self.channel_metadata}
+        self._channel_id = self._writer.register_channel(TOPIC, MESSAGE_ENCODING, schema_id, dict(sorted(metadata.items())))
+
+    def add(self, sample: Sample, frame_index: int) -> None:
+        """Append one frame; ``frame_index`` is its position in the whole dataset."""
+        stored = cast_for_storage(sample, self.dtype)
+        blob = encode_tensors(stored, sample.meta)
+        spec = tensor_spec(stored, image_shape_of(sample))
+        if not self._channel_id:
+            self._register(spec)
+        self.spec = merge_specs(self.spec, spec) if self.spec else spec
+        self._writer.add_message(self._channel_id, log_time=frame_index, publish_time=frame_index, data=blob,
+                                 sequence=len(self.frame_ids))
+        self.frame_ids.append(str(sample.meta.get("frame_id", frame_index)))
+        self.frame_indices.append(int(frame_index))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self._writer.add_metadata(SHARD_METADATA, {
+                    "frame_ids": _canonical(self.frame_ids),
+                    "frame_indices": _canonical(self.frame_indices),
+                    "tensors": _canonical(self.spec),
+                })
+                self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
+            self._file.close()
+        except BaseException:
+            self._file.close()
+            self.partial.unlink(missing_ok=True)
+            raise
+        if exc_type is not None:
+            self.partial.unlink(missing_ok=True)
+            return
+        self.sha256 = sha256_file(self.partial)
+        self.size = self.partial.stat().st_size
+        os.replace(self.partial, self.path)
+        _fsync_dir(self.path.parent)
