@@ -3,7 +3,10 @@ from __future__ import annotations
 
 import typer
 
+from . import convert as convert_cmd
+from . import info as info_cmd
 from . import inspect_cmd
+from . import view
 
 app = typer.Typer(
     name="rangekit",
@@ -14,6 +17,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(inspect_cmd.app, name="inspect")
+app.add_typer(convert_cmd.app, name="convert")
+app.command("info")(info_cmd.info)
+app.add_typer(view.app, name="view")
 
 
 def main() -> None:

@@ -122,20 +122,25 @@ def receptive_field(
     return np.stack([u, v], axis=-1)
 
 
-def default_pixels(mask: np.ndarray, count: int = 5) -> np.ndarray:
-    """(P, 2) (row, column) of ``count`` pixels with returns spread across the image.
+def default_pixels(range_m: np.ndarray, mask: np.ndarray, count: int = 5) -> np.ndarray:
+    """(P, 2) (row, column) of ``count`` pixels with returns, spread across the image and in range.
 
-    Takes the centres of ``count`` equal column strips and, in each column,
-    the valid pixel nearest the middle row; columns without a return are
-    skipped, so fewer than ``count`` may come back.
+    Pixel k sits in the centre column of the k-th of ``count`` equal column
+    strips, at the row whose range is nearest the ((k + 0.5) / count)
+    quantile of all valid ranges, so the picks run from near to far and show
+    the receptive field shrinking. Columns without a return are skipped, so
+    fewer than ``count`` may come back.
     """
     height, width = mask.shape
+    if not mask.any():
+        return np.zeros((0, 2), dtype=np.int64)
+    targets = np.quantile(range_m[mask], (np.arange(count) + 0.5) / count)
     chosen = []
     for k in range(count):
         col = int((k + 0.5) * width / count)
         rows = np.flatnonzero(mask[:, col])
         if len(rows):
-            chosen.append((int(rows[np.argmin(np.abs(rows - height // 2))]), col))
+            chosen.append((int(rows[np.argmin(np.abs(range_m[rows, col] - targets[k]))]), col))
     return np.array(chosen, dtype=np.int64).reshape(-1, 2)
 
 

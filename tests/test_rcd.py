@@ -92,14 +92,20 @@ def test_vertical_resolution_from_image_skips_empty_rows():
     assert vertical_resolution_from_image(image, mask) == pytest.approx(math.radians(26.8 / 63), rel=1e-9)
 
 
-def test_default_pixels_are_valid_and_spread():
+def test_default_pixels_are_valid_spread_and_near_to_far():
     mask = np.zeros((64, 1000), dtype=bool)
     mask[40:, :] = True
     mask[:, 300] = False  # strip centre 300 of count=5 has no return and is skipped
-    px = default_pixels(mask, count=5)
+    # Range falls with the row: 24 valid rows 40..63 hold 63 - row + 1 metres (1..24 m).
+    rng = np.repeat((64.0 - np.arange(64))[:, None], 1000, axis=1)
+    px = default_pixels(rng, mask, count=5)
     np.testing.assert_array_equal(px[:, 1], [100, 500, 700, 900])
-    np.testing.assert_array_equal(px[:, 0], [40, 40, 40, 40])  # nearest valid to row 32
     assert mask[px[:, 0], px[:, 1]].all()
+    # Quantiles 0.1, 0.5, 0.7, 0.9 of the ranges 1..24 m (equally many of each): 3, 12.5, 17, 22 m;
+    # 12.5 ties between 12 and 13 m and the first row in scan order (row 51, 13 m) wins.
+    picked = rng[px[:, 0], px[:, 1]]
+    np.testing.assert_array_equal(picked, [3, 13, 17, 22])
+    assert default_pixels(rng, np.zeros_like(mask), 5).shape == (0, 2)
 
 
 def test_parse_pixels_and_errors():

@@ -1,0 +1,60 @@
+"""``rangekit view``: show a frame in the Rerun viewer or save it as an .rrd recording."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from .common import console, reports_errors
+
+app = typer.Typer(help="Look at data in the Rerun viewer (or save a recording to open later).", no_args_is_help=True)
+
+
+@app.command("frame")
+@reports_errors
+def view_frame(
+    source: Path = typer.Argument(
+        ...,
+        help="A shards folder (manifest.json), a KITTI object root (training/velodyne/*.bin), "
+        "a KITTI .bin scan or a Waymo .tfrecord segment.",
+    ),
+    index: int = typer.Option(0, "--index", "-i", help="Frame to show, 0-based, in the source's frame order."),
+    save: Path | None = typer.Option(
+        None, "--save", help="Write the recording to FILE.rrd instead of opening a viewer (no display needed)."
+    ),
+    connect: str | None = typer.Option(
+        None, "--connect", help="Send to a running viewer at HOST:PORT (e.g. 127.0.0.1:9876) or a rerun+http:// URL."
+    ),
+    rcd_pixels: str | None = typer.Option(
+        None,
+        "--rcd-pixels",
+        help="Pixels ROW,COL;ROW,COL whose RCD receptive field to draw (default: 5 spread across the image; "
+        "'' for none).",
+    ),
+    rcd_lambda: float = typer.Option(1.0, "--rcd-lambda", help="RCD nominal width lambda in metres: dilation arctan(lambda / range)."),
+    targets: bool = typer.Option(False, "--targets/--no-targets", help="Also log every per-pixel box target as an image."),
+    width: int = typer.Option(2048, help="Raw KITTI only: columns of the full 360 degree sweep."),
+    fov: str | None = typer.Option(None, help="Raw KITTI only: horizontal crop, e.g. front90 (default: full sweep)."),
+    intrinsics: Path | None = typer.Option(
+        None, help="Raw KITTI only: laser intrinsics JSON from `rangekit calibrate` (default: estimate from the frame)."
+    ),
+) -> None:
+    """Show one frame: 3D points and boxes beside the range image, masks, labels, layers and RCD fields."""
+    from rangekit import rcd, viz
+    from rangekit.errors import ConfigError
+    from rangekit.viewsource import ViewOptions, open_view
+
+    if save is not None and connect is not None:
+        raise ConfigError("pass either --save FILE.rrd or --connect HOST:PORT, not both")
+    pixels = None if rcd_pixels is None else rcd.parse_pixels(rcd_pixels)
+    overlay = viz.RcdOverlay(pixels=pixels, nominal_width=rcd_lambda)
+    if rcd_pixels is not None and len(pixels) == 0:
+        overlay = None
+    content = open_view(source, index, ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets))
+    if save is not None:
+        written = viz.save_recording(content, save, overlay)
+        console.print(
+            f"wrote {written}: {len(content.points)} points, {len(content.boxes)} boxes; open it with `rerun {written}`"
+        )
+    else:
+        viz.show_recording(content, overlay, connect)
