@@ -60,7 +60,7 @@ class Manifest:
     source: dict[str, Any]
     sensor: dict[str, Any]
     channels: list[str]
-    class_map: dict[str, int]
+    class_map: dict[str, Any]
     tensors: dict[str, dict]
     config: dict[str, Any]
     shards: list[ShardEntry]

@@ -11,6 +11,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from ..errors import ConfigError, InputError
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
@@ -19,8 +21,12 @@ if TYPE_CHECKING:
     from ..convert import ConvertConfig
 
 
-def _stats(range_image) -> dict[str, int]:
-    return {str(k): int(v) for k, v in sorted(getattr(range_image, "stats", {}).items())}
+def frame_stats(range_image, class_names) -> dict[str, int]:
+    """The assembly's point counts plus ``boxes/<class>`` label counts of one frame."""
+    stats = {str(k): int(v) for k, v in range_image.stats.items()}
+    names, counts = np.unique(np.asarray(class_names, dtype=str), return_counts=True)
+    stats.update({f"boxes/{name}": int(c) for name, c in zip(names, counts)})
+    return dict(sorted(stats.items()))
 
 
 class KittiSource:
@@ -75,12 +81,18 @@ class KittiSource:
         from ..targets import build_sample
 
         intrinsics = LaserIntrinsics.from_dict(sensor["intrinsics"])
-        width = intrinsics.azimuth_steps if self.config.width == "native" else int(self.config.width)
         frame = self.ds[index]
-        image = assemble(frame.points, intrinsics, width=width, fov=self.config.fov)
+        image = assemble(frame.points, intrinsics, width=self.config.width, fov=self.config.fov, layers=self.config.layers)
         meta = {"frame_id": frame.frame_id, "dataset": "kitti", "split": self.split, "source": frame.source}
-        sample = build_sample(image, frame.boxes, self.config.class_map, meta)
-        return sample, _stats(image)
+        sample = build_sample(image, frame.boxes, class_map(self.config), meta)
+        return sample, frame_stats(image, frame.boxes.class_names)
+
+
+def class_map(config: "ConvertConfig"):
+    """The config's ``ClassMap`` (its ``{"ids", "unknown"}`` dict), else the dataset's default."""
+    from ..targets import ClassMap, class_map_for
+
+    return class_map_for(config.dataset) if config.class_map is None else ClassMap.from_dict(config.class_map)
 
 
 SOURCES = {"kitti": KittiSource}

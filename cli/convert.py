@@ -1,0 +1,137 @@
+"""``rangekit convert``: a dataset split -> shards (MCAP + safetensors) with a manifest."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from rangekit.convert import ConvertConfig, ConvertResult, RunOptions, convert
+
+from .common import console, err_console, reports_errors
+
+app = typer.Typer(help="Convert a dataset into sharded training data (see docs/format.md).", no_args_is_help=True)
+
+OUT = typer.Option(..., "--out", "-o", help="Output folder for the shards and manifest.json.")
+WIDTH = typer.Option("2048", help="Columns of the full 360 degree sweep, or 'native'.")
+FOV = typer.Option("full", help="Horizontal field of view: full or front90.")
+FRAMES_PER_SHARD = typer.Option(64, help="Frames per shard file.")
+DTYPE = typer.Option("float32", help="Storage dtype of per-pixel float tensors: float32 or float16.")
+WORKERS = typer.Option(0, help="Worker processes (local) or CPUs (local Ray runtime); 0: all cores.")
+ENGINE = typer.Option("local", help="local (process pool) or ray.")
+ADDRESS = typer.Option(None, help="Ray cluster address (default: start a local Ray runtime).")
+SKIP_BAD = typer.Option(False, "--skip-bad", help="Skip unreadable frames (listed in the manifest) instead of failing.")
+LIMIT = typer.Option(0, help="Convert at most this many frames (0: all).")
+LAYERS = typer.Option(0, help="Keep at most this many collision layers per pixel (0: all).")
+OVERWRITE = typer.Option(False, "--overwrite", help="Replace a conversion with a different config in --out.")
+
+
+def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
+    columns = (
+        TextColumn("[bold]converting"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+        TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=err_console, transient=False) as progress:
+        bar = progress.add_task("convert", total=None, rate="")
+        state = {"written": 0, "started": time.perf_counter()}
+
+        def on_shard(record: dict, reused: bool) -> None:
+            n = len(record["frames"]) + len(record["skipped"])
+            if not reused:
+                state["written"] += n
+                elapsed = time.perf_counter() - state["started"]
+                progress.update(bar, rate=f"{state['written'] / max(elapsed, 1e-9):.1f} frames/s")
+            progress.advance(bar, n)
+
+        def total(n: int) -> None:
+            progress.update(bar, total=n)
+            state["started"] = time.perf_counter()
+
+        try:
+            result = convert(config, out, options, on_shard=on_shard, on_plan=total)
+        except KeyboardInterrupt:
+            progress.stop()
+            err_console.print("[yellow]interrupted[/]: finished shards are kept; run the same command again to resume.")
+            raise typer.Exit(130) from None
+    _summary(result)
+
+
+def _summary(result: ConvertResult) -> None:
+    m = result.manifest
+    totals = m.totals()
+    table = Table(title=f"{result.out} ({m.source['dataset']} {m.source['split']})", show_header=False)
+    table.add_column("what")
+    table.add_column("value", justify="right")
+    rate = result.frames_written / result.seconds if result.seconds > 0 else 0.0
+    rows = [
+        ("frames", f"{m.num_frames}"),
+        ("skipped frames", f"{len(m.skipped)}"),
+        ("shards (written / reused)", f"{len(m.shards)} ({result.written} / {result.reused})"),
+        ("size", f"{sum(s.bytes for s in m.shards) / 2**20:.1f} MiB"),
+        ("points in layer 0", f"{totals.get('layer0', 0):,}"),
+        ("points in extra layers", f"{totals.get('extra_layers', 0):,}"),
+        ("points dropped", f"{totals.get('input', 0) - totals.get('layer0', 0) - totals.get('extra_layers', 0):,}"),
+        ("time", f"{result.seconds:.1f} s ({rate:.1f} frames/s written)"),
+    ]
+    for row in rows:
+        table.add_row(*row)
+    console.print(table)
+    for s in m.skipped:
+        err_console.print(f"[yellow]skipped[/] {s.source} [{s.frame_id}]: {s.reason}")
+
+
+def _options(workers: int, engine: str, address: str | None, overwrite: bool) -> RunOptions:
+    return RunOptions(engine=engine, workers=workers, address=address, overwrite=overwrite)
+
+
+@app.command("kitti")
+@reports_errors
+def convert_kitti(
+    root: Path = typer.Argument(..., help="KITTI object root (holding training/velodyne) or a split folder."),
+    out: Path = OUT,
+    split: str = typer.Option("training", help="Split folder under ROOT."),
+    width: str = WIDTH,
+    fov: str = FOV,
+    intrinsics: str = typer.Option("auto", help="LaserIntrinsics JSON file, or 'auto' to estimate from the first frames."),
+    intrinsics_frames: int = typer.Option(10, help="Frames to estimate the intrinsics from (with --intrinsics auto)."),
+    frames_per_shard: int = FRAMES_PER_SHARD,
+    dtype: str = DTYPE,
+    layers: int = LAYERS,
+    workers: int = WORKERS,
+    engine: str = ENGINE,
+    address: str = ADDRESS,
+    skip_bad: bool = SKIP_BAD,
+    limit: int = LIMIT,
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Convert a KITTI object split: estimate (or load) the laser intrinsics, assemble, write shards."""
+    config = ConvertConfig("kitti", [str(root)], split=split, width=width, fov=fov, intrinsics=intrinsics,
+                           intrinsics_frames=intrinsics_frames, frames_per_shard=frames_per_shard, dtype=dtype,
+                           layers=layers or None, skip_bad=skip_bad, limit=limit)
+    _run(config, out, _options(workers, engine, address, overwrite))
+
+
+@app.command("waymo")
+@reports_errors
+def convert_waymo(
+    segments: list[Path] = typer.Argument(..., help="Waymo Open Dataset segment .tfrecord files."),
+    out: Path = OUT,
+    width: str = typer.Option("native", help="Columns of the full sweep, or 'native' (the TOP lidar's own 2650)."),
+    fov: str = FOV,
+    frames_per_shard: int = FRAMES_PER_SHARD,
+    dtype: str = DTYPE,
+    layers: int = LAYERS,
+    workers: int = WORKERS,
+    engine: str = ENGINE,
+    address: str = ADDRESS,
+    skip_bad: bool = SKIP_BAD,
+    limit: int = LIMIT,
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Convert Waymo segments: the TOP lidar's range images with box targets, into shards."""
+    config = ConvertConfig("waymo", [str(s) for s in segments], split="segments", width=width, fov=fov,
+                           frames_per_shard=frames_per_shard, dtype=dtype, layers=layers or None,
+                           skip_bad=skip_bad, limit=limit)
+    _run(config, out, _options(workers, engine, address, overwrite))
