@@ -2,12 +2,14 @@
 
 Two street scans of one HDL-64E-like unit at 2000 shots per revolution
 (about KITTI's own density), written by :func:`rangekit.synth.write_kitti`
-under ``ROOT/training``, plus ``ROOT/intrinsics_true.json``, the sensor's true
-:class:`~rangekit.sensor.LaserIntrinsics`, so estimates can be checked.
+under ``ROOT/training``, plus ``ROOT/intrinsics_true.json``, the sensor's
+true geometry (readable with ``LaserIntrinsics.from_json``), so estimates
+can be checked.
 """
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from .kitti_writer import write_atomic, write_kitti
@@ -33,11 +35,22 @@ def make_fixtures(root: str | Path) -> list[Path]:
     scans = fixture_scans()
     frame_ids = write_kitti(root, scans)
     truth = root / "intrinsics_true.json"
-    write_atomic(truth, (scans[0].spec.intrinsics().to_json() + "\n").encode())
+    write_atomic(truth, (json.dumps(_truth_dict(scans[0].spec), indent=2, sort_keys=True) + "\n").encode())
     split = root / "training"
     files = [split / folder / f"{frame_id}.{ext}" for frame_id in frame_ids
              for folder, ext in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt"))]
     return files + [truth]
+
+
+def _truth_dict(spec: SensorSpec) -> dict:
+    """The sensor's true geometry in the keys ``LaserIntrinsics.from_json`` reads."""
+    return {
+        "num_lasers": spec.num_lasers,
+        "azimuth_steps": spec.azimuth_steps,
+        "inclination": [float(v) for v in spec.inclination],
+        "height": [float(v) for v in spec.height],
+        "azimuth_offset": [float(v) for v in spec.azimuth_offset],
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
