@@ -11,19 +11,24 @@ from .frame import Frame
 from .io import kitti
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
+from .convert import ConvertConfig, convert
+from .shards import ShardDataset
 from . import synth
 
 __all__ = [
     "Boxes",
     "CHANNELS",
     "ConfigError",
+    "ConvertConfig",
     "EstimationError",
     "Frame",
     "InputError",
     "LaserIntrinsics",
     "RangeImage",
     "RangekitError",
+    "ShardDataset",
     "conventions",
+    "convert",
     "kitti",
     "points_in_boxes",
 ]
