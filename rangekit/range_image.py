@@ -22,8 +22,22 @@ class RangeImage:
     ``column_offset`` is the column of the full sweep at which this image's
     column 0 sits (non-zero for field-of-view crops) and ``full_width`` the
     width of the full 360 degree sweep. ``fields`` holds further named (H, W)
-    layers (e.g. Waymo's ``no_label_zone``), ``layers`` the extra collision
-    layers of an assembly (see ``rangekit.assembly``) and ``stats`` counts.
+    layers (e.g. Waymo's ``no_label_zone``), ``layers`` the extra layers, each
+    a RangeImage of the same shape (an assembly's second-closest, third-closest
+    ... point per pixel; Waymo's second return), and ``stats`` counts (see
+    ``rangekit.assembly`` for an assembly's keys).
+
+    Images assembled from a point cloud also carry one entry per input point:
+    ``point_row`` / ``point_col`` (N,) int32, the pixel of the point in this
+    image (-1 when it has none: invalid or outside the crop), ``point_layer``
+    (N,) int32, the layer holding it (0 = this image, k = ``layers[k - 1]``,
+    -1 when not stored) and ``point_status`` (N,) int8, why (codes in
+    ``rangekit.assembly.POINT_STATUS``).
+
+    Channels ``inclination`` and ``azimuth`` of an assembled image are the
+    point's measured angles seen from the sensor origin,
+    atan2(z, hypot(x, y)) and atan2(y, x), not the pixel centre's; x, y, z
+    are the input coordinates themselves, so they round-trip bit-exactly.
     """
 
     tensor: np.ndarray
@@ -34,6 +48,10 @@ class RangeImage:
     fields: dict[str, np.ndarray] = field(default_factory=dict)
     layers: list["RangeImage"] = field(default_factory=list)
     stats: dict[str, int] = field(default_factory=dict)
+    point_row: np.ndarray | None = None
+    point_col: np.ndarray | None = None
+    point_layer: np.ndarray | None = None
+    point_status: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.tensor.ndim != 3 or self.tensor.shape[0] != len(CHANNELS):
@@ -42,6 +60,9 @@ class RangeImage:
             raise ValueError("RangeImage: mask and point_index must be (H, W) like the tensor")
         if self.full_width is None:
             self.full_width = self.width
+        for layer in self.layers:
+            if layer.shape != self.shape:
+                raise ValueError(f"RangeImage: extra layer {layer.shape} differs from the image {self.shape}")
 
     @property
     def height(self) -> int:
@@ -69,9 +90,27 @@ class RangeImage:
         i = CHANNEL_INDEX["x"]
         return np.moveaxis(self.tensor[i : i + 3], 0, -1)
 
-    def unproject(self) -> np.ndarray:
-        """(K, C) float32 rows of the valid pixels, row-major pixel order, channels ``CHANNELS``."""
-        return self.tensor[:, self.mask].T.copy()
+    @property
+    def num_layers(self) -> int:
+        """Layers in all: this image plus ``len(layers)`` extra ones."""
+        return 1 + len(self.layers)
+
+    def _all_layers(self, layers: bool) -> list["RangeImage"]:
+        return [self, *self.layers] if layers else [self]
+
+    def unproject(self, layers: bool = True) -> np.ndarray:
+        """(K, C) float32 channel rows of the stored points, channels ``CHANNELS``.
+
+        Layer by layer (this image first, then ``layers`` in order), row-major
+        pixel order within a layer; ``layers=False`` gives this image's pixels
+        only. ``unproject_index`` gives the source point of each row. The x, y,
+        z and intensity values are the input's own float32 values.
+        """
+        return np.concatenate([ri.tensor[:, ri.mask].T for ri in self._all_layers(layers)], axis=0)
+
+    def unproject_index(self, layers: bool = True) -> np.ndarray:
+        """(K,) int32 source point index of each row of ``unproject(layers)``."""
+        return np.concatenate([ri.point_index[ri.mask] for ri in self._all_layers(layers)])
 
     def __repr__(self) -> str:
         return (

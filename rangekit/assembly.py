@@ -1,0 +1,284 @@
+"""Assembly: a point cloud -> an L x A :class:`~rangekit.range_image.RangeImage`.
+
+Each point goes to the pixel (laser row, azimuth column) that the sensor model
+(:meth:`LaserIntrinsics.assign`) gives it. Where several points share a pixel
+the closest one (smallest range; ties: lowest input index) is kept in the main
+image and the others go to extra layers in order of range, so every input
+point stays recoverable. ``layers=n`` caps the number of layers; points beyond
+the cap are dropped and counted.
+
+Nothing is lost silently. Every input point ends up with a status
+(``RangeImage.point_status``, codes in :data:`POINT_STATUS`) and ``stats``
+counts each: ``input`` = ``layer0`` + ``extra_layers`` + ``dropped`` +
+``nonfinite`` + ``zero_range`` + ``outside_vertical_fov`` + ``outside_crop``.
+With ``invalid="raise"`` non-finite, zero-range and out-of-view points raise
+an :class:`~rangekit.errors.InputError` instead of being counted.
+"""
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+
+from .conventions import CHANNEL_INDEX, CHANNELS, TWO_PI, azimuth_to_column
+from .errors import ConfigError, InputError
+from .frame import Frame
+from .range_image import RangeImage
+from .sensor import LaserIntrinsics
+
+POINT_KEPT = 0
+POINT_NONFINITE = 1
+POINT_ZERO_RANGE = 2
+POINT_OUTSIDE_VERTICAL_FOV = 3
+POINT_OUTSIDE_CROP = 4
+POINT_LAYER_CAP = 5
+POINT_STATUS: dict[int, str] = {
+    POINT_KEPT: "kept",
+    POINT_NONFINITE: "nonfinite",
+    POINT_ZERO_RANGE: "zero_range",
+    POINT_OUTSIDE_VERTICAL_FOV: "outside_vertical_fov",
+    POINT_OUTSIDE_CROP: "outside_crop",
+    POINT_LAYER_CAP: "dropped",
+}
+"""``RangeImage.point_status`` codes and the ``stats`` key counting each (kept: layer0 + extra_layers)."""
+
+FOV_PRESETS: dict[str, tuple[float, float]] = {"front90": (math.pi / 4, -math.pi / 4)}
+"""Named crops as (left, right) edge azimuths, radians. ``"frontNN"`` works for any NN degrees."""
+
+DEFAULT_POINT_FIELDS: tuple[str, ...] = ("x", "y", "z", "intensity")
+
+
+def fov_columns(fov, full_width: int) -> tuple[int, int]:
+    """(column_offset, width) of a horizontal crop of a ``full_width`` sweep.
+
+    ``fov`` is None / ``"full"`` (the whole sweep), a preset name
+    (``"front90"``; ``"frontNN"`` for NN degrees centred straight ahead), or
+    ``(left, right)``: the azimuths (radians, sensor frame) of the crop's left
+    and right edges; the crop runs clockwise from left to right, so
+    ``(pi/4, -pi/4)`` is the 90 degrees in front and may wrap past +-pi.
+    Edges snap to the nearest column boundary.
+    """
+    if fov is None or (isinstance(fov, str) and fov in ("full", "360")):
+        return 0, full_width
+    if isinstance(fov, str):
+        if fov in FOV_PRESETS:
+            left, right = FOV_PRESETS[fov]
+        else:
+            match = re.fullmatch(r"front(\d+(?:\.\d+)?)", fov)
+            if not match or not 0 < float(match.group(1)) <= 360:
+                raise ConfigError(f"unknown fov {fov!r}: use None, 'full', 'front90', 'frontNN' or (left, right) azimuths")
+            half = math.radians(float(match.group(1))) / 2
+            left, right = half, -half
+    else:
+        try:
+            left, right = (float(v) for v in fov)
+        except (TypeError, ValueError):
+            raise ConfigError(f"fov must be a name or (left, right) azimuths in radians, got {fov!r}") from None
+        if not (math.isfinite(left) and math.isfinite(right)):
+            raise ConfigError(f"fov azimuths must be finite, got {fov!r}")
+    span = (left - right) % TWO_PI or TWO_PI
+    width = int(round(span * full_width / TWO_PI))
+    if width < 1:
+        raise ConfigError(f"fov {fov!r} is narrower than one of {full_width} columns")
+    if width >= full_width:
+        return 0, full_width
+    offset = int(round(float(azimuth_to_column(left, full_width)))) % full_width
+    return offset, width
+
+
+def _point_columns(points, point_fields):
+    if isinstance(points, Frame):
+        points, point_fields = points.points, points.point_fields
+    points = np.asarray(points)
+    fields = tuple(point_fields or DEFAULT_POINT_FIELDS[: points.shape[-1] if points.ndim == 2 else 4])
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InputError(f"points must be an (N, >=3) array, got shape {points.shape}")
+    if len(fields) != points.shape[1]:
+        raise InputError(f"point_fields {fields} name {len(fields)} columns, the points have {points.shape[1]}")
+    for name in ("x", "y", "z"):
+        if name not in fields:
+            raise InputError(f"point_fields {fields} lack {name!r}")
+    return points, fields
+
+
+def _raise_invalid(status: np.ndarray, code: int, what: str) -> None:
+    bad = np.flatnonzero(status == code)
+    if bad.size:
+        raise InputError(f"{bad.size} of {len(status)} points {what} (first: point {int(bad[0])})", record=int(bad[0]))
+
+
+def _outside_vertical_fov(xyz: np.ndarray, row: np.ndarray, intrinsics: LaserIntrinsics, margin: float) -> np.ndarray:
+    """True where a point of an edge row lies beyond the edge beam by more than ``margin`` beam spacings."""
+    outside = np.zeros(len(row), dtype=bool)
+    inc, height = intrinsics.inclination, intrinsics.height
+    if len(inc) < 2:
+        return outside
+    for edge, neighbour, sign in ((0, 1, 1.0), (len(inc) - 1, len(inc) - 2, -1.0)):
+        sel = np.flatnonzero(row == edge)
+        if sel.size == 0:
+            continue
+        p = xyz[sel].astype(np.float64)
+        seen = np.arctan2(p[:, 2] - height[edge], np.hypot(p[:, 0], p[:, 1]))
+        spacing = abs(inc[edge] - inc[neighbour])
+        outside[sel] = sign * (seen - inc[edge]) > margin * spacing
+    return outside
+
+
+def _layer_ranks(pix: np.ndarray, rng: np.ndarray, num_pixels: int) -> np.ndarray:
+    """Rank of each point among the points of its pixel by (range, input order); 0 = closest."""
+    rank = np.zeros(len(pix), dtype=np.int64)
+    shared = np.bincount(pix, minlength=num_pixels)[pix] > 1
+    sel = np.flatnonzero(shared)
+    if sel.size:
+        # Positive float32 ranges order like their bit patterns: one int64 key (pixel, range).
+        key = (pix[sel].astype(np.int64) << 32) | rng[sel].view(np.uint32).astype(np.int64)
+        order = np.argsort(key, kind="stable")
+        sorted_pix = pix[sel][order]
+        pos = np.arange(sel.size)
+        first = np.ones(sel.size, dtype=bool)
+        first[1:] = sorted_pix[1:] != sorted_pix[:-1]
+        rank[sel[order]] = pos - np.maximum.accumulate(np.where(first, pos, 0))
+    return rank
+
+
+def assemble(
+    points,
+    intrinsics: LaserIntrinsics,
+    width: int | str = 2048,
+    fov=None,
+    layers: int | None = None,
+    point_fields: tuple[str, ...] | None = None,
+    invalid: str = "drop",
+    vertical_margin: float = 0.5,
+) -> RangeImage:
+    """Project a point cloud into an L x A range image with collision layers.
+
+    ``points`` (N, C) in the sensor frame (metres), columns named by
+    ``point_fields`` (default x, y, z, intensity; an ``elongation`` column is
+    used when present, else that channel is 0), or a :class:`Frame`.
+    ``width`` is the number of columns of the full 360 degree sweep, or
+    ``"native"`` for ``intrinsics.azimuth_steps``. ``fov`` crops columns (see
+    :func:`fov_columns`; ``"front90"`` for KITTI's labelled field of view).
+    ``layers`` caps the number of layers (None: as many as needed).
+    ``invalid``: ``"drop"`` counts non-finite, zero-range and out-of-view
+    points in ``stats``; ``"raise"`` raises an ``InputError``. A point of the
+    top (bottom) row more than ``vertical_margin`` beam spacings above (below)
+    its beam is outside the vertical field of view. An empty cloud gives an
+    empty image.
+    """
+    points, fields = _point_columns(points, point_fields)
+    if not isinstance(intrinsics, LaserIntrinsics):
+        raise ConfigError(f"intrinsics must be a LaserIntrinsics, got {type(intrinsics).__name__}")
+    if width == "native":
+        width = int(intrinsics.azimuth_steps)
+    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 1:
+        raise ConfigError(f"width must be a positive number of columns or 'native', got {width!r}")
+    full_width = int(width)
+    if layers is not None and (isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1):
+        raise ConfigError(f"layers must be a positive layer count or None, got {layers!r}")
+    if invalid not in ("drop", "raise"):
+        raise ConfigError(f"invalid must be 'drop' or 'raise', got {invalid!r}")
+    offset, crop_width = fov_columns(fov, full_width)
+    height = intrinsics.num_lasers
+    n = len(points)
+
+    ix, iy, iz = (fields.index(k) for k in ("x", "y", "z"))
+    xyz = np.stack([points[:, ix], points[:, iy], points[:, iz]], axis=1).astype(np.float32, copy=False)
+    status = np.full(n, POINT_KEPT, dtype=np.int8)
+    finite = np.isfinite(points).all(axis=1)
+    status[~finite] = POINT_NONFINITE
+    rng = np.zeros(n, dtype=np.float32)
+    xyz64 = xyz[finite].astype(np.float64)
+    rng[finite] = np.sqrt(np.einsum("ij,ij->i", xyz64, xyz64))
+    status[finite & (rng <= 0)] = POINT_ZERO_RANGE
+    if invalid == "raise":
+        _raise_invalid(status, POINT_NONFINITE, "have non-finite values")
+        _raise_invalid(status, POINT_ZERO_RANGE, "have zero range")
+
+    ids = np.flatnonzero(status == POINT_KEPT)
+    row, col = (np.asarray(a, dtype=np.int64) for a in intrinsics.assign(xyz[ids], full_width))
+    vertical_out = _outside_vertical_fov(xyz[ids], row, intrinsics, vertical_margin)
+    status[ids[vertical_out]] = POINT_OUTSIDE_VERTICAL_FOV
+    if invalid == "raise":
+        _raise_invalid(status, POINT_OUTSIDE_VERTICAL_FOV, "lie outside the lasers' vertical field of view")
+    j = (col - offset) % full_width
+    in_crop = ~vertical_out & (j < crop_width)
+    status[ids[~vertical_out & ~in_crop]] = POINT_OUTSIDE_CROP
+    ids, row, j = ids[in_crop], row[in_crop], j[in_crop]
+
+    pix = row * crop_width + j
+    rank = _layer_ranks(pix, rng[ids], height * crop_width)
+    if layers is not None:
+        capped = rank >= layers
+        status[ids[capped]] = POINT_LAYER_CAP
+    num_layers = int(rank.max()) + 1 if rank.size else 1
+    if layers is not None:
+        num_layers = min(num_layers, layers)
+
+    point_row = np.full(n, -1, dtype=np.int32)
+    point_col = np.full(n, -1, dtype=np.int32)
+    point_layer = np.full(n, -1, dtype=np.int32)
+    point_row[ids], point_col[ids] = row, j
+    stored = rank < num_layers
+    point_layer[ids[stored]] = rank[stored]
+
+    channels = _channels(points, fields, xyz, rng, ids)
+    images = []
+    for k in range(num_layers):
+        sel = np.flatnonzero(rank == k)
+        images.append(_layer_image(channels[:, sel], pix[sel], ids[sel], height, crop_width, offset, full_width))
+    main, extra = images[0], images[1:]
+    counts = np.bincount(status, minlength=len(POINT_STATUS))
+    stats = {name: int(counts[code]) for code, name in POINT_STATUS.items() if code != POINT_KEPT}
+    stats.update(
+        input=n,
+        layer0=int(main.mask.sum()),
+        extra_layers=int(sum(int(e.mask.sum()) for e in extra)),
+        layers=num_layers,
+    )
+    return RangeImage(
+        tensor=main.tensor,
+        mask=main.mask,
+        point_index=main.point_index,
+        column_offset=offset,
+        full_width=full_width,
+        layers=extra,
+        stats=stats,
+        point_row=point_row,
+        point_col=point_col,
+        point_layer=point_layer,
+        point_status=status,
+    )
+
+
+def _channels(points: np.ndarray, fields: tuple[str, ...], xyz: np.ndarray, rng: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(8, K) float32 channel values (``CHANNELS``) of the points ``ids``."""
+    p = xyz[ids]
+    out = np.zeros((len(CHANNELS), len(ids)), dtype=np.float32)
+    out[CHANNEL_INDEX["range"]] = rng[ids]
+    for name in ("intensity", "elongation"):
+        if name in fields:
+            out[CHANNEL_INDEX[name]] = points[ids, fields.index(name)]
+    out[CHANNEL_INDEX["inclination"]] = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    out[CHANNEL_INDEX["azimuth"]] = np.arctan2(p[:, 1], p[:, 0])
+    out[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1] = p.T
+    return out
+
+
+def _layer_image(
+    values: np.ndarray, pix: np.ndarray, ids: np.ndarray, height: int, width: int, offset: int, full_width: int
+) -> RangeImage:
+    tensor = np.zeros((len(CHANNELS), height * width), dtype=np.float32)
+    tensor[:, pix] = values
+    mask = np.zeros(height * width, dtype=bool)
+    mask[pix] = True
+    point_index = np.full(height * width, -1, dtype=np.int32)
+    point_index[pix] = ids
+    return RangeImage(
+        tensor.reshape(len(CHANNELS), height, width),
+        mask.reshape(height, width),
+        point_index.reshape(height, width),
+        column_offset=offset,
+        full_width=full_width,
+    )

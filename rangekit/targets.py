@@ -1,0 +1,364 @@
+"""Box targets: per-pixel training targets of a range image, packed with it into a Sample.
+
+The per-frame step of a conversion is ``build_sample(assemble(frame, intr),
+frame.boxes, meta=...)``. Pixels are the main image's valid pixels; a pixel
+belongs to the box that contains its point (oriented box in the sensor /
+vehicle frame, a point on a face counts as inside, overlaps go to the lower
+box index, as :func:`rangekit.boxes.points_in_boxes`). Every name and value
+is defined in ``docs/targets.md``; the names are the constants below.
+:func:`compute_targets` recomputes the targets of any Sample (e.g. an
+augmented one) from its image and box list.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from .boxes import Boxes, points_in_boxes
+from .conventions import CHANNEL_INDEX, TWO_PI, column_to_azimuth
+from .errors import ConfigError, InputError
+from .range_image import RangeImage
+from .sample import Sample
+
+RANGE_IMAGE = "range_image"
+MASK = "mask"
+POINT_INDEX = "point_index"
+LAYERS_RANGE_IMAGE = "layers/range_image"
+LAYERS_MASK = "layers/mask"
+LAYERS_POINT_INDEX = "layers/point_index"
+FIELD_PREFIX = "field/"
+TARGET_CLASS = "target/class"
+TARGET_INSTANCE = "target/instance"
+TARGET_TOP_SAME = "target/top_same"
+TARGET_LEFT_SAME = "target/left_same"
+TARGET_N_POINTS = "target/n_points"
+TARGET_NUM_VALID = "target/num_valid"
+TARGET_BOX = "target/box"
+TARGET_BOX_RELATIVE = "target/box_relative"
+BOXES = "boxes"
+BOX_CLASS = "box_class"
+BOX_DIFFICULTY = "box_difficulty"
+BOX_POINTS = "box_points"
+BOX_PIXELS = "box_pixels"
+
+TARGET_NAMES: tuple[str, ...] = (
+    TARGET_CLASS,
+    TARGET_INSTANCE,
+    TARGET_TOP_SAME,
+    TARGET_LEFT_SAME,
+    TARGET_N_POINTS,
+    TARGET_NUM_VALID,
+    TARGET_BOX,
+    TARGET_BOX_RELATIVE,
+    BOX_POINTS,
+    BOX_PIXELS,
+)
+"""The tensors :func:`compute_targets` derives from a Sample's image and box list."""
+
+BACKGROUND = 0
+IGNORE = -1
+"""Class id of boxes a trainer should neither learn nor penalise (e.g. KITTI Van for a Car detector)."""
+NEIGHBOUR_EMPTY = -1
+"""``top_same`` / ``left_same`` value where this pixel or its neighbour is empty or off the image."""
+WAYMO_LEVEL_2_MAX_POINTS = 5
+"""Waymo's rule: a box with at most this many lidar points is LEVEL_2 (hard)."""
+
+
+@dataclass(frozen=True)
+class ClassMap:
+    """Dataset class names -> training class ids.
+
+    Ids 1, 2, ... are training classes, 0 is background (never a box's id),
+    :data:`IGNORE` (-1) marks boxes whose pixels a trainer should mask out.
+    A name missing from ``ids`` gets ``unknown``; ``unknown=None`` makes it
+    a :class:`ConfigError`.
+    """
+
+    ids: Mapping[str, int]
+    unknown: int | None = None
+
+    def __post_init__(self) -> None:
+        for name, value in self.ids.items():
+            if not isinstance(value, (int, np.integer)) or value == BACKGROUND or value < IGNORE or value > 127:
+                raise ConfigError(f"class map: {name!r} -> {value!r}; ids are 1..127 or {IGNORE} (ignore)")
+        if self.unknown is not None and self.unknown not in (IGNORE, *self.ids.values()):
+            raise ConfigError(f"class map: unknown={self.unknown!r} must be {IGNORE} or one of the mapped ids")
+
+    def lookup(self, names) -> np.ndarray:
+        """(M,) int8 training ids of dataset class ``names``."""
+        out = np.empty(len(names), dtype=np.int8)
+        for i, name in enumerate(names):
+            value = self.ids.get(str(name), self.unknown)
+            if value is None:
+                raise ConfigError(f"class {str(name)!r} is not in the class map ({', '.join(self.ids)}); add it or set unknown=")
+            out[i] = value
+        return out
+
+    @property
+    def names(self) -> dict[int, str]:
+        """Training id -> the first dataset name mapped to it (ids >= 1)."""
+        out: dict[int, str] = {}
+        for name, value in self.ids.items():
+            if value > 0:
+                out.setdefault(int(value), name)
+        return dict(sorted(out.items()))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"ids": {k: int(v) for k, v in self.ids.items()}, "unknown": self.unknown}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "ClassMap":
+        try:
+            return cls(dict(data["ids"]), data.get("unknown"))
+        except (KeyError, TypeError) as exc:
+            raise ConfigError(f"not a class map: {exc}") from None
+
+
+KITTI_CLASS_MAP = ClassMap(
+    {"Car": 1, "Pedestrian": 2, "Cyclist": 3, "Van": IGNORE, "Truck": IGNORE, "Person_sitting": IGNORE, "Tram": IGNORE, "Misc": IGNORE}
+)
+"""KITTI default: Car 1, Pedestrian 2, Cyclist 3; Van, Truck, Person_sitting, Tram, Misc ignored (-1)."""
+WAYMO_CLASS_MAP = ClassMap({"Vehicle": 1, "Pedestrian": 2, "Cyclist": 3, "Sign": 4, "Unknown": IGNORE})
+"""Waymo default: Vehicle 1, Pedestrian 2, Cyclist 3, Sign 4; Unknown ignored (-1)."""
+DEFAULT_CLASS_MAPS: dict[str, ClassMap] = {"kitti": KITTI_CLASS_MAP, "waymo": WAYMO_CLASS_MAP}
+
+
+def class_map_for(dataset: str) -> ClassMap:
+    """The default class map of ``dataset`` ("kitti" or "waymo")."""
+    try:
+        return DEFAULT_CLASS_MAPS[dataset.lower()]
+    except KeyError:
+        raise ConfigError(f"no default class map for dataset {dataset!r}; pass class_map= (known: {', '.join(DEFAULT_CLASS_MAPS)})") from None
+
+
+def wrap_angle(angle):
+    """Angle(s) wrapped into [-pi, pi), radians."""
+    return np.mod(np.asarray(angle) + math.pi, TWO_PI) - math.pi
+
+
+def build_sample(
+    range_image: RangeImage,
+    boxes: Boxes,
+    class_map: ClassMap | None = None,
+    meta: Mapping[str, Any] | None = None,
+    dataset: str | None = None,
+) -> Sample:
+    """Pack a range image and its frame's boxes into a Sample with all training targets.
+
+    ``boxes`` in the image's sensor / vehicle frame. ``dataset`` ("kitti" or
+    "waymo"; default ``meta["dataset"]``, else "kitti") picks the default
+    class map and the difficulty rule: KITTI keeps the reader's easy /
+    moderate / hard (0 / 1 / 2, -1 unknown); Waymo keeps a labelled LEVEL_2
+    and makes every box with at most 5 points LEVEL_2, the rest LEVEL_1.
+    Boxes with non-finite parameters or a non-positive size raise an
+    :class:`InputError` naming the frame and the box.
+    """
+    meta = dict(meta or {})
+    dataset = (dataset or meta.get("dataset") or "kitti").lower()
+    class_map = class_map or class_map_for(dataset)
+    frame_id = meta.get("frame_id")
+    params = np.asarray(boxes.params, dtype=np.float64)
+    bad = ~(np.isfinite(params).all(axis=1) & (params[:, 3:6] > 0).all(axis=1))
+    if bad.any():
+        first = int(np.argmax(bad))
+        raise InputError(f"{int(bad.sum())} boxes have a non-finite or non-positive size (first: box {first}: {params[first].tolist()})", record=frame_id)
+    box_params = params.astype(np.float32)
+    box_params[:, 6] = wrap_angle(box_params[:, 6])
+    tensors: dict[str, np.ndarray] = {
+        RANGE_IMAGE: range_image.tensor,
+        MASK: range_image.mask,
+        POINT_INDEX: range_image.point_index,
+        LAYERS_RANGE_IMAGE: _stack([ri.tensor for ri in range_image.layers], range_image.tensor, np.float32),
+        LAYERS_MASK: _stack([ri.mask for ri in range_image.layers], range_image.mask, bool),
+        LAYERS_POINT_INDEX: _stack([ri.point_index for ri in range_image.layers], range_image.point_index, np.int32),
+        BOXES: box_params,
+        BOX_CLASS: class_map.lookup(boxes.class_names),
+    }
+    for name, value in range_image.fields.items():
+        tensors[FIELD_PREFIX + name] = value
+    geometry = {"full_width": int(range_image.full_width), "column_offset": int(range_image.column_offset)}
+    tensors.update(compute_targets(tensors, **geometry))
+    tensors[BOX_DIFFICULTY] = _difficulty(boxes, tensors[BOX_POINTS], dataset)
+    meta.setdefault("frame_id", None)
+    meta.update(
+        dataset=dataset,
+        fov=_fov_edges(range_image),
+        width=int(range_image.width),
+        height=int(range_image.height),
+        stats=dict(range_image.stats),
+        class_map=class_map.to_dict(),
+        **geometry,
+    )
+    return Sample(tensors, meta)
+
+
+def _fov_edges(range_image: RangeImage) -> list[float] | None:
+    """The crop's (left, right) edge azimuths in radians, None for a full sweep (``assemble``'s ``fov``)."""
+    if range_image.width == range_image.full_width:
+        return None
+    step = TWO_PI / range_image.full_width
+    left = math.pi - range_image.column_offset * step
+    return [float(wrap_angle(left)), float(wrap_angle(left - range_image.width * step))]
+
+
+def _stack(images: list[np.ndarray], like: np.ndarray, dtype) -> np.ndarray:
+    if not images:
+        return np.zeros((0, *like.shape), dtype=dtype)
+    return np.stack(images).astype(dtype, copy=False)
+
+
+def _difficulty(boxes: Boxes, box_points: np.ndarray, dataset: str) -> np.ndarray:
+    if dataset != "waymo":
+        return boxes.difficulty.astype(np.int8)
+    points = np.asarray(boxes.attrs.get("num_lidar_points_in_box", box_points))
+    return np.where((boxes.difficulty == 2) | (points <= WAYMO_LEVEL_2_MAX_POINTS), 2, 1).astype(np.int8)
+
+
+def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int, column_offset: int = 0) -> dict[str, np.ndarray]:
+    """All :data:`TARGET_NAMES` tensors from a Sample's image, mask, layers and box list.
+
+    ``tensors`` needs ``range_image``, ``mask``, ``boxes`` and ``box_class``
+    (``layers/*`` optional, counted in ``box_points``). ``full_width`` and
+    ``column_offset`` place the image in the full sweep (left neighbours wrap
+    around on a full 360 degree image).
+    """
+    image = tensors[RANGE_IMAGE]
+    mask = tensors[MASK]
+    params = np.asarray(tensors[BOXES], dtype=np.float32).reshape(-1, 7)
+    box_class = np.asarray(tensors[BOX_CLASS], dtype=np.int8)
+    height, width = mask.shape
+    owner = pixel_owners(image, mask, params, full_width, column_offset)
+
+    out: dict[str, np.ndarray] = {}
+    owned = owner >= 0
+    out[TARGET_INSTANCE] = owner
+    out[TARGET_CLASS] = np.where(owned, box_class[np.maximum(owner, 0)] if len(params) else 0, BACKGROUND).astype(np.int8)
+    out[TARGET_TOP_SAME], out[TARGET_LEFT_SAME] = _same_object(owner, mask, wraps=width == full_width)
+    pixels = np.bincount(owner[owned], minlength=len(params)).astype(np.int32)
+    out[TARGET_N_POINTS] = np.where(owned, pixels[np.maximum(owner, 0)] if len(params) else 0, 0).astype(np.int32)
+    out[TARGET_NUM_VALID] = np.array([int(mask.sum())], dtype=np.int32)
+
+    flat = np.flatnonzero(owned)
+    box = np.zeros((7, height * width), dtype=np.float32)
+    relative = np.zeros((7, height * width), dtype=np.float32)
+    if flat.size:
+        own = params[owner.reshape(-1)[flat]].astype(np.float64)
+        box[:, flat] = own.T
+        relative[:, flat] = relative_boxes(own, image.reshape(len(image), -1)[:, flat]).T
+    out[TARGET_BOX] = box.reshape(7, height, width)
+    out[TARGET_BOX_RELATIVE] = relative.reshape(7, height, width)
+
+    points = pixels.copy()
+    if LAYERS_MASK in tensors and len(tensors[LAYERS_MASK]) and len(params):
+        layer_mask = tensors[LAYERS_MASK]
+        xyz = np.moveaxis(tensors[LAYERS_RANGE_IMAGE][:, CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1], 1, -1)[layer_mask]
+        inside = points_in_boxes(xyz, params)
+        points += np.bincount(inside[inside >= 0], minlength=len(params)).astype(np.int32)
+    out[BOX_PIXELS] = pixels
+    out[BOX_POINTS] = points
+    return out
+
+
+def relative_boxes(box: np.ndarray, channels: np.ndarray) -> np.ndarray:
+    """(K, 7) boxes seen from their pixels: the range-view regression targets.
+
+    ``box`` (K, 7) x, y, z, l, w, h, heading; ``channels`` (8, K) the pixels'
+    ``CHANNELS``. Returns (dx, dy, dz, l, w, h, dheading): the offset from the
+    pixel's point to the box centre, dx / dy rotated into the frame of the
+    pixel's measured azimuth a (dx along the horizontal ray, dy to its left),
+    and heading - a wrapped to [-pi, pi).
+    """
+    azimuth = channels[CHANNEL_INDEX["azimuth"]].astype(np.float64)
+    c, s = np.cos(azimuth), np.sin(azimuth)
+    dx = box[:, 0] - channels[CHANNEL_INDEX["x"]]
+    dy = box[:, 1] - channels[CHANNEL_INDEX["y"]]
+    out = np.empty((len(box), 7), dtype=np.float64)
+    out[:, 0] = c * dx + s * dy
+    out[:, 1] = c * dy - s * dx
+    out[:, 2] = box[:, 2] - channels[CHANNEL_INDEX["z"]]
+    out[:, 3:6] = box[:, 3:6]
+    out[:, 6] = wrap_angle(box[:, 6] - azimuth)
+    return out
+
+
+def _same_object(owner: np.ndarray, mask: np.ndarray, wraps: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(top_same, left_same) int8: 1 same box, 0 not, NEIGHBOUR_EMPTY where either pixel is empty."""
+
+    def compare(here, there, valid):
+        return np.where(valid, (here == there) & (here >= 0), NEIGHBOUR_EMPTY).astype(np.int8)
+
+    top = np.full(owner.shape, NEIGHBOUR_EMPTY, dtype=np.int8)
+    top[1:] = compare(owner[1:], owner[:-1], mask[1:] & mask[:-1])
+    left = np.full(owner.shape, NEIGHBOUR_EMPTY, dtype=np.int8)
+    left[:, 1:] = compare(owner[:, 1:], owner[:, :-1], mask[:, 1:] & mask[:, :-1])
+    if wraps:
+        left[:, 0] = compare(owner[:, 0], owner[:, -1], mask[:, 0] & mask[:, -1])
+    return top, left
+
+
+def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray, full_width: int, column_offset: int = 0) -> np.ndarray:
+    """(H, W) int32 index of the box containing each valid pixel's point, -1 for none.
+
+    Same test as :func:`rangekit.boxes.points_in_boxes` on the pixels' x, y,
+    z, but each box only looks at the columns its azimuth span can reach, so
+    the work is O(pixels in the boxes' column windows), not O(pixels x boxes).
+    """
+    height, width = mask.shape
+    owner = np.full((height, width), -1, dtype=np.int32)
+    if len(params) == 0 or not mask.any():
+        return owner
+    xyz = image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1]
+    slack = _column_slack(image[CHANNEL_INDEX["azimuth"]], mask, full_width, column_offset)
+    for m in range(len(params) - 1, -1, -1):  # reverse so the lowest index wins
+        cols = _box_columns(params[m], full_width, column_offset, width, slack)
+        if cols.size == 0:
+            continue
+        sub_mask = mask[:, cols]
+        sub = xyz[:, :, cols]
+        inside = sub_mask & _inside(sub, params[m])
+        owner[:, cols] = np.where(inside, m, owner[:, cols])
+    return owner
+
+
+def _inside(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Whether points (3, ...) lie in one box, faces included: ``points_in_boxes``'s test, float64."""
+    cx, cy, cz, length, width, height, heading = (float(v) for v in box)
+    dx = xyz[0].astype(np.float64) - cx
+    dy = xyz[1].astype(np.float64) - cy
+    c, s = math.cos(heading), math.sin(heading)
+    return (
+        (np.abs(xyz[2].astype(np.float64) - cz) <= height / 2.0)
+        & (np.abs(c * dx + s * dy) <= length / 2.0)
+        & (np.abs(-s * dx + c * dy) <= width / 2.0)
+    )
+
+
+def _column_slack(azimuth: np.ndarray, mask: np.ndarray, full_width: int, column_offset: int) -> int:
+    """Columns by which a pixel's measured azimuth may sit outside its column (azimuth offsets), plus one."""
+    centre = column_to_azimuth(np.arange(mask.shape[1]) + column_offset, full_width).astype(np.float32)
+    off = np.abs(wrap_angle(azimuth - centre[None, :]))[mask]
+    return int(math.ceil(float(off.max()) * full_width / TWO_PI)) + 1 if off.size else 1
+
+
+def _box_columns(box: np.ndarray, full_width: int, column_offset: int, width: int, slack: int) -> np.ndarray:
+    """Image columns that points inside ``box`` can occupy (all of them when the box holds the sensor)."""
+    cx, cy, _, length, box_width, _, heading = (float(v) for v in box)
+    c, s = math.cos(heading), math.sin(heading)
+    # The sensor's axis lies inside the footprint: the box spans every azimuth.
+    if abs(-c * cx - s * cy) <= length / 2 and abs(s * cx - c * cy) <= box_width / 2:
+        return np.arange(width)
+    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64) * [length / 2, box_width / 2]
+    x = cx + c * corners[:, 0] - s * corners[:, 1]
+    y = cy + s * corners[:, 0] + c * corners[:, 1]
+    centre = math.atan2(cy, cx)
+    delta = wrap_angle(np.arctan2(y, x) - centre)
+    scale = full_width / TWO_PI
+    first = math.floor((math.pi - centre - delta.max()) * scale) - slack  # left edge: largest azimuth
+    last = math.floor((math.pi - centre - delta.min()) * scale) + slack
+    if last - first + 1 >= full_width:
+        return np.arange(width)
+    local = (np.arange(first, last + 1) - column_offset) % full_width
+    return np.sort(local[local < width])
