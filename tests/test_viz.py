@@ -1,0 +1,201 @@
+"""The viewer's .rrd recordings, read back with Rerun's own loader (rerun.chunk.RrdReader).
+
+Counts and values are checked against the input frame (its .bin file, its
+label_2 rows) and the Sample it became, not against what the logging code
+reports.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+from typer.testing import CliRunner
+
+from cli.main import app
+from rangekit.conventions import CHANNEL_INDEX
+from rangekit.io.kitti import KittiDataset
+from rangekit.rcd import horizontal_resolution, vertical_resolution
+from rangekit.sensor import LaserIntrinsics
+from rangekit.viewsource import ViewOptions, open_view
+from rangekit.viz import RcdOverlay, save_recording
+
+FIXTURE_KITTI = Path(__file__).resolve().parents[1] / "fixtures" / "kitti"
+FIXTURE_INTRINSICS = FIXTURE_KITTI / "intrinsics_true.json"
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, list]]:
+    """Entity path -> component column -> the logged value (first row), from the recording store."""
+    out: dict[str, dict[str, list]] = {}
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        columns = out.setdefault(chunk.entity_path, {})
+        for name in batch.schema.names:
+            if ":" in name and not name.startswith("rerun."):
+                columns[name] = batch.column(name)[0].as_py()
+    return out
+
+
+def read_views(path: Path) -> list[tuple[str, str]]:
+    """(view kind, space origin) of every view of the recording's blueprint."""
+    reader = RrdReader(path)
+    views = []
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            batch = chunk.to_record_batch()
+            if "ViewBlueprint:class_identifier" in batch.schema.names:
+                kind = batch.column("ViewBlueprint:class_identifier")[0].as_py()[0]
+                origin = batch.column("ViewBlueprint:space_origin")[0].as_py()[0]
+                views.append((kind, origin))
+    return views
+
+
+def image_of(columns: dict[str, list], archetype: str) -> np.ndarray:
+    fmt = columns[f"{archetype}:format"][0]
+    dtype = {34: np.float32, 8: np.uint16, 6: np.uint8}[fmt["channel_datatype"]]  # rerun.ChannelDatatype codes
+    buffer = bytes(columns[f"{archetype}:buffer"][0])
+    return np.frombuffer(buffer, dtype=dtype).reshape(fmt["height"], fmt["width"])
+
+
+def label_rows(label_file: Path) -> list[list[str]]:
+    """The non-DontCare objects of a KITTI label_2 file, read as plain text."""
+    rows = [line.split() for line in label_file.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r[0] != "DontCare"]
+
+
+EXPECTED_ENTITIES = {
+    "/world/points",
+    "/world/boxes",
+    "/world/boxes/heading",
+    "/range/range",
+    "/range/intensity",
+    "/range/mask",
+    "/range/rcd/taps",
+    "/range/rcd/centres",
+    "/labels/class",
+    "/labels/instance",
+    "/estimator/points",
+    "/estimator/inclination",
+    "/estimator/residual_rms",
+    "/range/residual",
+}
+
+
+def check_kitti_recording(rrd: Path, split: Path, index: int, overlay_pixels: int) -> None:
+    """Compare a recording of raw KITTI frame ``index`` with its files."""
+    frame_id = sorted(p.stem for p in (split / "velodyne").glob("*.bin"))[index]
+    raw = np.fromfile(split / "velodyne" / f"{frame_id}.bin", dtype="<f4").reshape(-1, 4)
+    objects = label_rows(split / "label_2" / f"{frame_id}.txt")
+    data = read_rrd(rrd)
+    assert EXPECTED_ENTITIES <= set(data), EXPECTED_ENTITIES - set(data)
+
+    positions = np.array(data["/world/points"]["Points3D:positions"], dtype=np.float32)
+    assert positions.shape == (len(raw), 3)
+    np.testing.assert_array_equal(positions, raw[:, :3])
+
+    boxes = data["/world/boxes"]
+    assert len(boxes["Boxes3D:centers"]) == len(objects)
+    assert boxes["Boxes3D:labels"] == [r[0] for r in objects]
+    # KITTI dimensions are h, w, l (fields 8-10); half sizes are l/2, w/2, h/2.
+    hwl = np.array([[float(v) for v in r[8:11]] for r in objects])
+    np.testing.assert_allclose(np.array(boxes["Boxes3D:half_sizes"]), hwl[:, [2, 1, 0]] / 2, rtol=1e-6)
+    quats = np.array(boxes["Boxes3D:quaternions"])
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(quats[:, :2], 0.0, atol=1e-7)  # yaw only
+    assert len(data["/world/boxes/heading"]["Arrows3D:vectors"]) == len(objects)
+
+    rng = image_of(data["/range/range"], "DepthImage")
+    mask = image_of(data["/range/mask"], "SegmentationImage").astype(bool)
+    assert rng.shape == mask.shape
+    assert np.all(rng[mask] > 0) and np.all(rng[~mask] == 0)
+    # Every pixel's range is the norm of one of the frame's points (the closest in that pixel).
+    norms = np.linalg.norm(raw[:, :3].astype(np.float64), axis=1).astype(np.float32)
+    assert np.isin(rng[mask], norms).all()
+    assert mask.sum() <= len(raw)
+
+    # Estimator: one inclination per row of the image, every point coloured.
+    assert data["/estimator/inclination"]["BarChart:values"][0]["shape"] == [rng.shape[0]]
+    assert len(data["/estimator/points"]["Points3D:positions"]) == len(raw)
+
+    taps = np.array(data["/range/rcd/taps"]["Points2D:positions"])
+    centres = np.array(data["/range/rcd/centres"]["Points2D:positions"])
+    assert len(centres) == overlay_pixels and taps.shape == (64 * overlay_pixels, 2)
+    for k, (u, v) in enumerate(centres):
+        grid = taps[64 * k : 64 * (k + 1)]
+        np.testing.assert_allclose(grid.mean(axis=0), [u, v], atol=1e-3)
+        r = float(rng[int(v), int(u)])
+        width = grid[:, 0].max() - grid[:, 0].min()
+        # 8 taps span 7 dilations; one dilation is arctan(1 m / r) over 2 pi / W radians per column.
+        assert width == pytest.approx(7 * math.atan(1.0 / r) / (2 * math.pi / rng.shape[1]), rel=1e-4)
+
+    views = read_views(rrd)
+    assert ("3D", "world") in views
+    assert ("2D", "range") in views
+    assert ("2D", "labels/class") in views
+
+
+def test_rrd_of_shipped_fixture_frame(tmp_path):
+    rrd = tmp_path / "frame.rrd"
+    content = open_view(FIXTURE_KITTI, 0, ViewOptions(intrinsics=FIXTURE_INTRINSICS))
+    save_recording(content, rrd, RcdOverlay())
+    assert not (tmp_path / "frame.rrd.partial").exists()
+    check_kitti_recording(rrd, FIXTURE_KITTI / "training", 0, overlay_pixels=5)
+    # RCD vertical spacing comes from the true intrinsics' mean beam spacing.
+    data = read_rrd(rrd)
+    taps = np.array(data["/range/rcd/taps"]["Points2D:positions"])[:64]
+    true = LaserIntrinsics.from_json(FIXTURE_INTRINSICS)
+    rng = image_of(data["/range/range"], "DepthImage")
+    u, v = np.array(data["/range/rcd/centres"]["Points2D:positions"])[0]
+    sigma = math.atan(1.0 / float(rng[int(v), int(u)]))
+    assert taps[8, 1] - taps[0, 1] == pytest.approx(sigma / vertical_resolution(true.inclination), rel=1e-5)
+    assert taps[1, 0] - taps[0, 0] == pytest.approx(sigma / horizontal_resolution(rng.shape[1]), rel=1e-5)
+    bars = data["/estimator/inclination"]["BarChart:values"][0]["buffer"]
+    np.testing.assert_allclose(bars, np.degrees(true.inclination), rtol=1e-12)
+
+
+def test_view_cli_saves_real_kitti_frame(kitti_root, tmp_path):
+    rrd = tmp_path / "real.rrd"
+    result = CliRunner().invoke(
+        app, ["view", "frame", str(kitti_root), "--index", "1", "--save", str(rrd), "--rcd-pixels", "", "--targets"]
+    )
+    assert result.exit_code == 0, result.output
+    data = read_rrd(rrd)
+    raw = np.fromfile(kitti_root / "training" / "velodyne" / "000001.bin", dtype="<f4").reshape(-1, 4)
+    assert len(data["/world/points"]["Points3D:positions"]) == len(raw)
+    assert len(data["/world/boxes"]["Boxes3D:centers"]) == len(label_rows(kitti_root / "training" / "label_2" / "000001.txt"))
+    assert not any(p.startswith("/range/rcd") for p in data)  # '' draws no RCD field
+    # --targets: the per-pixel box target, one image per box field, non-zero only on box pixels.
+    cls = image_of(data["/labels/class"], "SegmentationImage")
+    length = image_of(data["/targets/box/length"], "Image")
+    assert (cls > 0).any()
+    assert np.all(length[cls == 0] == 0) and np.all(length[(cls > 0) & (cls < 255)] > 0)
+
+
+def test_rcd_pixels_option_and_bad_pixels(tmp_path):
+    runner = CliRunner()
+    base = ["view", "frame", str(FIXTURE_KITTI), "--intrinsics", str(FIXTURE_INTRINSICS)]
+    ds = KittiDataset(FIXTURE_KITTI)
+    content = open_view(FIXTURE_KITTI, 0, ViewOptions(intrinsics=FIXTURE_INTRINSICS))
+    rows, cols = np.nonzero(content.mask)
+    near, far = np.argmin(content.tensor[0][content.mask]), np.argmax(content.tensor[0][content.mask])
+    pixels = f"{rows[near]},{cols[near]};{rows[far]},{cols[far]}"
+    rrd = tmp_path / "two.rrd"
+    result = runner.invoke(app, [*base, "--save", str(rrd), "--rcd-pixels", pixels, "--rcd-lambda", "2.0"])
+    assert result.exit_code == 0, result.output
+    data = read_rrd(rrd)
+    centres = np.array(data["/range/rcd/centres"]["Points2D:positions"])
+    np.testing.assert_allclose(centres, [[cols[near] + 0.5, rows[near] + 0.5], [cols[far] + 0.5, rows[far] + 0.5]])
+    taps = np.array(data["/range/rcd/taps"]["Points2D:positions"]).reshape(2, 64, 2)
+    spans = taps[:, :, 0].max(axis=1) - taps[:, :, 0].min(axis=1)
+    assert spans[0] > spans[1]  # the near pixel samples a wider patch than the far one
+    assert len(data["/world/points"]["Points3D:positions"]) == len(ds[0].points)
+
+    empty_r, empty_c = np.argwhere(~content.mask)[0]
+    result = runner.invoke(app, [*base, "--save", str(tmp_path / "x.rrd"), "--rcd-pixels", f"{empty_r},{empty_c}"])
+    assert result.exit_code == 2
+    assert "holds no return" in result.output
+    assert not (tmp_path / "x.rrd").exists()
+    result = runner.invoke(app, [*base, "--save", str(tmp_path / "x.rrd"), "--rcd-pixels", "5000,3"])
+    assert result.exit_code == 2 and "outside" in result.output
