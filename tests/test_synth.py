@@ -67,6 +67,22 @@ def test_azimuth_matches_shot_index_and_offset(hdl_scan):
     assert error.max() < 0.2 * spec.azimuth_step
 
 
+def test_horizontal_offsets_shift_azimuth_by_asin_offset_over_distance():
+    spec = SensorSpec.hdl64e(azimuth_steps=1000, horizontal_offset=0.026)
+    scan = simulate(spec, Scene.random(3), 5)
+    shift = spec.horizontal_offset[scan.laser]
+    assert set(np.unique(shift)) == {-0.026, 0.026}
+    xyz = scan.points[:, :3].astype(np.float64)
+    d = np.hypot(xyz[:, 0], xyz[:, 1])
+    beam = spec.azimuth_offset[scan.laser] + scan.shot * spec.azimuth_step
+    seen = _wrap(np.arctan2(xyz[:, 1], xyz[:, 0]) - beam)
+    assert np.all(np.abs(seen - np.arcsin(shift / d)) <= spec.quantum / d + 1e-6)
+    tan = np.tan(spec.inclination[scan.laser])
+    residual = xyz[:, 2] - spec.height[scan.laser] - np.sqrt(d**2 - shift**2) * tan
+    assert np.all(np.abs(residual) <= spec.quantum / 2 * (1 + math.sqrt(2) * np.abs(tan)) + FLOAT32_SLACK)
+    assert np.array_equal(spec.intrinsics().horizontal_offset, spec.horizontal_offset)
+
+
 def test_storage_order_is_laser_major_in_firing_order(hdl_scan):
     key = hdl_scan.laser.astype(np.int64) * hdl_scan.spec.azimuth_steps + hdl_scan.shot
     assert np.all(np.diff(key) > 0)

@@ -9,8 +9,20 @@ shipped fixtures.
 """
 from __future__ import annotations
 
+from .fixtures import make_fixtures
+from .kitti_writer import label_rows, typical_calib, write_kitti
 from .scene import Scene
 from .simulate import SURFACE_NAMES, SimScan, simulate
 from .spec import SensorSpec
 
-__all__ = ["SURFACE_NAMES", "Scene", "SensorSpec", "SimScan", "simulate"]
+__all__ = [
+    "SURFACE_NAMES",
+    "Scene",
+    "SensorSpec",
+    "SimScan",
+    "label_rows",
+    "make_fixtures",
+    "simulate",
+    "typical_calib",
+    "write_kitti",
+]

@@ -1,6 +1,7 @@
 """Ray-cast a :class:`SensorSpec` against a :class:`Scene`: one scan with its ground truth.
 
-Every shot of every laser is one ray from (0, 0, height[l]) in the direction
+Every shot of every laser is one ray from (0, 0, height[l]) (moved
+horizontal_offset[l] to the left of the beam when set) in the direction
 (cos i cos a, cos i sin a, sin i), i the laser's inclination and a the shot's
 azimuth (see :mod:`rangekit.synth.spec`). The nearest of the ground plane and
 the solids' faces (slab method in each box's own frame) is the return. Range
@@ -71,19 +72,20 @@ def simulate(spec: SensorSpec, scene: Scene, seed: int = 0) -> SimScan:
     if spec.angular_noise > 0:
         azimuth = azimuth + spec.angular_noise * angle_noise[0]
         inclination = inclination + spec.angular_noise * angle_noise[1]
-    origin_z = np.repeat(spec.height, steps)
-    cos_inc = np.cos(inclination)
-    direction = np.stack([cos_inc * np.cos(azimuth), cos_inc * np.sin(azimuth), np.sin(inclination)])
+    cos_az, sin_az, cos_inc = np.cos(azimuth), np.sin(azimuth), np.cos(inclination)
+    shift = np.repeat(spec.horizontal_offset, steps)
+    origin = np.stack([-shift * sin_az, shift * cos_az, np.repeat(spec.height, steps)])
+    direction = np.stack([cos_inc * cos_az, cos_inc * sin_az, np.sin(inclination)])
+    reach = float(np.abs(spec.horizontal_offset).max())
 
-    hit = _cast(origin_z, direction, azimuth, scene, spec.max_range)
-    albedo = _albedo(hit, direction, scene)
+    hit = _cast(origin, direction, azimuth, reach, scene, spec.max_range)
+    albedo = _albedo(hit, origin, direction, scene)
     reflectance = np.clip(albedo * (0.3 + 0.7 * hit.cosine) + 0.02 * reflectance_noise, 0.0, 1.0)
 
     measured = hit.t + spec.range_noise * range_noise
     keep = np.isfinite(hit.t) & (measured >= spec.min_range) & (measured <= spec.max_range) & ~drop
     ray = np.flatnonzero(keep)
-    xyz = direction[:, ray].T * measured[ray, None]
-    xyz[:, 2] += origin_z[ray]
+    xyz = direction[:, ray].T * measured[ray, None] + origin[:, ray].T
     if spec.quantum > 0:
         xyz = np.round(xyz / spec.quantum) * spec.quantum
     points = np.empty((len(ray), 4), dtype=np.float32)
@@ -127,14 +129,17 @@ class _Hits:
     crossing: np.ndarray  # (M,) rays crossing each object within range
 
 
-def _cast(origin_z: np.ndarray, direction: np.ndarray, azimuth: np.ndarray, scene: Scene, max_range: float) -> _Hits:
-    n = len(origin_z)
+def _cast(
+    origin: np.ndarray, direction: np.ndarray, azimuth: np.ndarray, reach: float, scene: Scene, max_range: float
+) -> _Hits:
+    """Nearest hit of each ray; ``reach`` (m) bounds how far any ray's origin is from the spin axis."""
+    n = origin.shape[1]
     t = np.full(n, np.inf)
     surface = np.full(n, -1, dtype=np.int8)
     index = np.full(n, -1, dtype=np.int32)
     cosine = np.zeros(n)
     down = direction[2] < 0
-    t_ground = (scene.ground_z - origin_z[down]) / direction[2, down]
+    t_ground = (scene.ground_z - origin[2, down]) / direction[2, down]
     ahead = t_ground > 0
     rows = np.flatnonzero(down)[ahead]
     t[rows], surface[rows], cosine[rows] = t_ground[ahead], SURFACE_GROUND, -direction[2, rows]
@@ -144,8 +149,8 @@ def _cast(origin_z: np.ndarray, direction: np.ndarray, azimuth: np.ndarray, scen
     indices = np.r_[np.arange(len(scene.structures)), np.arange(len(scene.objects))]
     crossing = np.zeros(len(scene.objects), dtype=np.int64)
     for params, kind, solid in zip(solids, kinds, indices):
-        rows = _rays_towards(params, azimuth)
-        t_near, cos_near = _slab(params, origin_z[rows], direction[:, rows])
+        rows = _rays_towards(params, azimuth, reach)
+        t_near, cos_near = _slab(params, origin[:, rows], direction[:, rows])
         if kind == SURFACE_OBJECT:
             crossing[solid] = int(np.count_nonzero(t_near <= max_range))
         closer = t_near < t[rows]
@@ -158,28 +163,32 @@ def _wrap(angle: np.ndarray | float) -> np.ndarray:
     return np.mod(np.asarray(angle) + math.pi, 2.0 * math.pi) - math.pi
 
 
-def _rays_towards(params: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
-    """Indices of the rays whose azimuth falls within the box's footprint seen from the spin axis."""
+def _rays_towards(params: np.ndarray, azimuth: np.ndarray, reach: float) -> np.ndarray:
+    """Indices of the rays that may hit the box: their azimuth falls within its footprint seen
+    from the spin axis, widened for ray origins up to ``reach`` metres off the axis."""
     cx, cy, _, length, width, _, heading = params
     c, s = math.cos(heading), math.sin(heading)
-    if abs(c * cx + s * cy) <= length / 2 and abs(-s * cx + c * cy) <= width / 2:
-        return np.arange(len(azimuth))  # the spin axis passes through the footprint
+    nearest = math.hypot(cx, cy) - math.hypot(length, width) / 2
+    if nearest <= reach:
+        return np.arange(len(azimuth))  # the footprint (nearly) surrounds the spin axis
     local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64) * [length / 2, width / 2]
     corners = local @ np.array([[c, s], [-s, c]]) + [cx, cy]
     centre = math.atan2(cy, cx)
     rel = _wrap(np.arctan2(corners[:, 1], corners[:, 0]) - centre)
-    mid, half = centre + (rel.max() + rel.min()) / 2, (rel.max() - rel.min()) / 2 + 1e-9
+    widen = math.asin(reach / nearest) + 1e-9
+    mid, half = centre + (rel.max() + rel.min()) / 2, (rel.max() - rel.min()) / 2 + widen
     return np.flatnonzero(np.abs(_wrap(azimuth - mid)) <= half)
 
 
-def _slab(params: np.ndarray, origin_z: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _slab(params: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Entry distance into an oriented box (inf when missed or starting inside) and |cos| at the entry face."""
     cx, cy, cz, length, width, height, heading = params
     c, s = math.cos(heading), math.sin(heading)
-    origin = [np.full(len(origin_z), c * -cx + s * -cy), np.full(len(origin_z), -s * -cx + c * -cy), origin_z - cz]
+    dx, dy = origin[0] - cx, origin[1] - cy
+    start = [c * dx + s * dy, -s * dx + c * dy, origin[2] - cz]
     local = [c * direction[0] + s * direction[1], -s * direction[0] + c * direction[1], direction[2]]
     t_low, t_high = [], []
-    for o, d, half in zip(origin, local, (length / 2, width / 2, height / 2)):
+    for o, d, half in zip(start, local, (length / 2, width / 2, height / 2)):
         d = np.where(np.abs(d) < 1e-12, 1e-12, d)
         t1, t2 = (-half - o) / d, (half - o) / d
         t_low.append(np.minimum(t1, t2))
@@ -191,7 +200,7 @@ def _slab(params: np.ndarray, origin_z: np.ndarray, direction: np.ndarray) -> tu
     return np.where((t_near <= t_far) & (t_near > 0), t_near, np.inf), cosine
 
 
-def _albedo(hit: _Hits, direction: np.ndarray, scene: Scene) -> np.ndarray:
+def _albedo(hit: _Hits, origin: np.ndarray, direction: np.ndarray, scene: Scene) -> np.ndarray:
     """Albedo of the surface each ray hits (0 where none); lane markings brighten the road."""
     albedo = np.zeros(len(hit.t))
     on = hit.surface == SURFACE_STRUCTURE
@@ -201,7 +210,7 @@ def _albedo(hit: _Hits, direction: np.ndarray, scene: Scene) -> np.ndarray:
     on = np.flatnonzero(hit.surface == SURFACE_GROUND)
     albedo[on] = scene.ground_albedo
     if len(scene.marking_y):
-        y = direction[1, on] * hit.t[on]
+        y = origin[1, on] + direction[1, on] * hit.t[on]
         marked = np.min(np.abs(y[:, None] - scene.marking_y[None, :]), axis=1) <= _MARKING_HALF_WIDTH
         albedo[on[marked]] = scene.marking_albedo
     return albedo

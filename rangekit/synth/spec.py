@@ -12,6 +12,12 @@ counter-clockwise seen from above (from +x towards +y), the order in which a
 KITTI ``.bin`` lists each laser's points. A return at horizontal distance d
 therefore satisfies z = height[l] + d * tan(inclination[l]), the model of
 :class:`rangekit.sensor.LaserIntrinsics`. Rows are ordered highest beam first.
+
+Optionally a laser's emitter sits ``horizontal_offset[l]`` metres to the left
+of its beam (Velodyne's horizontal offset correction; 0 by default): the ray
+then starts at horizontal_offset * (-sin a, cos a, 0) + (0, 0, height), and a
+return at horizontal distance d is seen asin(horizontal_offset / d) further
+counter-clockwise from the spin axis, with z = height + sqrt(d^2 - offset^2) tan(inclination).
 """
 from __future__ import annotations
 
@@ -33,6 +39,8 @@ class SensorSpec:
     returns nearer than ``min_range`` or farther than ``max_range`` (m) are
     lost, and each shot drops out with probability ``dropout``. Coordinates
     are stored to ``quantum`` metres (KITTI: 1 mm; 0 keeps full float32).
+    ``horizontal_offset`` (m, per laser, None for zeros) moves each emitter
+    to the left of its beam.
     """
 
     inclination: np.ndarray
@@ -45,14 +53,21 @@ class SensorSpec:
     max_range: float = 120.0
     dropout: float = 0.02
     quantum: float = 0.001
+    horizontal_offset: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.inclination = np.asarray(self.inclination, dtype=np.float64).reshape(-1)
         self.height = np.asarray(self.height, dtype=np.float64).reshape(-1)
         self.azimuth_offset = np.asarray(self.azimuth_offset, dtype=np.float64).reshape(-1)
         n = len(self.inclination)
-        if n == 0 or len(self.height) != n or len(self.azimuth_offset) != n:
-            raise ConfigError("SensorSpec: inclination, height and azimuth_offset need one entry per laser (at least one)")
+        if self.horizontal_offset is None:
+            self.horizontal_offset = np.zeros(n)
+        self.horizontal_offset = np.asarray(self.horizontal_offset, dtype=np.float64).reshape(-1)
+        if n == 0 or not len(self.height) == len(self.azimuth_offset) == len(self.horizontal_offset) == n:
+            raise ConfigError(
+                "SensorSpec: inclination, height, azimuth_offset and horizontal_offset need one entry per laser "
+                "(at least one)"
+            )
         if n > 1 and np.any(np.diff(self.inclination) >= 0):
             raise ConfigError("SensorSpec: inclination must strictly decrease (row 0 is the highest beam)")
         if np.any(np.abs(self.inclination) >= math.pi / 2):
@@ -83,10 +98,13 @@ class SensorSpec:
             height=self.height.copy(),
             azimuth_offset=self.azimuth_offset.copy(),
             azimuth_steps=self.azimuth_steps,
+            horizontal_offset=self.horizontal_offset.copy(),
         )
 
     @classmethod
-    def hdl64e(cls, unit: int = 0, azimuth_steps: int = 4000, **measurement) -> "SensorSpec":
+    def hdl64e(
+        cls, unit: int = 0, azimuth_steps: int = 4000, horizontal_offset: float = 0.0, **measurement
+    ) -> "SensorSpec":
         """A Velodyne HDL-64E-like sensor (the KITTI scanner).
 
         64 lasers in two blocks: the upper 32 from +2.0 to -8.33 deg at about
@@ -94,7 +112,9 @@ class SensorSpec:
         each laser scattered by a few hundredths of a degree as a real unit's
         calibration is. Upper-block lasers sit about 0.2 m, lower-block about
         0.1 m above the sensor origin (a few mm scatter); azimuth offsets
-        alternate between the head's left and right emitters, within +-4 deg.
+        alternate between the head's left and right emitters, within +-4 deg,
+        and the emitters sit ``horizontal_offset`` metres left or right of
+        their beams (the real unit: about 0.026 m; default 0).
         ``unit`` picks the calibration scatter (deterministic per unit);
         ``measurement`` overrides the noise and range fields.
         """
@@ -107,7 +127,10 @@ class SensorSpec:
         side = np.where(np.arange(64) % 2 == 0, 1.0, -1.0)
         offset = side * rng.uniform(math.radians(1.0), math.radians(3.5), 64) + rng.normal(0.0, math.radians(0.2), 64)
         offset = np.clip(offset, -math.radians(4.0), math.radians(4.0))
-        return cls(np.concatenate([upper, lower]), height, offset, azimuth_steps=azimuth_steps, **measurement)
+        return cls(
+            np.concatenate([upper, lower]), height, offset, azimuth_steps=azimuth_steps,
+            horizontal_offset=side * horizontal_offset, **measurement,
+        )
 
     @classmethod
     def uniform(
