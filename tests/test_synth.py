@@ -125,12 +125,19 @@ def test_dropout_range_limits_and_reflectance():
     reflectance = full.points[:, 3].astype(np.float64)
     assert reflectance.min() >= 0 and reflectance.max() <= 1
     assert np.allclose(reflectance * 100, np.round(reflectance * 100), atol=1e-3)
-    # Lane markings (albedo 0.6) return brighter than asphalt (0.12).
+    # Lane markings (albedo 0.85) return brighter than asphalt (0.45).
     ground = full.surface == GROUND
     y = full.points[ground, 1]
     on_marking = np.min(np.abs(y[:, None] - scene.marking_y[None, :]), axis=1) < 0.05
     assert on_marking.sum() > 20
-    assert reflectance[ground][on_marking].mean() > 2 * reflectance[ground][~on_marking].mean()
+    assert reflectance[ground][on_marking].mean() > 1.5 * reflectance[ground][~on_marking].mean()
+    # Dim surfaces are seen less far: out to max_range * sqrt(reflectance / bright_reflectance).
+    spec = full.spec
+    distance = np.linalg.norm(full.points[:, :3] - np.c_[np.zeros((len(full), 2)), spec.height[full.laser]], axis=1)
+    seen_to = spec.max_range * np.sqrt(np.minimum((reflectance + 0.005) / spec.bright_reflectance, 1.0))
+    assert np.all(distance <= seen_to + spec.quantum)
+    assert distance[ground].max() < 0.75 * spec.max_range
+    assert distance[~ground].max() > distance[ground].max() + 5.0  # brighter walls and cars reach further
 
 
 def test_occlusion_is_measured_by_rays_reaching_the_box_first():

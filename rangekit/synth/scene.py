@@ -47,9 +47,9 @@ class Scene:
     objects: Boxes = field(default_factory=Boxes.empty)
     object_albedo: np.ndarray = field(default_factory=lambda: np.zeros(0))
     ground_z: float = -KITTI_SENSOR_HEIGHT
-    ground_albedo: float = 0.12
+    ground_albedo: float = 0.45
     marking_y: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    marking_albedo: float = 0.6
+    marking_albedo: float = 0.85
 
     def __post_init__(self) -> None:
         self.structures = np.asarray(self.structures, dtype=np.float64).reshape(-1, 7)

@@ -80,10 +80,11 @@ def simulate(spec: SensorSpec, scene: Scene, seed: int = 0) -> SimScan:
 
     hit = _cast(origin, direction, azimuth, reach, scene, spec.max_range)
     albedo = _albedo(hit, origin, direction, scene)
-    reflectance = np.clip(albedo * (0.3 + 0.7 * hit.cosine) + 0.02 * reflectance_noise, 0.0, 1.0)
+    reflectance = np.clip(albedo * (0.4 + 0.6 * hit.cosine) + 0.02 * reflectance_noise, 0.0, 1.0)
 
     measured = hit.t + spec.range_noise * range_noise
-    keep = np.isfinite(hit.t) & (measured >= spec.min_range) & (measured <= spec.max_range) & ~drop
+    seen_to = spec.max_range * np.sqrt(np.minimum(reflectance / spec.bright_reflectance, 1.0))
+    keep = np.isfinite(hit.t) & (measured >= spec.min_range) & (measured <= seen_to) & ~drop
     ray = np.flatnonzero(keep)
     xyz = direction[:, ray].T * measured[ray, None] + origin[:, ray].T
     if spec.quantum > 0:

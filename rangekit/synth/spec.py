@@ -36,8 +36,10 @@ class SensorSpec:
 
     ``range_noise`` is the 1-sigma Gaussian error of each range along its ray
     (m); ``angular_noise`` the 1-sigma jitter of each shot's direction (rad);
-    returns nearer than ``min_range`` or farther than ``max_range`` (m) are
-    lost, and each shot drops out with probability ``dropout``. Coordinates
+    returns nearer than ``min_range`` (m) are lost, and a surface of
+    reflectance r is seen out to max_range * sqrt(min(1, r / bright_reflectance))
+    (the HDL-64E reaches 120 m on cars and foliage, about 50 m on pavement);
+    each shot drops out with probability ``dropout``. Coordinates
     are stored to ``quantum`` metres (KITTI: 1 mm; 0 keeps full float32).
     ``horizontal_offset`` (m, per laser, None for zeros) moves each emitter
     to the left of its beam.
@@ -51,6 +53,7 @@ class SensorSpec:
     angular_noise: float = 0.0
     min_range: float = 1.0
     max_range: float = 120.0
+    bright_reflectance: float = 0.8
     dropout: float = 0.02
     quantum: float = 0.001
     horizontal_offset: np.ndarray | None = None
@@ -79,6 +82,8 @@ class SensorSpec:
             raise ConfigError(f"SensorSpec: dropout is a probability in [0, 1), got {self.dropout}")
         if min(self.range_noise, self.angular_noise, self.quantum) < 0:
             raise ConfigError("SensorSpec: range_noise, angular_noise and quantum must be non-negative")
+        if not self.bright_reflectance > 0:
+            raise ConfigError(f"SensorSpec: bright_reflectance must be positive, got {self.bright_reflectance}")
         if not 0.0 <= self.min_range < self.max_range:
             raise ConfigError(f"SensorSpec: need 0 <= min_range < max_range, got {self.min_range}, {self.max_range}")
 
@@ -129,7 +134,7 @@ class SensorSpec:
         offset = np.clip(offset, -math.radians(4.0), math.radians(4.0))
         return cls(
             np.concatenate([upper, lower]), height, offset, azimuth_steps=azimuth_steps,
-            horizontal_offset=side * horizontal_offset, **measurement,
+            horizontal_offset=side * horizontal_offset + 0.0, **measurement,
         )
 
     @classmethod
