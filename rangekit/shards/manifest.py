@@ -126,8 +126,14 @@ class Manifest:
         """Read ``root/manifest.json`` (``root`` may also be the manifest file itself)."""
         root = Path(root)
         path = root if root.is_file() else root / MANIFEST_NAME
+        if not root.exists():
+            raise InputError("no such file or folder; pass a shard folder written by `rangekit convert`", root)
         if not path.is_file():
-            raise InputError(f"no {MANIFEST_NAME} here: not a shard folder, or its conversion has not finished", root)
+            raise InputError(
+                f"no {MANIFEST_NAME} here: not a shard folder, or its conversion has not finished "
+                "(pass a folder written by `rangekit convert`; rerun it to finish)",
+                root,
+            )
         try:
             data = json.loads(path.read_text())
         except json.JSONDecodeError as exc:

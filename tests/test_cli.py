@@ -1,0 +1,118 @@
+"""The command line as a new user meets it: help for every command, clear errors for bad paths."""
+from __future__ import annotations
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from cli.main import app
+
+runner = CliRunner()
+
+
+def all_commands():
+    """(path, click command) of every command and group of ``rangekit``."""
+    out = []
+
+    def walk(command, path):
+        out.append((path, command))
+        for name, sub in sorted(getattr(command, "commands", {}).items()):
+            walk(sub, (*path, name))
+
+    walk(typer.main.get_command(app), ())
+    return out
+
+
+COMMANDS = all_commands()
+
+
+def test_top_level_help_lists_the_commands():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for name in ("inspect", "convert", "info", "view"):
+        assert name in result.output
+    # No arguments: the help, not a traceback.
+    bare = runner.invoke(app, [])
+    assert "Usage" in bare.output and "Traceback" not in bare.output
+
+
+@pytest.mark.parametrize("path,command", COMMANDS, ids=[" ".join(("rangekit", *p)) for p, _ in COMMANDS])
+def test_every_command_and_option_has_help(path, command):
+    result = runner.invoke(app, [*path, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage: " in result.output
+    assert (command.help or "").strip(), f"rangekit {' '.join(path)} has no help text"
+    for param in getattr(command, "params", []):
+        if param.name == "help":
+            continue
+        assert (getattr(param, "help", None) or "").strip(), f"rangekit {' '.join(path)}: {param.name} has no help text"
+
+
+PATH_COMMANDS = {
+    "view": lambda p, tmp: ["view", "frame", str(p), "--save", str(tmp / "out.rrd")],
+    "inspect": lambda p, tmp: ["inspect", "kitti", str(p)],
+    "convert": lambda p, tmp: ["convert", "kitti", str(p), "--out", str(tmp / "shards")],
+    "info": lambda p, tmp: ["info", str(p)],
+}
+
+
+def assert_clear_error(result, path, *hints: str) -> None:
+    """Exit status 2, one error naming the path and saying what to pass, no traceback."""
+    text = " ".join(result.output.split())  # rich wraps long lines
+    assert result.exit_code == 2, result.output
+    assert "error:" in text and str(path) in text
+    assert "Traceback" not in text
+    for hint in hints:
+        assert hint in text, f"missing {hint!r} in: {text}"
+
+
+@pytest.mark.parametrize("command", sorted(PATH_COMMANDS))
+def test_wrong_path(command, tmp_path):
+    missing = tmp_path / "no_such_dir"
+    result = runner.invoke(app, PATH_COMMANDS[command](missing, tmp_path))
+    assert_clear_error(result, missing, "no such")
+    assert not (tmp_path / "out.rrd").exists() and not (tmp_path / "shards" / "manifest.json").exists()
+
+
+@pytest.mark.parametrize("command", sorted(PATH_COMMANDS))
+def test_empty_folder(command, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    hints = {
+        "view": ("empty", "manifest.json", "training/velodyne"),
+        "inspect": ("velodyne",),
+        "convert": ("velodyne",),
+        "info": ("manifest.json", "rangekit convert"),
+    }[command]
+    assert_clear_error(runner.invoke(app, PATH_COMMANDS[command](empty, tmp_path)), empty, *hints)
+
+
+@pytest.mark.parametrize("command", ["view", "inspect", "convert"])
+def test_non_kitti_folder(command, tmp_path):
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "cat.png").write_bytes(b"\x89PNG")
+    (other / "notes.txt").write_text("hello")
+    hints = {"view": ("cat.png", "KITTI object root"), "inspect": ("not a KITTI object root",), "convert": ("not a KITTI object root",)}
+    assert_clear_error(runner.invoke(app, PATH_COMMANDS[command](other, tmp_path)), other, *hints[command])
+
+
+def test_view_rejects_unknown_file_type_and_bad_options(tmp_path):
+    odd = tmp_path / "scan.xyz"
+    odd.write_text("1 2 3\n")
+    assert_clear_error(runner.invoke(app, ["view", "frame", str(odd)]), odd, "unsupported file type", ".bin", ".tfrecord")
+    result = runner.invoke(app, ["view", "frame", str(odd), "--save", "a.rrd", "--connect", "127.0.0.1:9876"])
+    assert result.exit_code == 2 and "not both" in result.output
+    result = runner.invoke(app, ["view", "frame", str(odd), "--rcd-pixels", "3;4"])
+    assert result.exit_code == 2 and "ROW,COL" in result.output
+
+
+def test_view_unfinished_conversion_says_rerun(tmp_path):
+    (tmp_path / "shard-00000.mcap").write_bytes(b"")
+    assert_clear_error(runner.invoke(app, ["view", "frame", str(tmp_path)]), tmp_path, "manifest.json", "rangekit convert")
+
+
+def test_view_index_out_of_range(kitti_root, tmp_path):
+    result = runner.invoke(app, ["view", "frame", str(kitti_root), "--index", "3", "--save", str(tmp_path / "x.rrd")])
+    assert result.exit_code == 2
+    assert "--index 3 is out of range" in result.output and "3 frames" in result.output
