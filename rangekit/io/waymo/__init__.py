@@ -1,0 +1,32 @@
+"""Waymo Open Dataset perception segments without TensorFlow.
+
+``WaymoSegment(path)`` reads a ``.tfrecord`` segment: ``len(seg)``,
+``seg[i]`` -> ``WaymoFrame`` with ``range_images[(laser, return)]``
+(``RangeImage``, x, y, z in the vehicle frame), ``boxes``, ``pose`` and
+``calibrations``. The geometry follows the official
+``frame_utils.convert_range_image_to_point_cloud`` exactly, roundings
+included. ``WaymoDataset`` spans a folder or list of segments.
+"""
+from __future__ import annotations
+
+from .frame import LABEL_TYPES, LASER_IDS, LASER_NAMES, FrameRecord, LaserCalibration, label_difficulty, parse_frame
+from .segment import POINT_FIELDS, RETURNS, WaymoFrame, WaymoSegment, build_range_image, frame_boxes
+from .tfrecord import TFRecordFile, masked_crc32c
+
+__all__ = [
+    "FrameRecord",
+    "LABEL_TYPES",
+    "LASER_IDS",
+    "LASER_NAMES",
+    "LaserCalibration",
+    "POINT_FIELDS",
+    "RETURNS",
+    "TFRecordFile",
+    "WaymoFrame",
+    "WaymoSegment",
+    "build_range_image",
+    "frame_boxes",
+    "label_difficulty",
+    "masked_crc32c",
+    "parse_frame",
+]

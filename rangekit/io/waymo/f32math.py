@@ -1,0 +1,127 @@
+"""Float32 arithmetic that reproduces the official Waymo utilities bit for bit.
+
+The official conversion runs in TensorFlow's float32. For the TOP lidar it
+carries each point into the *global* frame (coordinates of tens of
+kilometres, where one float32 step is ~4 mm) and back, so its output differs
+from exact arithmetic by millimetres; matching it to 1e-4 m means making the
+same roundings. What TensorFlow's CPU kernels do, established against
+reference output:
+
+* sin / cos: Eigen's packet algorithm for float (octant reduction with a
+  four-part pi/2, minimax polynomials on [-pi/4, pi/4]), built without FMA,
+  so every multiply and add rounds to float32.
+* einsum / matmul with a contraction of 3: a fused multiply-add chain
+  ``c = a0*b0; c = fma(a1, b1, c); c = fma(a2, b2, c)`` (oneDNN).
+* ``tf.linalg.inv``: Eigen's partial-pivot LU and triangular solves in plain
+  float32 (no FMA).
+
+A fused multiply-add of float32 operands is computed in float64, where the
+product is exact; the float64 sum rounds once more before the float32
+rounding, which differs from a true FMA only at exact float32 ties.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+F32 = np.float32
+F64 = np.float64
+
+# Eigen's float sin/cos constants (GenericPacketMathFunctions, non-FMA branch).
+_TWO_OVER_PI = F32(0.636619746685028076171875)
+_ROUND_MAGIC = F32(12582912.0)  # 1.5 * 2**23: adding it rounds to an integer
+_PIO2_PARTS = (
+    F32(-1.5703125),
+    F32(-0.000483989715576171875),
+    F32(1.62865035235881805419921875e-07),
+    F32(5.5644315544167710640977020375430583953857421875e-11),
+)
+_COS_POLY = (
+    F32(2.4372266125283204019069671630859375e-05),
+    F32(-0.00138865201734006404876708984375),
+    F32(0.041666619479656219482421875),
+    F32(-0.5),
+    F32(1.0),
+)
+_SIN_POLY = (
+    F32(-0.0001959234114083702898469196984621021329076029360294342041015625),
+    F32(0.0083326873655616851693794799871284340042620897293090820312500000),
+    F32(-0.1666666203982298255503735617821803316473960876464843750000000000),
+)
+_SIGN = np.int32(-(2**31))
+
+
+def sincos(angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sin, cos) of float32 radians as TensorFlow's CPU kernels compute them.
+
+    Valid for |angle| < 18838 rad (beyond, Eigen switches to a slower exact
+    reduction; range-image angles never get there).
+    """
+    x = np.asarray(angle, dtype=F32)
+    if x.size and float(np.max(np.abs(x))) >= 18838.0:
+        raise ValueError("sincos: |angle| >= 18838 rad is outside the emulated range")
+    ax = np.abs(x)
+    shifted = ax * _TWO_OVER_PI + _ROUND_MAGIC
+    octant = shifted.view(np.int32)  # low mantissa bits hold round(ax * 2/pi)
+    quarter_turns = shifted - _ROUND_MAGIC
+    r = ax
+    for part in _PIO2_PARTS:
+        r = r + quarter_turns * part
+    r2 = r * r
+    cos_poly = _COS_POLY[0] * r2 + _COS_POLY[1]
+    for c in _COS_POLY[2:]:
+        cos_poly = cos_poly * r2 + c
+    sin_poly = _SIN_POLY[0] * r2 + _SIN_POLY[1]
+    sin_poly = sin_poly * r2 + _SIN_POLY[2]
+    sin_poly = (sin_poly * r2) * r + r
+    even = (octant & 1) == 0
+    sin_sign = (x.view(np.int32) ^ (octant << 30)) & _SIGN
+    cos_sign = ((octant + 1) << 30) & _SIGN
+    sin = (np.where(even, sin_poly, cos_poly).view(np.int32) ^ sin_sign).view(F32)
+    cos = (np.where(even, cos_poly, sin_poly).view(np.int32) ^ cos_sign).view(F32)
+    return sin, cos
+
+
+def fma(a, b, c) -> np.ndarray:
+    """float32 ``a * b + c`` with a single rounding (via exact float64 product)."""
+    return (np.multiply(a, b, dtype=F64) + c).astype(F32)
+
+
+def dot3(a0, a1, a2, b0, b1, b2) -> np.ndarray:
+    """float32 ``a0*b0 + a1*b1 + a2*b2`` as TensorFlow's matmul kernels round it (FMA chain)."""
+    acc = np.multiply(a0, b0, dtype=F32)
+    acc = np.multiply(a1, b1, dtype=F64) + acc
+    acc = acc.astype(F32)
+    acc = np.multiply(a2, b2, dtype=F64) + acc
+    return acc.astype(F32)
+
+
+def inverse(matrix: np.ndarray) -> np.ndarray:
+    """Inverse of a small square matrix in float32, rounded like ``tf.linalg.inv`` on CPU.
+
+    Partial-pivot LU (column scaled by division, rank-1 updates), then
+    forward and back substitution of the permuted identity; the back
+    substitution multiplies by the rounded reciprocal of each pivot.
+    """
+    lu = np.array(matrix, dtype=F32)
+    n = lu.shape[0]
+    rhs = np.eye(n, dtype=F32)
+    for k in range(n):
+        pivot = k + int(np.argmax(np.abs(lu[k:, k])))
+        if lu[pivot, k] == 0:
+            raise np.linalg.LinAlgError("singular matrix")
+        if pivot != k:
+            lu[[k, pivot]] = lu[[pivot, k]]
+            rhs[[k, pivot]] = rhs[[pivot, k]]
+        lu[k + 1 :, k] = lu[k + 1 :, k] / lu[k, k]
+        lu[k + 1 :, k + 1 :] = lu[k + 1 :, k + 1 :] - np.multiply.outer(lu[k + 1 :, k], lu[k, k + 1 :])
+    for i in range(n):  # unit lower triangle, row by row, each dot product accumulated from zero
+        acc = np.zeros(n, dtype=F32)
+        for m in range(i):
+            acc = acc + lu[i, m] * rhs[m]
+        rhs[i] = rhs[i] - acc
+    for i in range(n - 1, -1, -1):
+        acc = np.zeros(n, dtype=F32)
+        for m in range(i + 1, n):
+            acc = acc + lu[i, m] * rhs[m]
+        rhs[i] = (rhs[i] - acc) * (F32(1.0) / lu[i, i])
+    return rhs

@@ -1,0 +1,299 @@
+"""Decoding of WOD ``Frame`` protos (dataset.proto, label.proto) into plain records.
+
+Field numbers are those of waymo-open-dataset's ``dataset.proto`` and
+``label.proto``. Only what range-image work needs is decoded: the context
+(name, laser calibrations), timestamp, vehicle pose, each laser's two
+returns (still zlib-compressed) with the TOP lidar's pixel pose, and the 3D
+laser labels. Camera images and projections are skipped without copying.
+"""
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .wire import (
+    WireError,
+    as_bytes,
+    as_double,
+    as_int,
+    as_str,
+    group_fields,
+    iter_fields,
+    repeated_doubles,
+    repeated_floats,
+    repeated_ints,
+)
+
+try:  # isal's inflate is about twice as fast as zlib's on these payloads
+    from isal import isal_zlib as _inflate_module
+except ImportError:  # pragma: no cover - isal is a declared dependency
+    _inflate_module = zlib
+
+LASER_NAMES: dict[int, str] = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
+LASER_IDS: dict[str, int] = {name: i for i, name in LASER_NAMES.items()}
+
+# Label.Type -> readable class name (TYPE_UNKNOWN stays "Unknown").
+LABEL_TYPES: dict[int, str] = {0: "Unknown", 1: "Vehicle", 2: "Pedestrian", 3: "Sign", 4: "Cyclist"}
+
+# WOD's metrics make an unannotated box LEVEL_2 when it has at most this many lidar points.
+LEVEL_2_MAX_POINTS = 5
+
+
+class FrameDecodeError(ValueError):
+    """A record that is not a well-formed WOD Frame; the message says what is wrong."""
+
+
+@dataclass
+class LaserCalibration:
+    """One lidar's calibration from the segment context.
+
+    ``extrinsic`` (4, 4) float64 maps the laser frame to the vehicle frame.
+    ``beam_inclinations`` (H,) float64 radians, ascending as stored (lowest
+    beam first), or None when the laser has uniform beams between
+    ``beam_inclination_min`` and ``beam_inclination_max`` (radians).
+    """
+
+    name: str
+    extrinsic: np.ndarray
+    beam_inclinations: np.ndarray | None
+    beam_inclination_min: float
+    beam_inclination_max: float
+
+    @property
+    def laser_id(self) -> int:
+        return LASER_IDS[self.name]
+
+    def row_inclinations(self, height: int) -> np.ndarray:
+        """(H,) float32 inclination of each range-image row, row 0 the highest beam.
+
+        Official semantics: the stored (ascending) beam inclinations, or for
+        uniform beams ``min + (i + 0.5) / H * (max - min)`` in float32,
+        reversed so that row 0 is the top beam.
+        """
+        if self.beam_inclinations is not None:
+            if len(self.beam_inclinations) != height:
+                raise FrameDecodeError(
+                    f"{self.name} range image has {height} rows but its calibration has "
+                    f"{len(self.beam_inclinations)} beam inclinations"
+                )
+            ascending = self.beam_inclinations.astype(np.float32)
+        else:
+            lo = np.float32(self.beam_inclination_min)
+            hi = np.float32(self.beam_inclination_max)
+            steps = (np.float32(0.5) + np.arange(height, dtype=np.float32)) / np.float32(height)
+            ascending = steps * (hi - lo) + lo
+        return np.ascontiguousarray(ascending[::-1])
+
+    def column_azimuths(self, width: int) -> np.ndarray:
+        """(W,) float32 azimuth (radians, laser frame) of each column, official semantics.
+
+        Column c looks along vehicle-frame azimuth ``pi - (c + 0.5) * 2 pi / W``;
+        subtracting the extrinsic's yaw gives the azimuth in the laser frame.
+        The result is not wrapped to (-pi, pi].
+        """
+        e = self.extrinsic.astype(np.float32)
+        yaw = np.arctan2(e[1, 0], e[0, 0])
+        ratios = (np.arange(width, 0, -1).astype(np.float32) - np.float32(0.5)) / np.float32(width)
+        return (ratios * np.float32(2.0) - np.float32(1.0)) * np.float32(math.pi) - yaw
+
+
+@dataclass
+class LaserReturns:
+    """The compressed payloads of one laser: ``range_images[r]`` for return r = 1, 2.
+
+    ``pixel_pose`` is the TOP lidar's compressed per-pixel pose (return 1
+    only; the official utilities use it for both returns), else None.
+    """
+
+    name: str
+    range_images: dict[int, bytes | memoryview] = field(default_factory=dict)
+    pixel_pose: bytes | memoryview | None = None
+
+
+@dataclass
+class FrameRecord:
+    """One decoded Frame proto; range images still compressed (see ``inflate_matrix``)."""
+
+    context_name: str
+    timestamp_micros: int
+    pose: np.ndarray
+    calibrations: dict[str, LaserCalibration]
+    lasers: dict[str, LaserReturns]
+    labels: dict[str, np.ndarray]
+
+
+def parse_frame(buf: bytes | memoryview) -> FrameRecord:
+    """Decode a serialized ``Frame``; raise ``FrameDecodeError`` if it is not one."""
+    try:
+        return _parse_frame(memoryview(buf))
+    except WireError as exc:
+        raise FrameDecodeError(f"not a WOD Frame proto ({exc})") from None
+
+
+def _parse_frame(buf: memoryview) -> FrameRecord:
+    context = None
+    timestamp = 0
+    pose = None
+    lasers: dict[str, LaserReturns] = {}
+    labels: list[memoryview] = []
+    for number, wire_type, value in iter_fields(buf):
+        if number == 1:
+            context = as_bytes(wire_type, value, number)
+        elif number == 2:
+            timestamp = as_int(wire_type, value, number)
+        elif number == 3:
+            pose = _transform(as_bytes(wire_type, value, number), "frame pose")
+        elif number == 5:
+            laser = _laser(as_bytes(wire_type, value, number))
+            lasers[laser.name] = laser
+        elif number == 6:
+            labels.append(as_bytes(wire_type, value, number))
+    missing = [what for what, v in (("context", context), ("pose", pose)) if v is None]
+    if not lasers:
+        missing.append("lasers")
+    if missing:
+        raise FrameDecodeError(f"not a WOD Frame proto (no {', '.join(missing)})")
+    name, calibrations = _context(context)
+    if not calibrations:
+        raise FrameDecodeError("not a WOD Frame proto (context has no laser calibrations)")
+    return FrameRecord(name, timestamp, pose, calibrations, lasers, _labels(labels))
+
+
+def _transform(buf: memoryview, what: str) -> np.ndarray:
+    values = repeated_doubles(group_fields(buf).get(1, []), 1)
+    if values.size != 16:
+        raise FrameDecodeError(f"{what} has {values.size} values, expected a 4x4 transform (16)")
+    return values.reshape(4, 4).copy()
+
+
+def _laser_name(wire_type: int, value, number: int) -> str:
+    laser_id = as_int(wire_type, value, number)
+    if laser_id not in LASER_NAMES:
+        raise FrameDecodeError(f"unknown laser name {laser_id} (expected 1..5)")
+    return LASER_NAMES[laser_id]
+
+
+def _context(buf: memoryview) -> tuple[str, dict[str, LaserCalibration]]:
+    name = ""
+    calibrations: dict[str, LaserCalibration] = {}
+    for number, wire_type, value in iter_fields(buf):
+        if number == 1:
+            name = as_str(wire_type, value, number)
+        elif number == 3:
+            calibration = _calibration(as_bytes(wire_type, value, number))
+            calibrations[calibration.name] = calibration
+    return name, calibrations
+
+
+def _calibration(buf: memoryview) -> LaserCalibration:
+    fields = group_fields(buf)
+    if 1 not in fields or 5 not in fields:
+        raise FrameDecodeError("laser calibration without name or extrinsic")
+    name = _laser_name(*fields[1][-1], 1)
+    inclinations = repeated_doubles(fields[2], 2).copy() if 2 in fields else None
+    if inclinations is not None and inclinations.size == 0:
+        inclinations = None
+    lo = as_double(*fields[3][-1], 3) if 3 in fields else 0.0
+    hi = as_double(*fields[4][-1], 4) if 4 in fields else 0.0
+    extrinsic = _transform(as_bytes(*fields[5][-1], 5), f"{name} extrinsic")
+    return LaserCalibration(name, extrinsic, inclinations, lo, hi)
+
+
+def _laser(buf: memoryview) -> LaserReturns:
+    fields = group_fields(buf)
+    if 1 not in fields:
+        raise FrameDecodeError("laser without a name")
+    laser = LaserReturns(_laser_name(*fields[1][-1], 1))
+    for number, return_index in ((2, 1), (3, 2)):
+        if number not in fields:
+            continue
+        ri = group_fields(as_bytes(*fields[number][-1], number))
+        if 2 in ri:
+            laser.range_images[return_index] = as_bytes(*ri[2][-1], 2)
+        if return_index == 1 and 4 in ri:
+            laser.pixel_pose = as_bytes(*ri[4][-1], 4)
+    return laser
+
+
+def _labels(messages: list[memoryview]) -> dict[str, np.ndarray]:
+    """Columns of the 3D laser labels: box (M, 7), type, id, points, difficulty."""
+    m = len(messages)
+    box = np.zeros((m, 7), dtype=np.float64)
+    types = np.zeros(m, dtype=np.int64)
+    ids = []
+    points = np.zeros(m, dtype=np.int64)
+    top_points = np.zeros(m, dtype=np.int64)
+    detection = np.zeros(m, dtype=np.int64)
+    tracking = np.zeros(m, dtype=np.int64)
+    speed = np.zeros((m, 2), dtype=np.float64)
+    # Label.Box fields -> column of (x, y, z, length, width, height, heading)
+    box_column = {1: 0, 2: 1, 3: 2, 5: 3, 4: 4, 6: 5, 7: 6}
+    for i, message in enumerate(messages):
+        label_id = ""
+        for number, wire_type, value in iter_fields(message):
+            if number == 1:
+                for bn, bw, bv in iter_fields(as_bytes(wire_type, value, number)):
+                    if bn in box_column:
+                        box[i, box_column[bn]] = as_double(bw, bv, bn)
+            elif number == 2:
+                for mn, mw, mv in iter_fields(as_bytes(wire_type, value, number)):
+                    if mn in (1, 2):
+                        speed[i, mn - 1] = as_double(mw, mv, mn)
+            elif number == 3:
+                types[i] = as_int(wire_type, value, number)
+            elif number == 4:
+                label_id = as_str(wire_type, value, number)
+            elif number == 5:
+                detection[i] = as_int(wire_type, value, number)
+            elif number == 6:
+                tracking[i] = as_int(wire_type, value, number)
+            elif number == 7:
+                points[i] = as_int(wire_type, value, number)
+            elif number == 13:
+                top_points[i] = as_int(wire_type, value, number)
+        ids.append(label_id)
+    return {
+        "box": box,
+        "type": types,
+        "id": np.array(ids, dtype=str) if ids else np.zeros(0, dtype=str),
+        "num_lidar_points_in_box": points,
+        "num_top_lidar_points_in_box": top_points,
+        "detection_difficulty_level": detection,
+        "tracking_difficulty_level": tracking,
+        "speed": speed,
+    }
+
+
+def label_difficulty(detection_level: np.ndarray, num_points: np.ndarray) -> np.ndarray:
+    """WOD detection difficulty per box: 1 LEVEL_1, 2 LEVEL_2.
+
+    As WOD's detection metrics decide it: a human-annotated level (1 or 2)
+    is kept; an unset one (0, UNKNOWN) becomes LEVEL_2 for boxes with at most
+    5 lidar points, else LEVEL_1.
+    """
+    detection_level = np.asarray(detection_level)
+    from_points = np.where(np.asarray(num_points) <= LEVEL_2_MAX_POINTS, 2, 1)
+    annotated = (detection_level == 1) | (detection_level == 2)
+    return np.where(annotated, detection_level, from_points).astype(np.int8)
+
+
+def inflate_matrix(blob: bytes | memoryview, channels: int, what: str) -> np.ndarray:
+    """Inflate a zlib-compressed ``MatrixFloat`` into a float32 (H, W, channels) array."""
+    try:
+        raw = _inflate_module.decompress(blob)
+    except (zlib.error, _inflate_module.error) as exc:
+        raise FrameDecodeError(f"corrupt zlib data in {what} ({exc})") from None
+    try:
+        fields = group_fields(memoryview(raw))
+        data = repeated_floats(fields.get(1, []), 1)
+        dims = repeated_ints(group_fields(as_bytes(*fields[2][-1], 2)).get(1, []), 1) if 2 in fields else []
+    except WireError as exc:
+        raise FrameDecodeError(f"{what} is not a MatrixFloat ({exc})") from None
+    if len(dims) != 3 or dims[2] != channels or min(dims) <= 0:
+        raise FrameDecodeError(f"{what} has shape {dims}, expected [H, W, {channels}]")
+    if data.size != dims[0] * dims[1] * dims[2]:
+        raise FrameDecodeError(f"{what} holds {data.size} floats, its shape {dims} needs {dims[0] * dims[1] * dims[2]}")
+    return data.reshape(dims)
