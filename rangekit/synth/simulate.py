@@ -149,8 +149,9 @@ def _cast(
     kinds = np.r_[np.full(len(scene.structures), SURFACE_STRUCTURE), np.full(len(scene.objects), SURFACE_OBJECT)]
     indices = np.r_[np.arange(len(scene.structures)), np.arange(len(scene.objects))]
     crossing = np.zeros(len(scene.objects), dtype=np.int64)
+    sweep = _AzimuthIndex(azimuth)
     for params, kind, solid in zip(solids, kinds, indices):
-        rows = _rays_towards(params, azimuth, reach)
+        rows = _rays_towards(params, sweep, reach)
         t_near, cos_near = _slab(params, origin[:, rows], direction[:, rows])
         if kind == SURFACE_OBJECT:
             crossing[solid] = int(np.count_nonzero(t_near <= max_range))
@@ -164,21 +165,46 @@ def _wrap(angle: np.ndarray | float) -> np.ndarray:
     return np.mod(np.asarray(angle) + math.pi, 2.0 * math.pi) - math.pi
 
 
-def _rays_towards(params: np.ndarray, azimuth: np.ndarray, reach: float) -> np.ndarray:
+class _AzimuthIndex:
+    """Rays sorted by azimuth, so the rays within an azimuth interval are two slices away."""
+
+    def __init__(self, azimuth: np.ndarray):
+        wrapped = _wrap(azimuth)
+        self.order = np.argsort(wrapped, kind="stable")
+        self.sorted = wrapped[self.order]
+
+    def within(self, low: float, high: float) -> np.ndarray:
+        """Rays with azimuth in [low, high] (radians, high - low < 2 pi), in increasing ray order."""
+        start = float(_wrap(low))
+        end = start + (high - low)
+        pieces = [(start, min(end, math.pi))]
+        if end > math.pi:  # the interval runs past +pi and continues from -pi
+            pieces.append((-math.pi, end - 2.0 * math.pi))
+        rows = [
+            self.order[np.searchsorted(self.sorted, lo, "left") : np.searchsorted(self.sorted, hi, "right")]
+            for lo, hi in pieces
+        ]
+        return np.sort(np.concatenate(rows))
+
+    def __len__(self) -> int:
+        return len(self.order)
+
+
+def _rays_towards(params: np.ndarray, sweep: _AzimuthIndex, reach: float) -> np.ndarray:
     """Indices of the rays that may hit the box: their azimuth falls within its footprint seen
     from the spin axis, widened for ray origins up to ``reach`` metres off the axis."""
     cx, cy, _, length, width, _, heading = params
     c, s = math.cos(heading), math.sin(heading)
     nearest = math.hypot(cx, cy) - math.hypot(length, width) / 2
     if nearest <= reach:
-        return np.arange(len(azimuth))  # the footprint (nearly) surrounds the spin axis
+        return np.arange(len(sweep))  # the footprint (nearly) surrounds the spin axis
     local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=np.float64) * [length / 2, width / 2]
     corners = local @ np.array([[c, s], [-s, c]]) + [cx, cy]
     centre = math.atan2(cy, cx)
     rel = _wrap(np.arctan2(corners[:, 1], corners[:, 0]) - centre)
     widen = math.asin(reach / nearest) + 1e-9
     mid, half = centre + (rel.max() + rel.min()) / 2, (rel.max() - rel.min()) / 2 + widen
-    return np.flatnonzero(np.abs(_wrap(azimuth - mid)) <= half)
+    return sweep.within(mid - half, mid + half)
 
 
 def _slab(params: np.ndarray, origin: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
