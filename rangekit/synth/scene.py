@@ -68,7 +68,8 @@ class Scene:
     def random(cls, seed: int = 0, ground_z: float = -KITTI_SENSOR_HEIGHT) -> "Scene":
         """A plausible street, deterministic for ``seed``.
 
-        A straight road along x with buildings (with gaps for side streets and
+        A straight two-lane road along x, the sensor's car in the right-hand
+        lane heading +x, with buildings (with gaps for side streets and
         driveways) on both sides, poles on the kerbs, cars, vans and the odd
         truck parked along the kerbs and driving in the lanes, pedestrians on
         the pavements and cyclists at the road edge. Nothing overlaps, and the
@@ -117,8 +118,9 @@ class _StreetBuilder:
         rng = self.rng
         road_half = float(rng.uniform(4.0, 7.0))
         pavement = float(rng.uniform(2.0, 4.0))
+        centre = road_half / 2.0  # the road's centre line, left of the ego car in the right-hand lane
         for side in (1.0, -1.0):
-            front = side * (road_half + pavement)
+            front = centre + side * (road_half + pavement)
             x = -90.0
             while x < 90.0:
                 if rng.random() < 0.25:
@@ -134,7 +136,7 @@ class _StreetBuilder:
                 height = rng.uniform(6.0, 30.0)
                 params = [bx + 12.5, back + side * 10.0, self.ground_z + height / 2.0, 22.0, 20.0, height, 0.0]
                 self._place_structure(params, float(rng.uniform(0.25, 0.6)))
-            kerb = side * (road_half + 0.4)
+            kerb = centre + side * (road_half + 0.4)
             for px in np.arange(-80.0, 80.0, rng.uniform(12.0, 25.0)) + rng.uniform(0.0, 10.0):
                 h = rng.uniform(3.0, 8.0)
                 self._place_structure([px, kerb, self.ground_z + h / 2.0, 0.3, 0.3, h, 0.0], float(rng.uniform(0.3, 0.6)))
@@ -143,20 +145,20 @@ class _StreetBuilder:
                 if rng.random() < 0.5:
                     name = "Van" if rng.random() < 0.15 else "Car"
                     heading = (0.0 if side < 0 else math.pi) + rng.normal(0.0, 0.05)
-                    self._place_object(name, px + rng.uniform(-1.0, 1.0), side * (road_half - 1.1), heading)
+                    self._place_object(name, px + rng.uniform(-1.0, 1.0), centre + side * (road_half - 1.1), heading)
             for _ in range(int(rng.integers(2, 7))):
-                px, py = rng.uniform(-40.0, 40.0), side * (road_half + rng.uniform(0.8, pavement - 0.3))
+                px, py = rng.uniform(-40.0, 40.0), centre + side * (road_half + rng.uniform(0.8, pavement - 0.3))
                 self._place_object("Pedestrian", px, py, rng.uniform(-math.pi, math.pi))
         # Traffic in the two lanes (driving on the right), and cyclists at the road edge.
         for _ in range(int(rng.integers(2, 6))):
             lane = 1.0 if rng.random() < 0.5 else -1.0
             name = "Truck" if rng.random() < 0.1 else ("Van" if rng.random() < 0.15 else "Car")
             heading = (math.pi if lane > 0 else 0.0) + rng.normal(0.0, 0.03)
-            self._place_object(name, rng.uniform(-50.0, 50.0), lane * road_half / 2.0, heading)
+            self._place_object(name, rng.uniform(-50.0, 50.0), centre + lane * road_half / 2.0, heading)
         for _ in range(int(rng.integers(1, 4))):
             lane = 1.0 if rng.random() < 0.5 else -1.0
             heading = (math.pi if lane > 0 else 0.0) + rng.normal(0.0, 0.1)
-            self._place_object("Cyclist", rng.uniform(-30.0, 30.0), lane * (road_half - 2.6), heading)
+            self._place_object("Cyclist", rng.uniform(-30.0, 30.0), centre + lane * (road_half - 2.6), heading)
         objects = Boxes(
             np.array(self.objects, dtype=np.float64).reshape(-1, 7),
             np.array(self.names, dtype=str),
@@ -168,7 +170,7 @@ class _StreetBuilder:
             objects=objects,
             object_albedo=np.array(self.object_albedo),
             ground_z=self.ground_z,
-            marking_y=np.array([0.0, road_half - 0.2, -(road_half - 0.2)]),
+            marking_y=centre + np.array([0.0, road_half - 0.2, -(road_half - 0.2)]),
         )
 
 

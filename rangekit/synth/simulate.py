@@ -97,7 +97,7 @@ def simulate(spec: SensorSpec, scene: Scene, seed: int = 0) -> SimScan:
     box_index = np.where(surface == SURFACE_OBJECT, hit.index[ray], -1).astype(np.int32)
     num_objects = len(scene.objects)
     num_points = np.bincount(box_index[box_index >= 0], minlength=num_objects).astype(np.int32)
-    first = np.bincount(hit.index[hit.surface == SURFACE_OBJECT], minlength=num_objects)
+    first = np.bincount(hit.index[(hit.surface == SURFACE_OBJECT) & (hit.t <= spec.max_range)], minlength=num_objects)
     with np.errstate(invalid="ignore", divide="ignore"):
         visible = np.where(hit.crossing > 0, first / hit.crossing, np.nan)
     objects = scene.objects
