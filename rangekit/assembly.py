@@ -108,7 +108,9 @@ def _raise_invalid(status: np.ndarray, code: int, what: str) -> None:
         raise InputError(f"{bad.size} of {len(status)} points {what} (first: point {int(bad[0])})", record=int(bad[0]))
 
 
-def _outside_vertical_fov(xyz: np.ndarray, row: np.ndarray, intrinsics: LaserIntrinsics, margin: float) -> np.ndarray:
+def _outside_vertical_fov(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, row: np.ndarray, intrinsics: LaserIntrinsics, margin: float
+) -> np.ndarray:
     """True where a point of an edge row lies beyond the edge beam by more than ``margin`` beam spacings."""
     outside = np.zeros(len(row), dtype=bool)
     inc, height = intrinsics.inclination, intrinsics.height
@@ -118,28 +120,32 @@ def _outside_vertical_fov(xyz: np.ndarray, row: np.ndarray, intrinsics: LaserInt
         sel = np.flatnonzero(row == edge)
         if sel.size == 0:
             continue
-        p = xyz[sel].astype(np.float64)
-        seen = np.arctan2(p[:, 2] - height[edge], np.hypot(p[:, 0], p[:, 1]))
+        d = np.hypot(x[sel].astype(np.float64), y[sel].astype(np.float64))
+        seen = np.arctan2(z[sel].astype(np.float64) - height[edge], d)
         spacing = abs(inc[edge] - inc[neighbour])
         outside[sel] = sign * (seen - inc[edge]) > margin * spacing
     return outside
 
 
-def _layer_ranks(pix: np.ndarray, rng: np.ndarray, num_pixels: int) -> np.ndarray:
-    """Rank of each point among the points of its pixel by (range, input order); 0 = closest."""
-    rank = np.zeros(len(pix), dtype=np.int64)
-    shared = np.bincount(pix, minlength=num_pixels)[pix] > 1
-    sel = np.flatnonzero(shared)
-    if sel.size:
-        # Positive float32 ranges order like their bit patterns: one int64 key (pixel, range).
-        key = (pix[sel].astype(np.int64) << 32) | rng[sel].view(np.uint32).astype(np.int64)
-        order = np.argsort(key, kind="stable")
-        sorted_pix = pix[sel][order]
-        pos = np.arange(sel.size)
-        first = np.ones(sel.size, dtype=bool)
-        first[1:] = sorted_pix[1:] != sorted_pix[:-1]
-        rank[sel[order]] = pos - np.maximum.accumulate(np.where(first, pos, 0))
-    return rank
+def _layer_ranks(pix: np.ndarray, rng: np.ndarray, num_pixels: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rank of each point among the points of its pixel by (range, input order); 0 = closest.
+
+    Returns ``(shared, rank)``: the indices of the points whose pixel holds
+    more than one point, and their ranks (every other point has rank 0).
+    """
+    shared = np.flatnonzero(np.bincount(pix, minlength=num_pixels)[pix] > 1)
+    if shared.size == 0:
+        return shared, np.zeros(0, dtype=np.int64)
+    # Positive float32 ranges order like their bit patterns: one int64 key (pixel, range).
+    key = (pix[shared] << 32) | rng[shared].view(np.uint32).astype(np.int64)
+    order = np.argsort(key, kind="stable")
+    sorted_pix = pix[shared][order]
+    pos = np.arange(shared.size)
+    first = np.ones(shared.size, dtype=bool)
+    first[1:] = sorted_pix[1:] != sorted_pix[:-1]
+    rank = np.empty(shared.size, dtype=np.int64)
+    rank[order] = pos - np.maximum.accumulate(np.where(first, pos, 0))
+    return shared, rank
 
 
 def assemble(
@@ -184,57 +190,72 @@ def assemble(
     n = len(points)
 
     ix, iy, iz = (fields.index(k) for k in ("x", "y", "z"))
-    xyz = np.stack([points[:, ix], points[:, iy], points[:, iz]], axis=1).astype(np.float32, copy=False)
-    status = np.full(n, POINT_KEPT, dtype=np.int8)
-    finite = np.isfinite(points).all(axis=1)
+    x, y, z = (np.ascontiguousarray(points[:, k], dtype=np.float32) for k in (ix, iy, iz))
+    finite = np.ones(n, dtype=bool)
+    for k in range(points.shape[1]):
+        finite &= np.isfinite(points[:, k])
+    with np.errstate(invalid="ignore", over="ignore"):
+        rng = np.sqrt(x * x + y * y + z * z)
+    status = np.zeros(n, dtype=np.int8)
     status[~finite] = POINT_NONFINITE
-    rng = np.zeros(n, dtype=np.float32)
-    xyz64 = xyz[finite].astype(np.float64)
-    rng[finite] = np.sqrt(np.einsum("ij,ij->i", xyz64, xyz64))
-    status[finite & (rng <= 0)] = POINT_ZERO_RANGE
+    status[finite & ~(rng > 0)] = POINT_ZERO_RANGE
     if invalid == "raise":
         _raise_invalid(status, POINT_NONFINITE, "have non-finite values")
         _raise_invalid(status, POINT_ZERO_RANGE, "have zero range")
 
     ids = np.flatnonzero(status == POINT_KEPT)
-    row, col = (np.asarray(a, dtype=np.int64) for a in intrinsics.assign(xyz[ids], full_width))
-    vertical_out = _outside_vertical_fov(xyz[ids], row, intrinsics, vertical_margin)
+    if ids.size < n:
+        x, y, z, rng = x[ids], y[ids], z[ids], rng[ids]
+    plain = ids.size == n and points.dtype == np.float32 and (ix, iy, iz) == (0, 1, 2)
+    row, col = intrinsics.assign(points if plain else np.stack([x, y, z], axis=1), full_width)
+    row = row.astype(np.int64)
+    j = col.astype(np.int64)
+    if offset:
+        j = (j - offset) % full_width
+    vertical_out = _outside_vertical_fov(x, y, z, row, intrinsics, vertical_margin)
     status[ids[vertical_out]] = POINT_OUTSIDE_VERTICAL_FOV
     if invalid == "raise":
         _raise_invalid(status, POINT_OUTSIDE_VERTICAL_FOV, "lie outside the lasers' vertical field of view")
-    j = (col - offset) % full_width
-    in_crop = ~vertical_out & (j < crop_width)
+    in_crop = j < crop_width
     status[ids[~vertical_out & ~in_crop]] = POINT_OUTSIDE_CROP
-    ids, row, j = ids[in_crop], row[in_crop], j[in_crop]
+    inside = in_crop & ~vertical_out
+    if not inside.all():
+        sel = np.flatnonzero(inside)
+        ids, row, j, x, y, z, rng = ids[sel], row[sel], j[sel], x[sel], y[sel], z[sel], rng[sel]
 
     pix = row * crop_width + j
-    rank = _layer_ranks(pix, rng[ids], height * crop_width)
-    if layers is not None:
-        capped = rank >= layers
-        status[ids[capped]] = POINT_LAYER_CAP
-    num_layers = int(rank.max()) + 1 if rank.size else 1
-    if layers is not None:
-        num_layers = min(num_layers, layers)
+    shared, shared_rank = _layer_ranks(pix, rng, height * crop_width)
+    num_layers = int(shared_rank.max()) + 1 if shared.size else 1
+    if layers is not None and num_layers > layers:
+        status[ids[shared[shared_rank >= layers]]] = POINT_LAYER_CAP
+        num_layers = layers
 
-    point_row = np.full(n, -1, dtype=np.int32)
-    point_col = np.full(n, -1, dtype=np.int32)
-    point_layer = np.full(n, -1, dtype=np.int32)
-    point_row[ids], point_col[ids] = row, j
-    stored = rank < num_layers
-    point_layer[ids[stored]] = rank[stored]
+    point_row, point_col, point_layer = (_per_point(values, ids, n) for values in (row, j, 0))
+    point_layer[ids[shared]] = np.where(shared_rank < num_layers, shared_rank, -1)
 
-    channels = _channels(points, fields, xyz, rng, ids)
-    images = []
-    for k in range(num_layers):
-        sel = np.flatnonzero(rank == k)
-        images.append(_layer_image(channels[:, sel], pix[sel], ids[sel], height, crop_width, offset, full_width))
-    main, extra = images[0], images[1:]
-    counts = np.bincount(status, minlength=len(POINT_STATUS))
-    stats = {name: int(counts[code]) for code, name in POINT_STATUS.items() if code != POINT_KEPT}
+    channels = {
+        "range": rng,
+        "inclination": np.arctan2(z, np.sqrt(x * x + y * y)),
+        "azimuth": np.arctan2(y, x),
+        "x": x,
+        "y": y,
+        "z": z,
+    }
+    for name in ("intensity", "elongation"):
+        if name in fields:
+            column = points[:, fields.index(name)]
+            channels[name] = np.ascontiguousarray(column if ids.size == n else column[ids], dtype=np.float32)
+    geometry = (height, crop_width, offset, full_width)
+    # Layer 0: write every point, then rewrite the shared pixels with their closest point.
+    main = _layer_image(channels, pix, ids, None, *geometry)
+    closest = shared[shared_rank == 0]
+    _scatter(main, channels, pix, ids, closest)
+    extra = [_layer_image(channels, pix, ids, shared[shared_rank == k], *geometry) for k in range(1, num_layers)]
+    stats = {name: int(np.count_nonzero(status == code)) for code, name in POINT_STATUS.items() if code != POINT_KEPT}
     stats.update(
         input=n,
-        layer0=int(main.mask.sum()),
-        extra_layers=int(sum(int(e.mask.sum()) for e in extra)),
+        layer0=len(ids) - int(np.count_nonzero(shared_rank > 0)),
+        extra_layers=int(np.count_nonzero((shared_rank > 0) & (shared_rank < num_layers))),
         layers=num_layers,
     )
     return RangeImage(
@@ -252,33 +273,43 @@ def assemble(
     )
 
 
-def _channels(points: np.ndarray, fields: tuple[str, ...], xyz: np.ndarray, rng: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    """(8, K) float32 channel values (``CHANNELS``) of the points ``ids``."""
-    p = xyz[ids]
-    out = np.zeros((len(CHANNELS), len(ids)), dtype=np.float32)
-    out[CHANNEL_INDEX["range"]] = rng[ids]
-    for name in ("intensity", "elongation"):
-        if name in fields:
-            out[CHANNEL_INDEX[name]] = points[ids, fields.index(name)]
-    out[CHANNEL_INDEX["inclination"]] = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
-    out[CHANNEL_INDEX["azimuth"]] = np.arctan2(p[:, 1], p[:, 0])
-    out[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1] = p.T
+def _per_point(values, ids: np.ndarray, n: int) -> np.ndarray:
+    """(n,) int32 holding ``values`` at ``ids`` and -1 elsewhere."""
+    if ids.size == n:
+        return np.broadcast_to(np.asarray(values, dtype=np.int32), (n,)).copy()
+    out = np.full(n, -1, dtype=np.int32)
+    out[ids] = values
     return out
 
 
 def _layer_image(
-    values: np.ndarray, pix: np.ndarray, ids: np.ndarray, height: int, width: int, offset: int, full_width: int
+    channels: dict[str, np.ndarray],
+    pix: np.ndarray,
+    ids: np.ndarray,
+    sel: np.ndarray | None,
+    height: int,
+    width: int,
+    offset: int,
+    full_width: int,
 ) -> RangeImage:
-    tensor = np.zeros((len(CHANNELS), height * width), dtype=np.float32)
-    tensor[:, pix] = values
-    mask = np.zeros(height * width, dtype=bool)
-    mask[pix] = True
-    point_index = np.full(height * width, -1, dtype=np.int32)
-    point_index[pix] = ids
-    return RangeImage(
-        tensor.reshape(len(CHANNELS), height, width),
-        mask.reshape(height, width),
-        point_index.reshape(height, width),
+    """The image of the points ``sel`` (all when None; one per pixel) at flat pixels ``pix``."""
+    image = RangeImage(
+        np.zeros((len(CHANNELS), height, width), dtype=np.float32),
+        np.zeros((height, width), dtype=bool),
+        np.full((height, width), -1, dtype=np.int32),
         column_offset=offset,
         full_width=full_width,
     )
+    _scatter(image, channels, pix, ids, sel)
+    return image
+
+
+def _scatter(image: RangeImage, channels: dict[str, np.ndarray], pix: np.ndarray, ids: np.ndarray, sel: np.ndarray | None) -> None:
+    """Write the points ``sel`` (all when None) into their pixels of ``image``; channels absent stay 0."""
+    if sel is not None:
+        pix, ids = pix[sel], ids[sel]
+    tensor = image.tensor.reshape(len(CHANNELS), -1)
+    for name, values in channels.items():
+        tensor[CHANNEL_INDEX[name]][pix] = values if sel is None else values[sel]
+    image.mask.reshape(-1)[pix] = True
+    image.point_index.reshape(-1)[pix] = ids

@@ -135,8 +135,8 @@ def class_map_for(dataset: str) -> ClassMap:
 
 
 def wrap_angle(angle):
-    """Angle(s) wrapped into [-pi, pi), radians."""
-    return np.mod(np.asarray(angle) + math.pi, TWO_PI) - math.pi
+    """Angle(s) wrapped into [-pi, pi), radians, computed in float64."""
+    return np.mod(np.asarray(angle, dtype=np.float64) + math.pi, TWO_PI) - math.pi
 
 
 def build_sample(
@@ -233,21 +233,20 @@ def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int, column_o
     owner = pixel_owners(image, mask, params, full_width, column_offset)
 
     out: dict[str, np.ndarray] = {}
-    owned = owner >= 0
+    flat = np.flatnonzero(owner >= 0)
+    own = owner.reshape(-1)[flat]
+    pixels = np.bincount(own, minlength=len(params)).astype(np.int32)
     out[TARGET_INSTANCE] = owner
-    out[TARGET_CLASS] = np.where(owned, box_class[np.maximum(owner, 0)] if len(params) else 0, BACKGROUND).astype(np.int8)
+    out[TARGET_CLASS] = _fill(flat, box_class[own], (height, width), np.int8)
     out[TARGET_TOP_SAME], out[TARGET_LEFT_SAME] = _same_object(owner, mask, wraps=width == full_width)
-    pixels = np.bincount(owner[owned], minlength=len(params)).astype(np.int32)
-    out[TARGET_N_POINTS] = np.where(owned, pixels[np.maximum(owner, 0)] if len(params) else 0, 0).astype(np.int32)
-    out[TARGET_NUM_VALID] = np.array([int(mask.sum())], dtype=np.int32)
-
-    flat = np.flatnonzero(owned)
+    out[TARGET_N_POINTS] = _fill(flat, pixels[own], (height, width), np.int32)
+    out[TARGET_NUM_VALID] = np.array([np.count_nonzero(mask)], dtype=np.int32)
     box = np.zeros((7, height * width), dtype=np.float32)
     relative = np.zeros((7, height * width), dtype=np.float32)
     if flat.size:
-        own = params[owner.reshape(-1)[flat]].astype(np.float64)
-        box[:, flat] = own.T
-        relative[:, flat] = relative_boxes(own, image.reshape(len(image), -1)[:, flat]).T
+        own_params = params[own].astype(np.float64)
+        box[:, flat] = own_params.T
+        relative[:, flat] = relative_boxes(own_params, image.reshape(len(image), -1)[:, flat]).T
     out[TARGET_BOX] = box.reshape(7, height, width)
     out[TARGET_BOX_RELATIVE] = relative.reshape(7, height, width)
 
@@ -284,18 +283,25 @@ def relative_boxes(box: np.ndarray, channels: np.ndarray) -> np.ndarray:
     return out
 
 
+def _fill(flat: np.ndarray, values: np.ndarray, shape: tuple[int, int], dtype) -> np.ndarray:
+    out = np.zeros(shape[0] * shape[1], dtype=dtype)
+    out[flat] = values
+    return out.reshape(shape)
+
+
 def _same_object(owner: np.ndarray, mask: np.ndarray, wraps: bool) -> tuple[np.ndarray, np.ndarray]:
     """(top_same, left_same) int8: 1 same box, 0 not, NEIGHBOUR_EMPTY where either pixel is empty."""
 
-    def compare(here, there, valid):
-        return np.where(valid, (here == there) & (here >= 0), NEIGHBOUR_EMPTY).astype(np.int8)
+    def compare(here, there, here_valid, there_valid, out):
+        np.copyto(out, ((here == there) & (here >= 0)).view(np.int8))
+        np.copyto(out, np.int8(NEIGHBOUR_EMPTY), where=~(here_valid & there_valid))
 
     top = np.full(owner.shape, NEIGHBOUR_EMPTY, dtype=np.int8)
-    top[1:] = compare(owner[1:], owner[:-1], mask[1:] & mask[:-1])
+    compare(owner[1:], owner[:-1], mask[1:], mask[:-1], top[1:])
     left = np.full(owner.shape, NEIGHBOUR_EMPTY, dtype=np.int8)
-    left[:, 1:] = compare(owner[:, 1:], owner[:, :-1], mask[:, 1:] & mask[:, :-1])
+    compare(owner[:, 1:], owner[:, :-1], mask[:, 1:], mask[:, :-1], left[:, 1:])
     if wraps:
-        left[:, 0] = compare(owner[:, 0], owner[:, -1], mask[:, 0] & mask[:, -1])
+        compare(owner[:, :1], owner[:, -1:], mask[:, :1], mask[:, -1:], left[:, :1])
     return top, left
 
 
@@ -313,13 +319,9 @@ def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray, full_w
     xyz = image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1]
     slack = _column_slack(image[CHANNEL_INDEX["azimuth"]], mask, full_width, column_offset)
     for m in range(len(params) - 1, -1, -1):  # reverse so the lowest index wins
-        cols = _box_columns(params[m], full_width, column_offset, width, slack)
-        if cols.size == 0:
-            continue
-        sub_mask = mask[:, cols]
-        sub = xyz[:, :, cols]
-        inside = sub_mask & _inside(sub, params[m])
-        owner[:, cols] = np.where(inside, m, owner[:, cols])
+        for cols in _box_column_slices(params[m], full_width, column_offset, width, slack):
+            inside = mask[:, cols] & _inside(xyz[:, :, cols], params[m])
+            owner[:, cols][inside] = m
     return owner
 
 
@@ -339,26 +341,33 @@ def _inside(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
 def _column_slack(azimuth: np.ndarray, mask: np.ndarray, full_width: int, column_offset: int) -> int:
     """Columns by which a pixel's measured azimuth may sit outside its column (azimuth offsets), plus one."""
     centre = column_to_azimuth(np.arange(mask.shape[1]) + column_offset, full_width).astype(np.float32)
-    off = np.abs(wrap_angle(azimuth - centre[None, :]))[mask]
-    return int(math.ceil(float(off.max()) * full_width / TWO_PI)) + 1 if off.size else 1
+    off = np.abs(azimuth - centre[None, :])
+    off = np.minimum(off, np.float32(TWO_PI) - off)
+    worst = float(np.max(off, where=mask, initial=0.0))
+    return int(math.ceil(worst * full_width / TWO_PI)) + 1
 
 
-def _box_columns(box: np.ndarray, full_width: int, column_offset: int, width: int, slack: int) -> np.ndarray:
-    """Image columns that points inside ``box`` can occupy (all of them when the box holds the sensor)."""
+def _box_column_slices(box: np.ndarray, full_width: int, column_offset: int, width: int, slack: int) -> list[slice]:
+    """Column slices of the image that points inside ``box`` can occupy (at most two: the window may wrap)."""
     cx, cy, _, length, box_width, _, heading = (float(v) for v in box)
     c, s = math.cos(heading), math.sin(heading)
     # The sensor's axis lies inside the footprint: the box spans every azimuth.
     if abs(-c * cx - s * cy) <= length / 2 and abs(s * cx - c * cy) <= box_width / 2:
-        return np.arange(width)
+        return [slice(0, width)]
     corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64) * [length / 2, box_width / 2]
     x = cx + c * corners[:, 0] - s * corners[:, 1]
     y = cy + s * corners[:, 0] + c * corners[:, 1]
     centre = math.atan2(cy, cx)
     delta = wrap_angle(np.arctan2(y, x) - centre)
     scale = full_width / TWO_PI
-    first = math.floor((math.pi - centre - delta.max()) * scale) - slack  # left edge: largest azimuth
-    last = math.floor((math.pi - centre - delta.min()) * scale) + slack
-    if last - first + 1 >= full_width:
-        return np.arange(width)
-    local = (np.arange(first, last + 1) - column_offset) % full_width
-    return np.sort(local[local < width])
+    first = math.floor((math.pi - centre - float(delta.max())) * scale) - slack  # left edge: largest azimuth
+    count = math.floor((math.pi - centre - float(delta.min())) * scale) + slack - first + 1
+    if count >= full_width:
+        return [slice(0, width)]
+    start = (first - column_offset) % full_width
+    out = []
+    if start < width:
+        out.append(slice(start, min(start + count, width)))
+    if start + count > full_width:
+        out.append(slice(0, min(start + count - full_width, width)))
+    return out
