@@ -186,6 +186,12 @@ def test_bad_specs_are_config_errors():
         SensorSpec.hdl64e(dropout=1.5)
     with pytest.raises(ConfigError, match="decrease"):
         SensorSpec(np.array([0.0, 0.1]), np.zeros(2), np.zeros(2))
+    car = Boxes(np.array([[10.0, 0.0, -1.0, 4.0, 1.7, 1.5, 0.0]]), np.array(["Car"]), np.full(1, -1))
+    with pytest.raises(ConfigError, match="albedo"):
+        Scene(objects=car)
+    tree = Boxes(car.params, np.array(["Tree"]), np.full(1, -1))
+    with pytest.raises(ConfigError, match="Tree"):
+        Scene(objects=tree, object_albedo=[0.5])
 
 
 def test_calib_file_round_trips(tmp_path):
@@ -204,7 +210,9 @@ def test_calib_file_round_trips(tmp_path):
 
 
 def test_labels_read_back_as_the_simulated_boxes(tmp_path, hdl_scan):
-    write_kitti(tmp_path, [hdl_scan])
+    assert write_kitti(tmp_path, [hdl_scan], first_index=7) == ["000007"]
+    assert not list(tmp_path.rglob("*.partial"))
+    assert write_kitti(tmp_path, [hdl_scan]) == ["000000"]
     calib = read_calib(tmp_path / "training" / "calib" / "000000.txt")
     boxes, ignore = read_labels(tmp_path / "training" / "label_2" / "000000.txt", calib)
     _, labelled = label_rows(hdl_scan.boxes, calib)

@@ -15,6 +15,10 @@ import numpy as np
 
 from ..boxes import Boxes
 from ..errors import ConfigError
+from ..io.kitti import KITTI_CLASSES
+
+LABEL_CLASSES: tuple[str, ...] = tuple(name for name in KITTI_CLASSES if name != "DontCare")
+"""Classes a scene's labelled objects may have (KITTI's, without DontCare)."""
 
 KITTI_SENSOR_HEIGHT = 1.73
 """Height of KITTI's velodyne above the road, metres."""
@@ -60,6 +64,9 @@ class Scene:
             raise ConfigError("Scene: structure_albedo needs one value per structure")
         if len(self.object_albedo) != len(self.objects):
             raise ConfigError("Scene: object_albedo needs one value per object")
+        unknown = sorted(set(self.objects.class_names) - set(LABEL_CLASSES))
+        if unknown:
+            raise ConfigError(f"Scene: object classes {unknown} are not KITTI label classes ({', '.join(LABEL_CLASSES)})")
         for name, sizes in (("structures", self.structures[:, 3:6]), ("objects", self.objects.sizes)):
             if np.any(sizes <= 0):
                 raise ConfigError(f"Scene: {name} need positive length, width and height")
