@@ -134,17 +134,23 @@ def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
 
 
 def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
+    """The TOP lidar's first return as the range image (second return as its layer), every laser in 3D."""
+    from dataclasses import replace
+
     from .io.waymo import WaymoSegment
+    from .targets import build_sample
 
     segment = WaymoSegment(path)
-    frames = list(segment)
-    _check_index(index, len(frames), "frames", path)
-    frame = frames[index]
-    images = frame.range_images
-    key = sorted(images)[0]
-    content = content_from_range_image(images[key], title=f"{path}[{index}]")
-    content.points = np.concatenate([ri.xyz[ri.mask] for ri in images.values()], axis=0)
-    content.rows = None
-    content.boxes = frame.boxes.params
+    _check_index(index, len(segment), "frames", path)
+    frame = segment[index]
+    if ("TOP", 1) not in frame.range_images:
+        raise InputError("frame has no TOP lidar range image", path, f"frame {index}")
+    image = frame.range_images[("TOP", 1)]
+    if ("TOP", 2) in frame.range_images:
+        image = replace(image, layers=[frame.range_images[("TOP", 2)]])
+    sample = build_sample(image, frame.boxes, meta={"frame_id": frame.frame_id, "dataset": "waymo"})
+    content = content_from_sample(sample, with_targets=options.with_targets, title=f"{path}[{index}]")
+    content.points = frame.points[:, :3]
+    content.rows = None  # five lasers: colour by range
     content.box_names = frame.boxes.class_names
     return content

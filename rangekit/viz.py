@@ -425,12 +425,18 @@ def log_content(rec: rr.RecordingStream, content: ViewContent, overlay: RcdOverl
 # ----------------------------------------------------------------------------- sources
 
 
+def _xyz(tensor: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(K, 3) x, y, z of the valid pixels of a (8, H, W) channel tensor, row-major."""
+    return np.moveaxis(tensor[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1], 0, -1)[mask]
+
+
 def content_from_range_image(ri: RangeImage, title: str = "") -> ViewContent:
-    """Points (one per valid pixel, coloured by row), channels, mask and layers of a RangeImage."""
+    """Points (every stored point of every layer, coloured by row), channels, mask and layers of a RangeImage."""
     rows_grid = np.broadcast_to(np.arange(ri.height)[:, None], ri.shape)
+    stored = [ri, *ri.layers]
     return ViewContent(
-        points=ri.xyz[ri.mask],
-        rows=rows_grid[ri.mask],
+        points=np.concatenate([layer.xyz[layer.mask] for layer in stored], axis=0),
+        rows=np.concatenate([rows_grid[layer.mask] for layer in stored]),
         tensor=ri.tensor,
         mask=ri.mask,
         point_index=ri.point_index,
@@ -447,6 +453,8 @@ def content_from_sample(
     title: str = "",
 ) -> ViewContent:
     """Everything a Sample holds: channels, mask, layers, class / instance images, boxes, targets.
+
+    The 3D points are every stored point: the main image's, then each extra layer's.
 
     Expects the names of ``docs/targets.md``: ``range_image`` (8, H, W),
     ``mask``, ``point_index``, ``layers/range_image`` (K, 8, H, W) with
@@ -480,10 +488,10 @@ def content_from_sample(
             if k.startswith("target/") and k not in ("target/class", "target/instance")
         }
     rows_grid = np.broadcast_to(np.arange(mask.shape[0])[:, None], mask.shape)
-    xyz = np.moveaxis(tensor[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1], 0, -1)
+    stored = [(tensor, mask), *layers]  # every stored point: the main image, then each extra layer
     return ViewContent(
-        points=xyz[mask],
-        rows=rows_grid[mask],
+        points=np.concatenate([_xyz(t_, m_) for t_, m_ in stored], axis=0),
+        rows=np.concatenate([rows_grid[m_] for _, m_ in stored]),
         boxes=boxes,
         box_names=np.array([names.get(int(i), "ignore" if i < 0 else str(int(i))) for i in box_ids], dtype=str),
         box_class_ids=box_ids,

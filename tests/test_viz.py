@@ -111,8 +111,10 @@ def check_kitti_recording(rrd: Path, split: Path, index: int, overlay_pixels: in
     assert rng.shape == mask.shape
     assert np.all(rng[mask] > 0) and np.all(rng[~mask] == 0)
     # Every pixel's range is the norm of one of the frame's points (the closest in that pixel).
-    norms = np.linalg.norm(raw[:, :3].astype(np.float64), axis=1).astype(np.float32)
-    assert np.isin(rng[mask], norms).all()
+    norms = np.sort(np.linalg.norm(raw[:, :3].astype(np.float64), axis=1))
+    at = np.clip(np.searchsorted(norms, rng[mask]), 1, len(norms) - 1)
+    nearest = np.minimum(np.abs(norms[at] - rng[mask]), np.abs(norms[at - 1] - rng[mask]))
+    assert np.all(nearest <= 1e-6 * rng[mask])
     assert mask.sum() <= len(raw)
 
     # Estimator: one inclination per row of the image, every point coloured.
@@ -199,3 +201,54 @@ def test_rcd_pixels_option_and_bad_pixels(tmp_path):
     assert not (tmp_path / "x.rrd").exists()
     result = runner.invoke(app, [*base, "--save", str(tmp_path / "x.rrd"), "--rcd-pixels", "5000,3"])
     assert result.exit_code == 2 and "outside" in result.output
+
+
+def test_view_of_converted_fixture_shards(tmp_path):
+    """The README's path: convert the shipped fixtures, then view a frame of the shards folder."""
+    from rangekit.shards import ShardDataset
+
+    shards = tmp_path / "shards"
+    result = CliRunner().invoke(
+        app, ["convert", "kitti", str(FIXTURE_KITTI), "--out", str(shards), "--intrinsics", str(FIXTURE_INTRINSICS), "--workers", "1"]
+    )
+    assert result.exit_code == 0, result.output
+    rrd = tmp_path / "frame.rrd"
+    result = CliRunner().invoke(app, ["view", "frame", str(shards), "--index", "1", "--save", str(rrd)])
+    assert result.exit_code == 0, result.output
+
+    data = read_rrd(rrd)
+    sample = ShardDataset(shards).sample(1)
+    raw = np.fromfile(FIXTURE_KITTI / "training" / "velodyne" / "000001.bin", dtype="<f4").reshape(-1, 4)
+    stats = sample.meta["stats"]
+    not_stored = sum(stats[k] for k in ("nonfinite", "zero_range", "outside_vertical_fov", "outside_crop", "dropped"))
+    positions = np.array(data["/world/points"]["Points3D:positions"], dtype=np.float32)
+    assert len(positions) == len(raw) - not_stored
+    # Each shown point is one of the scan's points (assembly keeps x, y, z bit-exactly).
+    raw_rows = {tuple(p) for p in raw[:, :3]}
+    assert all(tuple(p) in raw_rows for p in positions[:: max(1, len(positions) // 2000)])
+
+    objects = label_rows(FIXTURE_KITTI / "training" / "label_2" / "000001.txt")
+    trained = {"Car", "Pedestrian", "Cyclist"}  # KITTI default class map; the rest are ignored (-1)
+    assert data["/world/boxes"]["Boxes3D:labels"] == [r[0] if r[0] in trained else "ignore" for r in objects]
+    rng = image_of(data["/range/range"], "DepthImage")
+    mask = sample["mask"].astype(bool)
+    np.testing.assert_array_equal(rng[mask], sample["range_image"][CHANNEL_INDEX["range"]][mask])
+    assert len(data["/range/rcd/centres"]["Points2D:positions"]) > 0
+    assert "/estimator/points" not in data  # shards hold no raw scan to fit
+
+
+def test_view_of_waymo_segment(waymo_dir, tmp_path):
+    rrd = tmp_path / "waymo.rrd"
+    result = CliRunner().invoke(app, ["view", "frame", str(waymo_dir / "segment.tfrecord"), "--index", "1", "--save", str(rrd)])
+    assert result.exit_code == 0, result.output
+    data = read_rrd(rrd)
+    reference = np.load(waymo_dir / "reference_points.npz")
+    # Every return of every laser, as the official utilities count them.
+    expected = sum(len(reference[k]) for k in reference.files if k.startswith("frame1_"))
+    assert len(data["/world/points"]["Points3D:positions"]) == expected
+    top = len(reference["frame1_laser1_return1"])
+    assert int(image_of(data["/range/mask"], "SegmentationImage").sum()) == top
+    assert int(image_of(data["/layers/0/mask"], "SegmentationImage").sum()) == len(reference["frame1_laser1_return2"])
+    labels = data["/world/boxes"]["Boxes3D:labels"]
+    assert len(labels) == len(data["/world/boxes"]["Boxes3D:centers"]) > 0
+    assert set(labels) <= {"Vehicle", "Pedestrian", "Sign", "Cyclist", "Unknown"}
