@@ -1,0 +1,239 @@
+"""rangekit convert: real KITTI-format scans -> shards; determinism, resume after kills, bad frames, engines."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+from rangekit.assembly import assemble
+from rangekit.convert import ConvertConfig, RunOptions, convert
+from rangekit.errors import ConfigError, InputError
+from rangekit.io.kitti import KittiDataset
+from rangekit.sensor import LaserIntrinsics
+from rangekit.shards import Manifest, ShardDataset, ShardReader, sha256_file
+from rangekit.targets import build_sample
+
+from conftest import FIXTURES, REPO
+
+FIXTURE_ROOT = FIXTURES / "kitti"
+INTRINSICS = FIXTURE_ROOT / "intrinsics_true.json"
+
+
+def kitti_copy(root: Path, n: int, source: Path = FIXTURE_ROOT / "training") -> Path:
+    """A KITTI root of ``n`` frames, each a copy of one of ``source``'s scans (with its calib and labels)."""
+    ids = sorted(p.stem for p in (source / "velodyne").glob("*.bin"))
+    for sub, ext in (("velodyne", "bin"), ("calib", "txt"), ("label_2", "txt")):
+        (root / "training" / sub).mkdir(parents=True)
+        for i in range(n):
+            shutil.copyfile(source / sub / f"{ids[i % len(ids)]}.{ext}", root / "training" / sub / f"{i:06d}.{ext}")
+    return root
+
+
+def config(root: Path, **kw) -> ConvertConfig:
+    kw.setdefault("intrinsics", str(INTRINSICS))
+    kw.setdefault("frames_per_shard", 1)
+    return ConvertConfig("kitti", [str(root)], **kw)
+
+
+def tree(out: Path) -> dict[str, bytes]:
+    """Every file under ``out`` (state folder included) by relative path."""
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def fixture_root(tmp_path) -> Path:
+    """A private copy of the shipped fixtures (they may be regenerated while tests run)."""
+    return kitti_copy(tmp_path / "fixtures", 2)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted conversion of a 6-frame copy of the fixtures, 1 frame per shard, one worker."""
+    base = tmp_path_factory.mktemp("ref")
+    root = kitti_copy(base / "kitti", 6)
+    result = convert(config(root), base / "out", RunOptions(workers=1))
+    return root, base / "out", result
+
+
+def test_shards_hold_the_pipeline_output_of_each_frame(tmp_path, fixture_root):
+    out = tmp_path / "out"
+    result = convert(config(fixture_root, frames_per_shard=2), out, RunOptions(workers=1))
+    ds_in = KittiDataset(fixture_root)
+    intrinsics = LaserIntrinsics.from_json(INTRINSICS)
+    ds = ShardDataset(out)
+    assert len(ds) == len(ds_in) == result.manifest.num_frames
+    for i in range(len(ds_in)):
+        frame = ds_in[i]
+        image = assemble(frame.points, intrinsics, width=2048, fov="full")
+        want = build_sample(image, frame.boxes, None, {"frame_id": frame.frame_id, "dataset": "kitti"})
+        item = ds[i]
+        assert item["meta"]["frame_id"] == frame.frame_id
+        for name, array in want.tensors.items():
+            assert item[name].dtype == array.dtype, name
+            np.testing.assert_array_equal(item[name], array, err_msg=name)
+        stats = result.manifest.frames[i].stats
+        assert stats["input"] == os.path.getsize(ds_in.velodyne_path(i)) // 16  # every point of the file counted
+        assert stats["layer0"] == int(want["mask"].sum())
+        assert stats["extra_layers"] == int(want["layers/mask"].sum())
+        assert sum(v for k, v in stats.items() if k.startswith("boxes/")) == len(frame.boxes)
+    m = Manifest.load(out)
+    assert m.sensor["intrinsics"] == LaserIntrinsics.from_json(INTRINSICS).to_dict()
+    assert m.config == config(fixture_root, frames_per_shard=2).to_dict()
+    assert m.channels[:2] == ["range", "intensity"] and m.class_map["ids"]["Car"] == 1
+    for entry in m.shards:
+        assert sha256_file(out / entry.file) == entry.sha256
+    assert m.tensors["range_image"] == {"dtype": "float32", "shape": [8, intrinsics.num_lasers, 2048]}
+    assert m.tensors["boxes"]["shape"] == [None, 7]
+
+
+def test_documented_decoder_reads_a_converted_shard(reference):
+    _, out, _ = reference
+    text = (REPO / "docs" / "format.md").read_text()
+    code = re.search(r"## Decoder.*?```python\n(.*?)```", text, re.S).group(1)
+    assert len(code.strip().splitlines()) <= 25
+    namespace: dict = {"__name__": "decoder"}
+    exec(compile(code, "docs/format.md", "exec"), namespace)
+    reader = ShardReader(out / "shard-00002.mcap")
+    decoded = list(namespace["decode_shard"](out / "shard-00002.mcap"))
+    assert len(decoded) == len(reader) == 1
+    meta, tensors = decoded[0]
+    want = reader[0]
+    assert meta == want.meta and meta["frame_id"] == "000002"
+    assert sorted(tensors) == sorted(want.tensors)
+    for name in tensors:
+        np.testing.assert_array_equal(tensors[name], want[name])
+
+
+def test_same_input_and_config_give_the_same_bytes_with_any_worker_count(tmp_path, reference):
+    root, ref_out, _ = reference
+    convert(config(root), tmp_path / "two", RunOptions(workers=2))
+    assert tree(tmp_path / "two") == tree(ref_out)
+
+
+def test_resume_rewrites_only_missing_or_damaged_shards(tmp_path, reference):
+    root, ref_out, _ = reference
+    out = tmp_path / "out"
+    convert(config(root), out, RunOptions(workers=1))
+    (out / "shard-00001.mcap").unlink()
+    (out / "manifest.json").unlink()
+    damaged = bytearray((out / "shard-00004.mcap").read_bytes())
+    damaged[len(damaged) // 2] ^= 0xFF
+    (out / "shard-00004.mcap").write_bytes(bytes(damaged))
+    result = convert(config(root), out, RunOptions(workers=1))
+    assert (result.reused, result.written) == (4, 2)
+    assert tree(out) == tree(ref_out)
+    again = convert(config(root), out, RunOptions(workers=1))
+    assert (again.reused, again.written) == (6, 0)
+    assert tree(out) == tree(ref_out)
+
+
+def test_another_config_in_the_same_folder_is_refused(tmp_path, fixture_root):
+    out = tmp_path / "out"
+    convert(config(fixture_root, limit=1), out, RunOptions(workers=1))
+    with pytest.raises(ConfigError, match="different config"):
+        convert(config(fixture_root, limit=1, fov="front90"), out, RunOptions(workers=1))
+    result = convert(config(fixture_root, limit=1, fov="front90"), out, RunOptions(workers=1, overwrite=True))
+    assert result.manifest.config["fov"] == "front90"
+    assert ShardDataset(out)[0]["range_image"].shape[2] == 512  # 90 of 360 degrees of 2048 columns
+    assert sorted(p.name for p in out.glob("shard-*")) == ["shard-00000.mcap"]
+
+
+def _run_cli_until_shards(root: Path, out: Path, min_shards: int, sig: int) -> subprocess.CompletedProcess | int:
+    cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
+           str(INTRINSICS), "--frames-per-shard", "1", "--workers", "1"]
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while len(list(out.glob("shard-*.mcap"))) < min_shards and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert proc.poll() is None, "the conversion finished before it could be killed: " + proc.stderr.read().decode()
+    os.killpg(proc.pid, sig)
+    proc.wait(timeout=30)
+    return proc
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_killed_conversion_leaves_no_partial_shard_and_resumes_to_the_same_bytes(tmp_path, reference, sig):
+    root, ref_out, _ = reference
+    out = tmp_path / "out"
+    proc = _run_cli_until_shards(root, out, 2, sig)
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130
+        assert b"run the same command again to resume" in proc.stderr.read()
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    assert not (out / "manifest.json").exists()
+    finished = sorted(p.name for p in out.glob("shard-*.mcap"))
+    assert 2 <= len(finished) < 6
+    reference_files = tree(ref_out)
+    for name in finished:  # a file under a final name is complete: the uninterrupted run's bytes
+        assert (out / name).read_bytes() == reference_files[name], name
+    result = CliRunner().invoke(app, ["convert", "kitti", str(root), "--out", str(out), "--intrinsics", str(INTRINSICS),
+                                      "--frames-per-shard", "1", "--workers", "2"])
+    assert result.exit_code == 0, result.output
+    assert tree(out) == reference_files
+
+
+def test_bad_frame_fails_naming_file_and_frame_or_is_skipped(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 4)
+    bad = root / "training" / "velodyne" / "000002.bin"
+    data = bad.read_bytes()
+    bad.unlink()
+    bad.write_bytes(data[: len(data) - 6])  # truncated mid-point
+    with pytest.raises(InputError) as info:
+        convert(config(root), tmp_path / "out", RunOptions(workers=2))
+    assert info.value.path == str(bad) and info.value.record == "000002"
+    assert "multiple of 16" in str(info.value) and "--skip-bad" in str(info.value)
+    cli = CliRunner().invoke(app, ["convert", "kitti", str(root), "--out", str(tmp_path / "cli"),
+                                   "--intrinsics", str(INTRINSICS)])
+    assert cli.exit_code == 2 and "000002.bin [000002]" in cli.output
+    assert not (tmp_path / "out" / "manifest.json").exists()
+
+    result = convert(config(root, skip_bad=True), tmp_path / "skip", RunOptions(workers=2))
+    m = result.manifest
+    assert [f.frame_id for f in m.frames] == ["000000", "000001", "000003"]
+    assert [(s.frame_id, s.source) for s in m.skipped] == [("000002", str(bad))]
+    assert "multiple of 16" in m.skipped[0].reason
+    assert [s.file for s in m.shards] == ["shard-00000.mcap", "shard-00001.mcap", "shard-00003.mcap"]
+    assert ShardDataset(tmp_path / "skip")[2]["meta"]["frame_id"] == "000003"
+
+
+def test_float16_storage(tmp_path, reference):
+    root, ref_out, _ = reference
+    convert(config(root, dtype="float16", limit=2), tmp_path / "h", RunOptions(workers=1))
+    half, full = ShardDataset(tmp_path / "h")[1], ShardDataset(ref_out)[1]
+    assert half["range_image"].dtype == np.float16 and half["layers/range_image"].dtype == np.float16
+    np.testing.assert_array_equal(half["range_image"], full["range_image"].astype(np.float16))
+    for name in ("mask", "point_index", "target/class", "target/instance", "boxes", "box_class"):
+        assert half[name].dtype == full[name].dtype
+        np.testing.assert_array_equal(half[name], full[name])
+    assert sha256_file(tmp_path / "h" / "shard-00000.mcap") != sha256_file(ref_out / "shard-00000.mcap")
+
+
+def test_info_summarises_a_shard_folder(reference):
+    _, out, result = reference
+    cli = CliRunner().invoke(app, ["info", str(out), "--verify"])
+    assert cli.exit_code == 0, cli.output
+    totals = result.manifest.totals()
+    assert re.search(r"frames\s*│\s*6 \(0 skipped\)", cli.output)
+    assert f"{totals['layer0']:,}" in cli.output
+    assert re.search(rf"Car\s*│\s*1\s*│\s*{totals.get('boxes/Car', 0)}\b", cli.output)
+    assert "all 6 shard checksums match" in cli.output
+
+
+def test_ray_engine_gives_the_local_bytes(tmp_path, reference):
+    pytest.importorskip("ray")
+    root, ref_out, _ = reference
+    result = convert(config(root), tmp_path / "ray", RunOptions(engine="ray", workers=2))
+    assert result.written == 6
+    assert tree(tmp_path / "ray") == tree(ref_out)
