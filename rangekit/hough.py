@@ -1,0 +1,520 @@
+"""Laser intrinsics from bare point clouds by Hough voting in (height, inclination) space.
+
+A return at horizontal distance d from laser l satisfies
+z = h_l + d tan(theta_l) (sensor frame, metres, radians), so each point
+(d, z) is a line h = z - d t in the plane of (height h, slope t = tan theta):
+every point votes along its line in a bounded, discretised accumulator,
+and the lasers are where the lines meet. The estimate then
+
+1. takes the accumulator's local maxima as candidate lasers,
+2. alternates giving every point to the candidate of least reconstruction
+   error and refitting each candidate by gated least squares on its points
+   (a k-lines fit), dropping candidates that explain too few points and
+   merging ones that converge on the same line,
+3. votes again with the points no laser explains, in case two lasers
+   shared one peak, and refits,
+4. keeps the lasers the data supports (all of them, or the ``num_lasers``
+   best) and fits the shot grid (:mod:`rangekit.shot_grid`).
+
+Nothing depends on the order the points are stored in: they are put in a
+canonical (lexicographic) order first, so a shuffled cloud gives the same
+bytes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from skimage.feature import peak_local_max
+
+from .errors import ConfigError, EstimationError, InputError
+from .sensor import LaserIntrinsics, _RowTable
+from .shot_grid import estimate_shot_grid
+
+
+@dataclass
+class HoughConfig:
+    """Options of the Hough intrinsics estimator (metres, radians).
+
+    ``height_range`` bounds the laser heights searched and ``height_step``
+    / ``tan_step`` are the accumulator's bins (height in m, slope in
+    tan(inclination)); ``min_distance`` drops returns nearer than this
+    (horizontal, m: the ego vehicle); ``vote_points`` caps how many points
+    vote (an even subsample of the canonical order); ``min_laser_points``
+    is the least support a laser needs, ``support_fraction`` the least
+    support relative to the median laser's.
+    """
+
+    height_range: tuple[float, float] = (-0.5, 0.5)
+    height_step: float = 0.004
+    tan_step: float = 5e-4
+    min_distance: float = 1.0
+    vote_points: int = 25_000
+    max_lasers: int = 256
+    min_points: int = 1000
+    min_laser_points: int = 20
+    support_fraction: float = 0.1
+    iterations: int = 6
+    estimate_azimuth: bool = True
+
+    def __post_init__(self) -> None:
+        lo, hi = self.height_range
+        if not lo < hi:
+            raise ConfigError(f"HoughConfig.height_range must be (low, high) with low < high, got {self.height_range}")
+        for name in ("height_step", "tan_step", "min_distance", "support_fraction"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"HoughConfig.{name} must be positive, got {getattr(self, name)}")
+        if (hi - lo) / self.height_step > 2000:
+            raise ConfigError("HoughConfig: height_range / height_step exceeds 2000 bins; use a coarser height_step")
+        if self.vote_points < 100 or self.max_lasers < 1 or self.iterations < 1:
+            raise ConfigError("HoughConfig: vote_points >= 100, max_lasers >= 1 and iterations >= 1 are required")
+
+
+@dataclass
+class HoughAccumulator:
+    """Votes (H, T) float32 over heights ``heights`` (m, bin centres) and slopes ``tans`` (tan(inclination))."""
+
+    votes: np.ndarray
+    heights: np.ndarray
+    tans: np.ndarray
+    peaks: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+    """(K, 2) (height bin, slope bin) of the candidate peaks."""
+
+    def cell(self, height: np.ndarray, tan: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bin indices (clipped) of heights (m) and slopes."""
+        hs, ts = self.heights[1] - self.heights[0], self.tans[1] - self.tans[0]
+        hi = np.clip(np.rint((np.asarray(height) - self.heights[0]) / hs), 0, len(self.heights) - 1).astype(np.int64)
+        ti = np.clip(np.rint((np.asarray(tan) - self.tans[0]) / ts), 0, len(self.tans) - 1).astype(np.int64)
+        return hi, ti
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.votes.nbytes)
+
+
+@dataclass
+class HoughResult:
+    """What :func:`hough_estimate` found: the intrinsics and the accumulator they came from."""
+
+    intrinsics: LaserIntrinsics
+    accumulator: HoughAccumulator
+
+
+def estimate_intrinsics(
+    clouds: np.ndarray | list[np.ndarray],
+    num_lasers: int | None = None,
+    config: HoughConfig | None = None,
+) -> LaserIntrinsics:
+    """Estimate per-laser inclination, height and shot grid from (N, >=3) sensor-frame clouds.
+
+    ``clouds`` is one array or a list of arrays of one sensor (several
+    frames vote together). ``num_lasers=None`` detects the laser count.
+    Raises :class:`~rangekit.errors.EstimationError` when the points cannot
+    support the estimate and :class:`~rangekit.errors.InputError` on
+    malformed arrays. See :func:`hough_estimate` for the accumulator too.
+    """
+    return hough_estimate(clouds, num_lasers, config).intrinsics
+
+
+def hough_estimate(
+    clouds: np.ndarray | list[np.ndarray],
+    num_lasers: int | None = None,
+    config: HoughConfig | None = None,
+) -> HoughResult:
+    """:func:`estimate_intrinsics`, also returning the Hough accumulator (for plots and checks)."""
+    cfg = config or HoughConfig()
+    if num_lasers is not None and not 1 <= int(num_lasers) <= cfg.max_lasers:
+        raise ConfigError(f"num_lasers must be between 1 and {cfg.max_lasers}, got {num_lasers}")
+    xyz, num_frames = _gather(clouds)
+    xyz = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
+    d = np.hypot(xyz[:, 0], xyz[:, 1])
+    near = d >= cfg.min_distance
+    xyz, d = xyz[near], d[near]
+    z = xyz[:, 2]
+    if len(z) < cfg.min_points:
+        raise EstimationError(
+            f"too few points: {len(z)} returns at least {cfg.min_distance} m from the spin axis, "
+            f"the estimate needs {cfg.min_points}"
+        )
+    _require_volume(xyz)
+
+    stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
+    acc = accumulate(d[::stride], z[::stride], cfg)
+    lines, _ = _extract(d[::stride], z[::stride], acc, cfg)
+    fit = _KLines(d, z, cfg)
+    lines = fit.run(lines)
+    lines = _choose(fit, lines, num_lasers, cfg)
+    intrinsics = _finish(xyz, d, z, lines, acc, fit, num_frames, cfg)
+    return HoughResult(intrinsics, acc)
+
+
+# --------------------------------------------------------------------- input
+def _gather(clouds) -> tuple[np.ndarray, int]:
+    """Stack the xyz of one or several (N, >=3) clouds as float64, rejecting malformed ones."""
+    if isinstance(clouds, np.ndarray) or not isinstance(clouds, (list, tuple)):
+        clouds = [clouds]
+    if not clouds:
+        raise InputError("no point clouds given")
+    parts = []
+    for i, cloud in enumerate(clouds):
+        where = f"cloud {i}"
+        arr = np.asarray(cloud)
+        if arr.ndim != 2 or arr.shape[1] < 3:
+            raise InputError(f"expected an (N, >=3) array of x, y, z, got shape {arr.shape}", record=where)
+        if not np.issubdtype(arr.dtype, np.number):
+            raise InputError(f"expected numbers, got dtype {arr.dtype}", record=where)
+        xyz = arr[:, :3].astype(np.float64)
+        bad = ~np.isfinite(xyz).all(axis=1)
+        if bad.any():
+            raise InputError(
+                f"{int(bad.sum())} of {len(xyz)} points have non-finite coordinates (first at point "
+                f"{int(np.argmax(bad))}); drop them before estimating",
+                record=where,
+            )
+        parts.append(xyz)
+    return np.concatenate(parts), len(parts)
+
+
+def _require_volume(xyz: np.ndarray) -> None:
+    """Refuse clouds that lie in one plane (or on one line): no laser geometry to recover."""
+    centred = xyz - xyz.mean(axis=0)
+    eig = np.linalg.eigvalsh(centred.T @ centred / len(xyz))
+    spread = np.sqrt(np.maximum(eig, 0.0))
+    if spread[0] < max(1e-3 * spread[2], 0.005):
+        raise EstimationError(
+            f"the points lie in one plane (thickness {spread[0] * 1000:.2f} mm against an extent of "
+            f"{spread[2]:.1f} m): a spinning LiDAR's scan spans several surfaces; is this a single-surface crop?"
+        )
+
+
+# -------------------------------------------------------------------- voting
+def accumulate(d: np.ndarray, z: np.ndarray, config: HoughConfig | None = None) -> HoughAccumulator:
+    """Hough votes of points at horizontal distance ``d`` (m) and height ``z`` (m).
+
+    Each point votes once per height bin, at the slope t = (z - h) / d of
+    its line. The slope axis spans the points' z / d range widened by the
+    height range. (``hough_estimate`` passes an even subsample of at most
+    ``vote_points`` points.)
+    """
+    cfg = config or HoughConfig()
+    lo_h, hi_h = cfg.height_range
+    n_h = int(round((hi_h - lo_h) / cfg.height_step))
+    heights = lo_h + (np.arange(n_h) + 0.5) * cfg.height_step
+    far = d >= 5.0 if np.count_nonzero(d >= 5.0) >= 100 else np.ones(len(d), bool)
+    t_lo = float(np.min((z[far] - hi_h) / d[far])) - 4 * cfg.tan_step
+    t_hi = float(np.max((z[far] - lo_h) / d[far])) + 4 * cfg.tan_step
+    t_lo, t_hi = max(t_lo, -4.0), min(t_hi, 4.0)
+    if not (np.isfinite(t_lo) and np.isfinite(t_hi)) or t_hi <= t_lo:
+        raise EstimationError("cannot bound the inclinations: the points' heights over distance are degenerate")
+    n_t = int(math.ceil((t_hi - t_lo) / cfg.tan_step))
+    tans = t_lo + (np.arange(n_t) + 0.5) * cfg.tan_step
+    acc = HoughAccumulator(np.zeros((n_h, n_t), dtype=np.float32), heights, tans)
+    _vote(acc, d, z, 1.0, cfg.tan_step)
+    return acc
+
+
+def _vote(acc: HoughAccumulator, d: np.ndarray, z: np.ndarray, weight: float, tan_step: float) -> None:
+    """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin."""
+    n_h, n_t = acc.votes.shape
+    t_lo = acc.tans[0] - 0.5 * tan_step
+    chunk = max(1, 2_000_000 // n_h)
+    flat_votes = acc.votes.reshape(-1)
+    base = np.arange(n_h, dtype=np.int64)[None, :] * n_t
+    for start in range(0, len(d), chunk):
+        dc, zc = d[start : start + chunk, None], z[start : start + chunk, None]
+        t_bin = np.floor(((zc - acc.heights[None, :]) / dc - t_lo) * (1.0 / tan_step)).astype(np.int64)
+        ok = (t_bin >= 0) & (t_bin < n_t)
+        counts = np.bincount((base + t_bin)[ok], minlength=n_h * n_t)
+        flat_votes += (weight * counts).astype(np.float32)
+
+
+def _smoothed(votes: np.ndarray) -> np.ndarray:
+    return cv2.GaussianBlur(votes, (0, 0), sigmaX=1.0, sigmaY=1.0, borderType=cv2.BORDER_CONSTANT)
+
+
+# ---------------------------------------------------------------- extraction
+def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Lasers as (K, 2) (height, slope) lines found greedily in the accumulator, with their peak strengths.
+
+    Round by round, the strongest remaining peaks are taken; each is
+    refined on the voting points near its line and, when enough points
+    follow it, accepted: its points are claimed and their votes removed,
+    so the next round sees the peaks they were hiding (two lasers sharing
+    a peak, ridges of a laser seen over a short distance span vanish with
+    it). Peaks that attract too few points are suppressed.
+    """
+    votes = acc.votes.copy()
+    work = HoughAccumulator(votes, acc.heights, acc.tans)
+    alive = np.ones(len(d), dtype=bool)
+    dead = np.zeros(votes.shape, dtype=bool)
+    lines, strengths, members = [], [], []
+    peaks_seen = []
+    for _ in range(4 * cfg.max_lasers):
+        smooth = _smoothed(votes)
+        smooth[dead] = 0.0
+        floor = max(3.0, cfg.support_fraction * float(np.median(strengths))) if strengths else 3.0
+        top = float(smooth.max())
+        if top < floor or len(lines) >= cfg.max_lasers:
+            break
+        peaks = peak_local_max(smooth, min_distance=2, threshold_abs=max(floor, 0.5 * top), exclude_border=False, num_peaks=64)
+        claimed = np.zeros(len(d), dtype=bool)
+        for hi, ti in peaks:
+            need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
+            line, take = _grow(d, z, alive & ~claimed, acc.heights[hi], acc.tans[ti], cfg)
+            if line is None or take.sum() < need:
+                dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
+                continue
+            lines.append(line)
+            strengths.append(float(smooth[hi, ti]))
+            members.append(int(take.sum()))
+            peaks_seen.append((hi, ti))
+            claimed |= take
+        if claimed.any():
+            _vote(work, d[claimed], z[claimed], -1.0, cfg.tan_step)
+            alive &= ~claimed
+    acc.peaks = np.array(peaks_seen, dtype=np.int64).reshape(-1, 2)
+    if not lines:
+        raise EstimationError("no laser found: the Hough accumulator holds no peak that a set of points follows")
+    return np.array(lines), np.array(strengths)
+
+
+def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refine line (h, t) on the free points near it; returns the line and the points it claims."""
+    gate = cfg.height_step + cfg.tan_step * d
+    take = alive & (np.abs(z - h - d * t) <= gate)
+    line = np.array([h, t])
+    for _ in range(3):
+        if take.sum() < 3:
+            return None, take
+        dd, zz = d[take], z[take]
+        dm = dd.mean()
+        var = float(np.mean((dd - dm) ** 2))
+        if var > 1e-8:
+            slope = float(np.mean((dd - dm) * (zz - zz.mean())) / var)
+            line = np.array([zz.mean() - slope * dm, slope])
+        else:
+            line = np.array([zz.mean() - line[1] * dm, line[1]])
+        e = z - line[0] - d * line[1]
+        sigma = 1.4826 * float(np.median(np.abs(e[take])))
+        take = alive & (np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * d, gate))
+    return line, take
+
+
+# --------------------------------------------------------------- refinement
+class _KLines:
+    """Alternating assignment / gated least-squares refit of lines z = h + d t to all points."""
+
+    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig):
+        self.d, self.z, self.cfg = d, z, cfg
+        with np.errstate(divide="ignore"):
+            self.inv_d = 1.0 / d
+        self.q = z * self.inv_d
+        self.row = np.zeros(len(d), dtype=np.int64)
+        self.inlier = np.zeros(len(d), dtype=bool)
+        self.support = np.zeros(0, dtype=np.int64)
+        self.sigma = (cfg.height_step, cfg.tan_step)
+
+    def assign(self, lines: np.ndarray) -> None:
+        """Give each point to the line of least inclination error; lines sorted by slope, descending."""
+        intr = LaserIntrinsics(np.arctan(lines[:, 1]), lines[:, 0])
+        table = _RowTable.build(intr, s_bins=64, q_step=1e-3)
+        self.row = table.rows(self.inv_d, self.q, self.z, intr).astype(np.int64)
+
+    def residual(self, lines: np.ndarray) -> np.ndarray:
+        return self.z - lines[self.row, 0] - self.d * lines[self.row, 1]
+
+    def gate(self) -> np.ndarray:
+        """Per-point inlier bound on |residual| (m): 4 robust sigmas, growing with distance."""
+        sz, sa = self.sigma
+        return 4.0 * (sz + sa * self.d) + 5e-4
+
+    def run(self, lines: np.ndarray, first: bool = True) -> np.ndarray:
+        """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending."""
+        lines = _sorted(lines)
+        for it in range(self.cfg.iterations):
+            self.assign(lines)
+            e = self.residual(lines)
+            if first and it == 0:
+                self.inlier = np.abs(e) <= self.cfg.height_step + self.cfg.tan_step * self.d
+            else:
+                self.inlier = np.abs(e) <= self.gate()
+            self._update_sigma(e)
+            lines = self._prune(self._merge(self._refit(lines)))
+        self.assign(lines)
+        self.inlier = np.abs(self.residual(lines)) <= self.gate()
+        self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
+        return lines
+
+    def _update_sigma(self, e: np.ndarray) -> None:
+        """Robust noise scales: a constant part (m) from near points and a part growing with distance (rad)."""
+        a = np.abs(e[self.inlier])
+        dd = self.d[self.inlier]
+        near, far = dd < 10.0, dd >= 10.0
+        sz = 1.4826 * float(np.median(a[near])) if near.sum() > 50 else self.sigma[0]
+        sa = 1.4826 * float(np.median(a[far] / dd[far])) if far.sum() > 50 else self.sigma[1]
+        self.sigma = (max(sz, 1e-5), max(sa, 1e-7))
+
+    def _refit(self, lines: np.ndarray) -> np.ndarray:
+        """Least-squares (h, t) of every line on its inliers; lines with a degenerate fit keep their values."""
+        n, sd, sdd, sz, sdz = _moments(self.row[self.inlier], self.d[self.inlier], self.z[self.inlier], len(lines))
+        det = n * sdd - sd * sd
+        ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
+        new = lines.copy()
+        new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
+        new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+        self.support = n.astype(np.int64)
+        return new
+
+    def _merge(self, lines: np.ndarray) -> np.ndarray:
+        """Drop the weaker of two neighbouring lines that agree within the noise gate over their distance span.
+
+        (Two lines can settle a fraction of a millimetre apart, each taking
+        one half of a laser's noise band; they are one laser.)
+        """
+        if len(lines) < 2:
+            return lines
+        rows, dd = self.row[self.inlier], self.d[self.inlier]
+        d_lo = np.full(len(lines), np.inf)
+        d_hi = np.zeros(len(lines))
+        np.minimum.at(d_lo, rows, dd)
+        np.maximum.at(d_hi, rows, dd)
+        lo = np.minimum(d_lo[:-1], d_lo[1:])
+        hi = np.maximum(d_hi[:-1], d_hi[1:])
+        dh, dt = lines[1:, 0] - lines[:-1, 0], lines[1:, 1] - lines[:-1, 1]
+        sz, sa = self.sigma
+        same = np.ones(len(lines) - 1, dtype=bool)
+        for span in (lo, hi):
+            span = np.where(np.isfinite(span), span, 1.0)
+            same &= np.abs(dh + span * dt) <= 4.0 * (sz + sa * span) + 5e-4
+        drop = np.zeros(len(lines), dtype=bool)
+        for i in np.flatnonzero(same):
+            if not (drop[i] or drop[i + 1]):
+                drop[i if self.support[i] < self.support[i + 1] else i + 1] = True
+        self.support = self.support[~drop]
+        return lines[~drop]
+
+    def _prune(self, lines: np.ndarray) -> np.ndarray:
+        """Drop lines with too little support; the rest sorted by slope, descending."""
+        lines = lines[self.support >= self.cfg.min_laser_points]
+        if len(lines) == 0:
+            raise EstimationError("no laser explains the points: the Hough peaks found no consistent lines")
+        return _sorted(lines)
+
+
+def _moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tuple[np.ndarray, ...]:
+    """Per-line sums of 1, d, d^2, z and d z over the points of each line."""
+    return tuple(np.bincount(row, weights=w, minlength=n_lines) for w in (None, d, d * d, z, d * z))
+
+
+def _sorted(lines: np.ndarray) -> np.ndarray:
+    return lines[np.argsort(-lines[:, 1], kind="stable")]
+
+
+def _choose(fit: _KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughConfig) -> np.ndarray:
+    """The lines the data supports as lasers: all well-supported ones, or the ``num_lasers`` best."""
+    support = fit.support
+    typical = float(np.median(support))
+    strong = support >= max(cfg.min_laser_points, cfg.support_fraction * typical)
+    if num_lasers is None:
+        chosen = lines[strong]
+    else:
+        if strong.sum() < num_lasers:
+            weakest = np.sort(support)[::-1][num_lasers - 1] if len(support) >= num_lasers else 0
+            raise EstimationError(
+                f"the data supports only {int(strong.sum())} lasers, not the {num_lasers} requested "
+                f"(the weakest line needed explains {int(weakest)} points against a typical {typical:.0f})"
+            )
+        chosen = lines[np.sort(np.argsort(-support, kind="stable")[:num_lasers])]
+    if len(chosen) == len(lines):
+        return lines
+    chosen = fit.run(chosen, first=False)
+    if num_lasers is not None and len(chosen) != num_lasers:
+        raise EstimationError(
+            f"the {num_lasers} lasers requested do not all survive refinement ({len(chosen)} remain): "
+            "the data cannot support that many"
+        )
+    return chosen
+
+
+# -------------------------------------------------------------------- result
+def _finish(xyz, d, z, lines, acc: HoughAccumulator, fit: _KLines, num_frames: int, cfg: HoughConfig) -> LaserIntrinsics:
+    """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first)."""
+    n_l = len(lines)
+    row, inl = fit.row, fit.inlier
+    e = fit.residual(lines)
+    rr, dd, ee = row[inl], d[inl], e[inl]
+    count = np.bincount(rr, minlength=n_l)
+    rms = np.sqrt(np.bincount(rr, weights=ee * ee, minlength=n_l) / np.maximum(count, 1))
+    d_min = np.full(n_l, np.inf)
+    d_max = np.full(n_l, -np.inf)
+    np.minimum.at(d_min, rr, dd)
+    np.maximum.at(d_max, rr, dd)
+    n, sd, sdd, _, _ = _moments(rr, dd, ee, n_l)
+    var_d = np.maximum(sdd / np.maximum(n, 1) - (sd / np.maximum(n, 1)) ** 2, 1e-12)
+    sigma_t = rms / np.sqrt(np.maximum(n, 1) * var_d)
+    hi, ti = acc.cell(lines[:, 0], lines[:, 1])
+    smooth = _smoothed(acc.votes)
+    peak = smooth[hi, ti]
+    flags = _flags(count, rms, peak, d_max - d_min, hi, ti)
+    inclination = np.arctan(lines[:, 1])
+    diagnostics: dict = {
+        "method": "hough",
+        "num_points": int(len(z)),
+        "num_frames": int(num_frames),
+        "inlier_fraction": float(inl.mean()),
+        "noise_sigma_mm": float(fit.sigma[0] * 1000),
+        "accumulator_shape": list(acc.votes.shape),
+        "per_laser": {
+            "points": [int(v) for v in count],
+            "residual_rms_mm": [float(v * 1000) for v in rms],
+            "peak_strength": [float(v) for v in peak],
+            "distance_span_m": [[float(a), float(b)] for a, b in zip(d_min, d_max)],
+            "inclination_sigma_mrad": [float(v * 1000 * math.cos(i) ** 2) for v, i in zip(sigma_t, inclination)],
+            "flags": flags,
+        },
+        "warnings": [],
+    }
+    offset = np.zeros(n_l)
+    horizontal = np.zeros(n_l)
+    steps = 2048
+    if cfg.estimate_azimuth:
+        azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
+        grid = estimate_shot_grid(azimuth[inl], 1.0 / d[inl], row[inl], n_l)
+        if grid is None:
+            diagnostics["warnings"].append(
+                "no regular shot grid explains the azimuths (motion-compensated or resampled cloud?): "
+                "azimuth_steps=2048 and zero offsets are placeholders"
+            )
+        else:
+            steps, offset, horizontal = grid.steps, grid.offset, grid.horizontal_offset
+            diagnostics["azimuth_steps_score"] = grid.steps_score
+            diagnostics["per_laser"]["grid_score"] = [float(v) for v in grid.score]
+    return LaserIntrinsics(
+        inclination=inclination,
+        height=lines[:, 0].copy(),
+        azimuth_offset=offset,
+        azimuth_steps=steps,
+        diagnostics=diagnostics,
+        horizontal_offset=horizontal,
+    )
+
+
+def _flags(count, rms, peak, span, hi, ti) -> list[list[str]]:
+    """Per-laser low-confidence notes: weak peak, few points, merged peaks, short distance span."""
+    med_count, med_rms, med_peak = np.median(count), np.median(rms), np.median(peak)
+    flags: list[list[str]] = []
+    for i in range(len(count)):
+        f = []
+        if peak[i] < 0.25 * med_peak:
+            f.append("weak-peak")
+        if count[i] < 0.25 * med_count:
+            f.append("few-points")
+        shared = np.count_nonzero((np.abs(hi - hi[i]) <= 1) & (np.abs(ti - ti[i]) <= 1)) > 1
+        if shared or rms[i] > 3.0 * med_rms + 1e-4:
+            f.append("merged")
+        if span[i] < 1.0:
+            f.append("short-span")
+        flags.append(f)
+    return flags

@@ -1,0 +1,137 @@
+"""The shot grid of a spinning LiDAR, recovered from the azimuths of its points.
+
+Laser l fires ``steps`` shots per revolution at azimuths
+offset[l] + k * 2 pi / steps (radians, counter-clockwise from +x). A return
+at horizontal distance d from an emitter that sits ``horizontal_offset[l]``
+metres to the left of its beam appears, seen from the spin axis, at the
+firing azimuth plus asin(horizontal_offset / d). The estimate uses only the
+set of points with their laser rows, never their storage order:
+
+* ``steps``: the azimuth gaps between neighbours of one laser (sorted by
+  azimuth, at nearly the same distance so the offset shift cancels) are
+  whole multiples of 2 pi / steps; ``steps`` is the smallest shot count
+  whose grid explains them as well as any other.
+* per laser, the horizontal offset and the phase that line its points up
+  on that grid best (the length of the mean phasor of steps * firing
+  azimuth), first on a coarse grid of offsets, then by least squares.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .conventions import TWO_PI
+
+_MAX_GAP_SHOTS = 8
+_OFFSET_LIMIT = 0.1
+"""Largest horizontal offset searched, metres."""
+_OFFSET_STEP = 0.001
+_POINTS_PER_LASER = 256
+
+
+@dataclass
+class ShotGrid:
+    """Shots per revolution, per-laser azimuth offset (rad) and horizontal offset (m), with fit scores.
+
+    ``score`` (per laser) and ``steps_score`` are mean phasor lengths in
+    [0, 1]: 1 when every point lies exactly on the grid.
+    """
+
+    steps: int
+    offset: np.ndarray
+    horizontal_offset: np.ndarray
+    score: np.ndarray
+    steps_score: float
+    pairs: int
+
+
+def estimate_shot_grid(azimuth: np.ndarray, inv_d: np.ndarray, row: np.ndarray, num_lasers: int) -> ShotGrid | None:
+    """Fit the shot grid to points with azimuth (rad), 1 / horizontal distance (1/m) and laser ``row``.
+
+    Returns None when no regular grid explains the azimuth gaps (too few
+    neighbouring points, or a motion-compensated cloud whose shots no longer
+    sit on one grid).
+    """
+    order = np.lexsort((azimuth, row))
+    a, s, r = azimuth[order], inv_d[order], row[order]
+    steps, steps_score, pairs = _steps(a, s, r)
+    if steps is None:
+        return None
+    offset = np.zeros(num_lasers)
+    horizontal = np.full(num_lasers, np.nan)
+    score = np.zeros(num_lasers)
+    starts = np.searchsorted(r, np.arange(num_lasers + 1))
+    for laser in range(num_lasers):
+        lo, hi = starts[laser], starts[laser + 1]
+        if hi - lo >= 8:
+            horizontal[laser] = _horizontal_offset(a[lo:hi], s[lo:hi], steps)
+    known = np.isfinite(horizontal)
+    fallback = float(np.median(horizontal[known])) if known.any() else 0.0
+    horizontal[~known] = fallback
+    step = TWO_PI / steps
+    for laser in range(num_lasers):
+        lo, hi = starts[laser], starts[laser + 1]
+        if hi == lo:
+            continue
+        phasor = np.exp(1j * steps * (a[lo:hi] - np.arcsin(np.clip(horizontal[laser] * s[lo:hi], -1, 1)))).mean()
+        score[laser] = abs(phasor)
+        offset[laser] = np.mod(np.angle(phasor) / steps + 0.5 * step, step) - 0.5 * step
+    return ShotGrid(steps, offset, horizontal, score, steps_score, pairs)
+
+
+def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, float, int]:
+    """Shots per revolution from the azimuth gaps of same-laser neighbours at nearly equal distance."""
+    gap = np.diff(a)
+    same = (r[1:] == r[:-1]) & (gap > 1e-6) & (gap < 0.05)
+    # Nearly equal 1/d keeps the horizontal-offset shift out of the gap (< 2e-5 rad for 10 cm).
+    same &= (np.abs(np.diff(s)) < 2e-4) & (s[1:] < 0.25)
+    gap = gap[same]
+    if len(gap) < 50:
+        return None, 0.0, len(gap)
+    step = float(np.quantile(gap, 0.02))
+    for _ in range(3):
+        k = np.rint(gap / step)
+        fit = (k >= 1) & (k <= _MAX_GAP_SHOTS) & (np.abs(gap / step - k) < 0.25)
+        if fit.sum() < 20:
+            return None, 0.0, len(gap)
+        step = float(np.sum(gap[fit] * k[fit]) / np.sum(k[fit] ** 2))
+    base = int(round(TWO_PI / step))
+    candidates = sorted({base * m // n for m in (1, 2, 3, 4) for n in (1, 2, 3, 4) if base * m % n == 0 and base * m // n >= 8})
+    scores = {c: abs(np.exp(1j * c * gap).mean()) for c in candidates}
+    best = max(scores.values())
+    if best < 0.5:
+        return None, best, len(gap)
+    steps = min(c for c, v in scores.items() if v >= 0.95 * best)
+    return steps, float(scores[steps]), len(gap)
+
+
+def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:
+    """Horizontal offset (m) that puts one laser's points on its shot grid; NaN if not identifiable."""
+    # Offsets change the phase by steps * offset * (spread of 1/d): too little spread, no information.
+    if steps * _OFFSET_LIMIT * (np.percentile(s, 95) - np.percentile(s, 5)) < 1.0:
+        return math.nan
+    s_coarse = 1.0 / (steps * _OFFSET_STEP)
+    pick = np.flatnonzero(s <= s_coarse)
+    if len(pick) < 16:
+        pick = np.arange(len(s))
+    pick = pick[:: max(1, len(pick) // _POINTS_PER_LASER)]
+    grid = np.arange(-_OFFSET_LIMIT, _OFFSET_LIMIT + 1e-12, _OFFSET_STEP)
+    phase = steps * (a[pick, None] - grid[None, :] * s[pick, None])
+    strength = np.abs(np.exp(1j * phase).mean(axis=0))
+    offset = float(grid[int(np.argmax(strength))])
+    # Least squares on the wrapped phase residuals, letting in nearer points as the offset firms up.
+    for s_max in (s_coarse, 2 * s_coarse, 4 * s_coarse, np.inf):
+        use = s <= s_max
+        if use.sum() < 16:
+            continue
+        psi = steps * (a[use] - np.arcsin(np.clip(offset * s[use], -1, 1)))
+        phi = np.angle(np.exp(1j * psi).mean())
+        res = np.angle(np.exp(1j * (psi - phi)))
+        x = s[use] - s[use].mean()
+        denom = float(np.sum(x * x))
+        if denom <= 0:
+            break
+        offset += float(np.sum((res - res.mean()) * x) / denom) / steps
+    return offset
