@@ -83,6 +83,26 @@ def test_horizontal_offsets_shift_azimuth_by_asin_offset_over_distance():
     assert np.array_equal(spec.intrinsics().horizontal_offset, spec.horizontal_offset)
 
 
+def test_known_geometry_a_wall_ahead_and_the_ground_rings():
+    # A wall whose face is the plane x = 20 m, 40 m wide and 30 m tall, on the ground.
+    wall = np.array([[20.5, 0.0, -1.73 + 15.0, 1.0, 40.0, 30.0, 0.0]])
+    scene = Scene(structures=wall, structure_albedo=[0.5])
+    spec = SensorSpec.hdl64e(dropout=0.0)
+    scan = simulate(spec, scene, 0)
+    on_wall = scan.surface == STRUCTURE
+    x = scan.points[on_wall, 0].astype(np.float64)
+    assert np.all(np.abs(x - 20.0) <= 5 * spec.range_noise + spec.quantum)
+    # The top laser reaches the wall within +-45 deg of straight ahead: a quarter of its shots.
+    top = on_wall & (scan.laser == 0)
+    assert abs(int(top.sum()) - spec.azimuth_steps // 4) <= 3
+    assert np.all(np.abs(np.arctan2(scan.points[top, 1], scan.points[top, 0])) <= math.radians(45.0) + 1e-3)
+    # The lowest laser draws a ring on the ground at d = (h - ground_z) / tan(-inclination).
+    low = (scan.laser == spec.num_lasers - 1) & (scan.surface == GROUND)
+    ring = (spec.height[-1] + 1.73) / math.tan(-spec.inclination[-1])
+    d = np.hypot(scan.points[low, 0], scan.points[low, 1])
+    assert low.sum() == spec.azimuth_steps and np.all(np.abs(d - ring) < 5 * spec.range_noise + spec.quantum)
+
+
 def test_storage_order_is_laser_major_in_firing_order(hdl_scan):
     key = hdl_scan.laser.astype(np.int64) * hdl_scan.spec.azimuth_steps + hdl_scan.shot
     assert np.all(np.diff(key) > 0)
