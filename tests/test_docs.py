@@ -153,3 +153,17 @@ def test_cli_reference_is_in_step_with_help():
         sys.path.remove(str(REPO / "docs"))
     written = (REPO / "docs" / "cli.md").read_text()
     assert written == gen_cli.render(), "docs/cli.md is out of date with --help: run `python docs/gen_cli.py`"
+
+
+LINK = re.compile(r"\[[^\]]*\]\(([^)#\s]+)(?:#[^)]*)?\)")
+
+
+@pytest.mark.parametrize("path", DOC_FILES, ids=[str(p.relative_to(REPO)) for p in DOC_FILES])
+def test_relative_links_resolve(path):
+    """Every relative link of a page points at a file of the repository."""
+    broken = [
+        target
+        for target in LINK.findall(path.read_text())
+        if "://" not in target and not target.startswith("mailto:") and not (path.parent / target).exists()
+    ]
+    assert not broken, f"{path.relative_to(REPO)} links to missing files: {broken}"
