@@ -194,8 +194,9 @@ def assemble(
     finite = np.ones(n, dtype=bool)
     for k in range(points.shape[1]):
         finite &= np.isfinite(points[:, k])
-    with np.errstate(invalid="ignore", over="ignore"):
-        rng = np.sqrt(x * x + y * y + z * z)
+    with np.errstate(invalid="ignore", over="ignore"):  # float64 maths: the range rounded once, to float32
+        rng = np.sqrt(np.square(x, dtype=np.float64) + np.square(y, dtype=np.float64) + np.square(z, dtype=np.float64))
+    rng = rng.astype(np.float32)
     status = np.zeros(n, dtype=np.int8)
     status[~finite] = POINT_NONFINITE
     status[finite & ~(rng > 0)] = POINT_ZERO_RANGE
