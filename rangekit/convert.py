@@ -180,7 +180,8 @@ def run_task(task: ShardTask) -> dict:
                 skipped.append({"frame_id": source.frame_id(index), "source": source.source_path(index), "reason": exc.reason})
                 continue
             writer.add(sample, index)
-            frames.append({"index": index, "frame_id": source.frame_id(index), "source": source.source_path(index), "stats": stats})
+            frame_id = str(sample.meta.get("frame_id") or source.frame_id(index))
+            frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats})
     if not frames:
         (out / task.file).unlink(missing_ok=True)
     record = {
@@ -253,7 +254,8 @@ def plan(config: ConvertConfig, sensor: dict[str, Any], out: Path, count: int) -
 
 def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], records: list[dict]) -> Manifest:
     """The manifest of a finished conversion from its shard records (in shard order)."""
-    shards, frames, skipped, tensors = [], [], [], {}
+    shards, frames, tensors = [], [], {}
+    skipped = [SkippedFrame(**s) for s in source.skipped()]
     for record in records:
         skipped += [SkippedFrame(**s) for s in record["skipped"]]
         if record["file"] is None:

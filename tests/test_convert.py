@@ -237,3 +237,53 @@ def test_ray_engine_gives_the_local_bytes(tmp_path, reference):
     result = convert(config(root), tmp_path / "ray", RunOptions(engine="ray", workers=2))
     assert result.written == 6
     assert tree(tmp_path / "ray") == tree(ref_out)
+
+
+def test_waymo_segment_shards_hold_the_official_points(tmp_path, waymo_dir):
+    segment = waymo_dir / "segment.tfrecord"
+    cli = CliRunner().invoke(app, ["convert", "waymo", str(segment), "--out", str(tmp_path / "w"), "--workers", "1"])
+    assert cli.exit_code == 0, cli.output
+    reference = np.load(waymo_dir / "reference_points.npz")
+    ds = ShardDataset(tmp_path / "w")
+    assert len(ds) == 2
+    channels = [0, 1, 2, 5, 6, 7]  # range, intensity, elongation, x, y, z: the reference's columns
+    for f in range(2):
+        item = ds[f]
+        for image, mask, ret in ((item["range_image"], item["mask"], 1),
+                                 (item["layers/range_image"][0], item["layers/mask"][0], 2)):
+            points = np.stack([image[c][mask] for c in channels], axis=1)
+            np.testing.assert_array_equal(points, reference[f"frame{f}_laser1_return{ret}"])
+        stats = ds.manifest.frames[f].stats
+        assert stats["layer0"] == len(reference[f"frame{f}_laser1_return1"])
+        assert stats["extra_layers"] == len(reference[f"frame{f}_laser1_return2"])
+    m = ds.manifest
+    assert m.source["dataset"] == "waymo" and m.tensors["range_image"]["shape"] == [8, 64, 2650]
+    top = m.sensor["segments"][0]["calibrations"]["TOP"]
+    assert len(top["beam_inclinations"]) == 64 and np.asarray(top["extrinsic"]).shape == (4, 4)
+    assert set(m.class_map["ids"]) >= {"Vehicle", "Pedestrian", "Cyclist"}
+    assert sum(m.totals().get(f"boxes/{c}", 0) for c in ("Vehicle", "Pedestrian", "Cyclist", "Sign", "Unknown")) == sum(
+        len(ds[f]["boxes"]) for f in range(2))
+
+    front = convert(ConvertConfig("waymo", [str(segment)], width="native", fov="front90", limit=1), tmp_path / "f",
+                    RunOptions(workers=1))
+    item = ShardDataset(tmp_path / "f")[0]
+    assert item["range_image"].shape == (8, 64, round(2650 / 4))
+    # column c looks along azimuth pi - (c + 0.5) 2 pi / W: +45 degrees is the boundary before column 993.75 -> 994
+    full = ds[0]
+    for name in ("range_image", "mask", "target/class", "layers/range_image"):
+        np.testing.assert_array_equal(item[name], full[name][..., 994 : 994 + 662], err_msg=name)
+    assert item["meta"]["column_offset"] == 994 and item["meta"]["full_width"] == 2650
+    assert front.manifest.frames[0].stats["outside_crop"] > 0
+
+
+def test_truncated_waymo_segment_fails_or_keeps_its_good_frames(tmp_path, waymo_dir):
+    data = (waymo_dir / "segment.tfrecord").read_bytes()
+    broken = tmp_path / "broken.tfrecord"
+    broken.write_bytes(data[: len(data) - 1000])
+    with pytest.raises(InputError) as info:
+        convert(ConvertConfig("waymo", [str(broken)], width="native"), tmp_path / "a", RunOptions(workers=1))
+    assert info.value.path == str(broken) and "1" in str(info.value.record)
+    result = convert(ConvertConfig("waymo", [str(broken)], width="native", skip_bad=True), tmp_path / "b",
+                     RunOptions(workers=1))
+    assert result.manifest.num_frames == 1
+    assert [s.source for s in result.manifest.skipped] == [str(broken)]

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..range_image import RangeImage
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
 
@@ -53,6 +54,9 @@ class KittiSource:
 
     def source_path(self, index: int) -> str:
         return str(self.ds.velodyne_path(index))
+
+    def skipped(self) -> list[dict[str, str]]:
+        return []
 
     def sensor(self) -> dict[str, Any]:
         """``{"intrinsics": LaserIntrinsics dict}``: loaded from a file or estimated from the first frames."""
@@ -95,7 +99,112 @@ def class_map(config: "ConvertConfig"):
     return class_map_for(config.dataset) if config.class_map is None else ClassMap.from_dict(config.class_map)
 
 
-SOURCES = {"kitti": KittiSource}
+def crop_columns(image: RangeImage, offset: int, width: int) -> RangeImage:
+    """Columns ``offset .. offset + width - 1`` (wrapping) of a full-sweep image and its layers and fields."""
+    cols = (offset + np.arange(width)) % image.width
+    return RangeImage(
+        tensor=np.ascontiguousarray(image.tensor[:, :, cols]),
+        mask=np.ascontiguousarray(image.mask[:, cols]),
+        point_index=np.ascontiguousarray(image.point_index[:, cols]),
+        column_offset=offset,
+        full_width=image.width,
+        fields={k: np.ascontiguousarray(v[:, cols]) for k, v in image.fields.items()},
+        layers=[crop_columns(layer, offset, width) for layer in image.layers],
+    )
+
+
+def _calibration_dict(calibration) -> dict[str, Any]:
+    beams = calibration.beam_inclinations
+    return {
+        "extrinsic": np.asarray(calibration.extrinsic, dtype=float).tolist(),
+        "beam_inclinations": None if beams is None else np.asarray(beams, dtype=float).tolist(),
+        "beam_inclination_min": float(calibration.beam_inclination_min),
+        "beam_inclination_max": float(calibration.beam_inclination_max),
+    }
+
+
+class WaymoSource:
+    """Waymo segments (``config.inputs``, in the order given): the TOP lidar's range images.
+
+    The main image is the TOP lidar's first return (vehicle frame, the
+    sensor's native 2650 columns); the second return is the extra layer.
+    Frames are numbered through the segments in order, records in file order.
+    """
+
+    dataset = "waymo"
+    laser = "TOP"
+
+    def __init__(self, config: "ConvertConfig"):
+        from ..io.waymo import WaymoSegment
+
+        self.config = config
+        self.split = config.split
+        self.segments = [WaymoSegment(path, skip_bad=config.skip_bad, lasers=(self.laser,)) for path in config.inputs]
+        self.frames = [(s, r) for s, seg in enumerate(self.segments) for r in range(len(seg.records))]
+        if config.limit > 0:
+            self.frames = self.frames[: config.limit]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def frame_id(self, index: int) -> str:
+        s, r = self.frames[index]
+        return f"{Path(self.config.inputs[s]).name}:{r}"
+
+    def source_path(self, index: int) -> str:
+        return self.config.inputs[self.frames[index][0]]
+
+    def skipped(self) -> list[dict[str, str]]:
+        """Unreadable tails of segments whose record framing breaks (``skip_bad`` only)."""
+        out = []
+        for path, seg in zip(self.config.inputs, self.segments):
+            error = seg.records.framing_error
+            if error is not None:
+                out.append({"frame_id": f"{Path(path).name}:{error.record}..", "source": path,
+                            "reason": error.reason + " (the rest of the segment is unreadable)"})
+        return out
+
+    def sensor(self) -> dict[str, Any]:
+        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first frame."""
+        out = []
+        for path, seg in zip(self.config.inputs, self.segments):
+            entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
+            if len(seg.records):
+                record = seg.read_record(0)
+                entry["context_name"] = record.context_name
+                entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(record.calibrations.items())}
+            out.append(entry)
+        return {"laser": self.laser, "segments": out}
+
+    def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
+        """Frame ``index``: TOP returns 1 (image) and 2 (layer), cropped to the fov, with targets."""
+        from ..assembly import fov_columns
+        from ..targets import build_sample
+
+        s, r = self.frames[index]
+        frame = self.segments[s].decode(r)
+        first = frame.range_images[(self.laser, 1)]
+        second = frame.range_images.get((self.laser, 2))
+        if self.config.width not in ("native", first.width):
+            raise ConfigError(f"Waymo range images come at the lidar's native {first.width} columns; "
+                              f"use --width native (got {self.config.width})")
+        image = RangeImage(first.tensor, first.mask, first.point_index, fields=dict(first.fields),
+                           layers=[] if second is None or not second.mask.any() else [second])
+        offset, width = fov_columns(self.config.fov, first.width)
+        cropped = crop_columns(image, offset, width) if width < first.width else image
+        layer0 = int(cropped.mask.sum())
+        extra = int(sum(int(layer.mask.sum()) for layer in cropped.layers))
+        total = int(first.mask.sum()) + (0 if second is None else int(second.mask.sum()))
+        cropped.stats = {"input": total, "layer0": layer0, "extra_layers": extra, "outside_crop": total - layer0 - extra,
+                         "layers": 1 + len(cropped.layers)}
+        meta = {"frame_id": frame.frame_id, "dataset": "waymo", "split": self.split, "source": self.source_path(index),
+                "record": r, "context_name": frame.context_name, "timestamp_micros": int(frame.timestamp_micros),
+                "pose": np.asarray(frame.pose, dtype=float).tolist()}
+        sample = build_sample(cropped, frame.boxes, class_map(self.config), meta)
+        return sample, frame_stats(cropped, frame.boxes.class_names)
+
+
+SOURCES = {"kitti": KittiSource, "waymo": WaymoSource}
 
 
 def open_source(config: "ConvertConfig"):
