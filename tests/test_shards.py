@@ -164,7 +164,10 @@ def test_manifest_roundtrip_and_errors(tmp_path, samples):
     (tmp_path / "manifest.json").write_text(json.dumps(data))
     with pytest.raises(InputError, match="format version 99"):
         Manifest.load(tmp_path)
+    (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="no manifest.json"):
+        Manifest.load(tmp_path / "empty")
+    with pytest.raises(InputError, match="no such file or folder"):
         Manifest.load(tmp_path / "nowhere")
 
 
