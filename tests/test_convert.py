@@ -287,3 +287,24 @@ def test_truncated_waymo_segment_fails_or_keeps_its_good_frames(tmp_path, waymo_
                      RunOptions(workers=1))
     assert result.manifest.num_frames == 1
     assert [s.source for s in result.manifest.skipped] == [str(broken)]
+
+
+def test_real_kitti_with_estimated_intrinsics(tmp_path, kitti_root):
+    result = convert(ConvertConfig("kitti", [str(kitti_root)], frames_per_shard=2), tmp_path / "k", RunOptions(workers=2))
+    m = result.manifest
+    assert m.sensor["origin"] == "estimated from the first 3 frames"
+    intrinsics = LaserIntrinsics.from_dict(m.sensor["intrinsics"])
+    assert intrinsics.num_lasers == 64
+    ds_in, ds = KittiDataset(kitti_root), ShardDataset(tmp_path / "k")
+    assert ds.frame_ids == ds_in.frame_ids == ["000000", "000001", "000002"]
+    assert [s.frames for s in m.shards] == [2, 1]
+    for i in range(3):
+        frame = ds_in[i]
+        want = build_sample(assemble(frame.points, intrinsics, width=2048, fov="full"), frame.boxes, None,
+                            {"frame_id": frame.frame_id, "dataset": "kitti"})
+        for name in ("range_image", "mask", "point_index", "layers/range_image", "target/class", "boxes"):
+            np.testing.assert_array_equal(ds[i][name], want[name], err_msg=name)
+        stats = m.frames[i].stats
+        assert stats["input"] == len(frame.points) == os.path.getsize(ds_in.velodyne_path(i)) // 16
+        assert stats["layer0"] + stats["extra_layers"] + stats["dropped"] + stats["outside_vertical_fov"] + \
+            stats["nonfinite"] + stats["zero_range"] + stats["outside_crop"] == stats["input"]
