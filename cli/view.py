@@ -5,7 +5,7 @@ from pathlib import Path
 
 import typer
 
-from .common import console, reports_errors
+from .common import console, err_console, reports_errors
 
 app = typer.Typer(help="Look at data in the Rerun viewer (or save a recording to open later).", no_args_is_help=True)
 
@@ -33,6 +33,7 @@ def view_frame(
     ),
     rcd_lambda: float = typer.Option(1.0, "--rcd-lambda", help="RCD nominal width lambda in metres: dilation arctan(lambda / range)."),
     targets: bool = typer.Option(False, "--targets/--no-targets", help="Also log every per-pixel box target as an image."),
+    color_by: str = typer.Option("row", "--color-by", help="Colour the 3D points by laser 'row' or by 'range'."),
     width: int = typer.Option(2048, help="Raw KITTI only: columns of the full 360 degree sweep."),
     fov: str | None = typer.Option(None, help="Raw KITTI only: horizontal crop, e.g. front90 (default: full sweep)."),
     intrinsics: Path | None = typer.Option(
@@ -42,7 +43,7 @@ def view_frame(
     """Show one frame: 3D points and boxes beside the range image, masks, labels, layers and RCD fields."""
     from rangekit import rcd, viz
     from rangekit.errors import ConfigError
-    from rangekit.viewsource import ViewOptions, open_view
+    from rangekit.viewsource import ViewOptions, open_view, source_kind
 
     if save is not None and connect is not None:
         raise ConfigError("pass either --save FILE.rrd or --connect HOST:PORT, not both")
@@ -50,7 +51,10 @@ def view_frame(
     overlay = viz.RcdOverlay(pixels=pixels, nominal_width=rcd_lambda)
     if rcd_pixels is not None and len(pixels) == 0:
         overlay = None
-    content = open_view(source, index, ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets))
+    options = ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by)
+    if intrinsics is None and source_kind(source).startswith("kitti"):
+        err_console.print("estimating the laser intrinsics from this frame (pass --intrinsics FILE.json to reuse an estimate)")
+    content = open_view(source, index, options)
     if save is not None:
         written = viz.save_recording(content, save, overlay)
         console.print(

@@ -156,3 +156,34 @@ def parse_pixels(text: str) -> np.ndarray:
         except ValueError:
             raise ConfigError(f"RCD pixel {item!r} is not ROW,COL (two integers), e.g. '32,1024;40,512'") from None
     return np.array(chosen, dtype=np.int64).reshape(-1, 2)
+
+
+def footprint(
+    centre_xyz: np.ndarray,
+    centre_uv: np.ndarray,
+    azimuth: np.ndarray,
+    inclination: np.ndarray,
+    range_m: np.ndarray,
+    taps_uv: np.ndarray,
+    resolution: AngularResolution,
+) -> np.ndarray:
+    """(P, K, 3) 3D positions of the taps: where each sampling ray meets the sphere of the centre's range.
+
+    ``centre_xyz`` (P, 3) the centre pixels' points (metres), ``centre_uv``
+    (P, 2) their pixel centres, ``azimuth`` / ``inclination`` (P,) their
+    measured angles (radians), ``range_m`` (P,), ``taps_uv`` (P, K, 2) from
+    :func:`receptive_field`. A tap ``du`` columns right and ``dv`` rows down
+    looks ``du * horizontal`` radians clockwise and ``dv * vertical`` radians
+    lower (``rangekit.conventions``); the patch is anchored at the centre
+    point, so it sits on the data in any frame (sensor or vehicle).
+    """
+    du = taps_uv[..., 0] - centre_uv[:, None, 0]
+    dv = taps_uv[..., 1] - centre_uv[:, None, 1]
+    az = azimuth[:, None] - du * resolution.horizontal
+    inc = inclination[:, None] - dv * resolution.vertical
+
+    def ray(a, i):
+        return np.stack([np.cos(i) * np.cos(a), np.cos(i) * np.sin(a), np.sin(i)], axis=-1)
+
+    centre_ray = ray(azimuth, inclination)[:, None, :]
+    return centre_xyz[:, None, :] + range_m[:, None, None] * (ray(az, inc) - centre_ray)

@@ -29,12 +29,18 @@ SOURCE_HELP = (
 class ViewOptions:
     """How raw data becomes an image: ``width`` columns of the full sweep, ``fov`` crop
     (None, ``"front90"``, ...), ``intrinsics`` a JSON file from ``rangekit calibrate``
-    (None: estimate from the frame), ``with_targets`` log every ``target/*`` tensor."""
+    (None: estimate from the frame), ``with_targets`` log every ``target/*`` tensor,
+    ``color_by`` ``"row"`` (laser row) or ``"range"`` for the 3D points."""
 
     width: int = 2048
     fov: str | None = None
     intrinsics: Path | None = None
     with_targets: bool = False
+    color_by: str = "row"
+
+    def __post_init__(self) -> None:
+        if self.color_by not in ("row", "range"):
+            raise ConfigError(f"points are coloured by 'row' or 'range', not {self.color_by!r}")
 
 
 def source_kind(source: str | Path) -> str:
@@ -71,10 +77,15 @@ def open_view(source: str | Path, index: int = 0, options: ViewOptions | None = 
     options = options or ViewOptions()
     kind = source_kind(source)
     if kind == "shards":
-        return _shards_view(Path(source), index, options)
-    if kind == "waymo":
-        return _waymo_view(Path(source), index, options)
-    return _kitti_view(_kitti_frame(Path(source), index, kind), options)
+        content = _shards_view(Path(source), index, options)
+    elif kind == "waymo":
+        content = _waymo_view(Path(source), index, options)
+    else:
+        content = _kitti_view(_kitti_frame(Path(source), index, kind), options)
+    if options.color_by == "range":
+        content.rows = None
+    content.notes = {"source": f"{source} ({kind}), frame {index}", **content.notes}
+    return content
 
 
 def _check_index(index: int, count: int, what: str, path: Path) -> None:
@@ -121,7 +132,13 @@ def _kitti_view(frame: Frame, options: ViewOptions) -> ViewContent:
     content.box_names = frame.boxes.class_names  # the dataset's own names; box_class_ids keep the training ids
     content.intrinsics = intrinsics
     content.point_index = image.point_index
+    where = f"loaded from {options.intrinsics}" if options.intrinsics is not None else "estimated from this frame alone"
+    content.notes = {"frame id": frame.frame_id, "intrinsics": where, "assembly": _stats(image.stats)}
     return content
+
+
+def _stats(stats: dict) -> str:
+    return ", ".join(f"{key} {value}" for key, value in sorted(stats.items()))
 
 
 def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
@@ -130,7 +147,9 @@ def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
     ds = ShardDataset(path)
     _check_index(index, len(ds), "frames", path)
     sample = ds.sample(index)
-    return content_from_sample(sample, with_targets=options.with_targets, title=f"{path}[{index}]")
+    content = content_from_sample(sample, with_targets=options.with_targets, title=f"{path}[{index}]")
+    content.notes = {"frame id": str(sample.meta.get("frame_id")), "assembly": _stats(sample.meta.get("stats", {}))}
+    return content
 
 
 def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
@@ -153,4 +172,5 @@ def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
     content.points = frame.points[:, :3]
     content.rows = None  # five lasers: colour by range
     content.box_names = frame.boxes.class_names
+    content.notes = {"frame id": frame.frame_id, "lasers": ", ".join(f"{n}/{r}" for n, r in sorted(frame.range_images))}
     return content

@@ -10,6 +10,7 @@ paths, so a recording can be checked by path:
 ``range/mask``              SegmentationImage: 1 where a pixel holds a return
 ``range/rcd/taps``          Points2D: the RCD sampling grid of each chosen pixel
 ``range/rcd/centres``       Points2D: the chosen pixels, labelled with range and dilation
+``world/rcd``               Points3D: the same taps in 3D, on the sphere of the centre's range
 ``layers/<k>/range``        DepthImage of extra collision layer k (and ``layers/<k>/mask``)
 ``labels/class``            SegmentationImage of the per-pixel class target
 ``labels/instance``         SegmentationImage of the per-pixel instance target
@@ -17,6 +18,7 @@ paths, so a recording can be checked by path:
 ``estimator/points``        Points3D coloured by |inclination residual|
 ``estimator/inclination``   BarChart, degrees per laser row (highest beam first)
 ``estimator/residual_rms``  BarChart, mrad per laser row
+``summary``                 TextDocument (markdown): source, counts, sensor
 
 Image coordinates are pixel (u, v) = (column, row); 3D coordinates are the
 source's sensor (KITTI) or vehicle (Waymo) frame in metres.
@@ -70,7 +72,8 @@ class ViewContent:
     ``class_image``/``instance_image`` per-pixel targets; ``targets`` further
     per-pixel target arrays by name; ``class_names`` training id -> name;
     ``intrinsics`` the estimator's result (KITTI raw data only);
-    ``full_width`` columns of the full sweep (for the horizontal resolution).
+    ``full_width`` columns of the full sweep (for the horizontal resolution);
+    ``title`` names the source and ``notes`` further lines of the summary.
     """
 
     points: np.ndarray
@@ -89,6 +92,7 @@ class ViewContent:
     intrinsics: LaserIntrinsics | None = None
     full_width: int | None = None
     title: str = ""
+    notes: dict[str, str] = field(default_factory=dict)
 
 
 # ----------------------------------------------------------------------------- recordings
@@ -317,7 +321,11 @@ def log_rcd(
     full_width: int | None = None,
     intrinsics: LaserIntrinsics | None = None,
 ) -> np.ndarray:
-    """Draw the RCD sampling grid of each chosen pixel over the range image; returns the taps (P, k*k, 2)."""
+    """Draw the RCD sampling grid of each chosen pixel over the range image and in 3D; returns the taps (P, k*k, 2).
+
+    In 3D (``world/rcd``) each grid is drawn where its rays meet the sphere of
+    the centre pixel's range: a patch of about (k - 1) lambda metres at any range.
+    """
     height, width = mask.shape
     pixels = rcd.default_pixels(tensor[CHANNEL_INDEX["range"]], mask, overlay.count) if overlay.pixels is None else np.asarray(overlay.pixels).reshape(-1, 2)
     if len(pixels) == 0:
@@ -344,11 +352,18 @@ def log_rcd(
         f"r={r:.1f} m, sigma={np.degrees(s):.2f} deg, dilation {a:.1f} x {b:.1f} px"
         for r, s, a, b in zip(ranges, rcd.dilation_angle(ranges, overlay.nominal_width), du, dv)
     ]
+    centres = pixels[:, ::-1] + 0.5
     rec.log(
         "range/rcd/centres",
-        rr.Points2D(pixels[:, ::-1] + 0.5, class_ids=np.arange(len(pixels), dtype=np.uint16), labels=labels, radii=1.5),
+        rr.Points2D(centres, class_ids=np.arange(len(pixels), dtype=np.uint16), labels=labels, radii=1.5),
         static=True,
     )
+    at = (slice(None), pixels[:, 0], pixels[:, 1])
+    xyz = np.moveaxis(tensor[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1][at], 0, -1).astype(np.float64)
+    azimuth = tensor[CHANNEL_INDEX["azimuth"]][pixels[:, 0], pixels[:, 1]].astype(np.float64)
+    inclination = tensor[CHANNEL_INDEX["inclination"]][pixels[:, 0], pixels[:, 1]].astype(np.float64)
+    patch = rcd.footprint(xyz, centres, azimuth, inclination, ranges, taps, resolution)
+    rec.log("world/rcd", rr.Points3D(patch.reshape(-1, 3), class_ids=ids, radii=0.05), static=True)
     return taps
 
 
@@ -394,15 +409,31 @@ def blueprint(content: ViewContent, target_paths: list[str], rcd_drawn: bool) ->
                 rrb.BarChartView(origin="estimator/residual_rms", name="RMS residual per laser [mrad]"),
             )
         )
-    left = rrb.Tabs(*views3d) if len(views3d) > 1 else views3d[0]
+    left = rrb.Tabs(*views3d, rrb.TextDocumentView(origin="summary", name="summary"))
     if not panels:
         return rrb.Blueprint(left, collapse_panels=True)
     return rrb.Blueprint(rrb.Horizontal(left, rrb.Vertical(*panels), column_shares=[2, 3]), collapse_panels=True)
 
 
+def summary_markdown(content: ViewContent) -> str:
+    """A short markdown description of what the recording shows."""
+    lines = [f"# {content.title or 'frame'}", ""]
+    lines.append(f"- points: {len(content.points)}")
+    names, counts = np.unique(np.asarray(content.box_names, dtype=str), return_counts=True)
+    lines.append(f"- boxes: {len(content.boxes)}" + (" (" + ", ".join(f"{n} {c}" for n, c in zip(names, counts)) + ")" if len(names) else ""))
+    if content.mask is not None:
+        h, w = content.mask.shape
+        lines.append(f"- range image: {h} x {w}, {int(content.mask.sum())} pixels with a return, {len(content.layers)} extra layers")
+    if content.intrinsics is not None:
+        lines.append(f"- sensor: {content.intrinsics!r}")
+    lines += [f"- {key}: {value}" for key, value in content.notes.items()]
+    return "\n".join(lines) + "\n"
+
+
 def log_content(rec: rr.RecordingStream, content: ViewContent, overlay: RcdOverlay | None = None) -> None:
     """Log everything ``content`` holds, then send the layout."""
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.log("summary", rr.TextDocument(summary_markdown(content), media_type="text/markdown"), static=True)
     if content.class_names:
         log_annotations(rec, display_names(content.class_names))
     log_points(rec, content.points, content.rows)

@@ -117,3 +117,25 @@ def test_parse_pixels_and_errors():
         dilation_angle(0.0, 1.0)
     with pytest.raises(ConfigError, match="lambda"):
         dilation_angle(10.0, -1.0)
+
+
+def test_footprint_neighbours_are_a_chord_of_sigma_apart():
+    from rangekit.rcd import footprint
+
+    res = AngularResolution(horizontal=horizontal_resolution(2048), vertical=math.radians(0.42))
+    r = 20.0
+    centre = np.array([[32, 1024]])
+    taps = receptive_field(centre, np.array([r]), res, nominal_width=1.0)
+    # A point straight ahead at 20 m, 2 m above the sensor origin (e.g. Waymo's vehicle frame).
+    xyz = np.array([[r, 0.0, 2.0]])
+    points = footprint(xyz, centre[:, ::-1] + 0.5, np.array([0.0]), np.array([0.0]), np.array([r]), taps, res)
+    assert points.shape == (1, 64, 3)
+    sigma = math.atan(1.0 / r)
+    # Taps (row 3, col 3) and (row 3, col 4) straddle the centre row-wise: 0.5 dilation below it.
+    left, right = points[0, 3 * 8 + 3], points[0, 3 * 8 + 4]
+    assert np.linalg.norm(right - left) == pytest.approx(2 * r * math.sin(sigma / 2) * math.cos(0.5 * sigma), rel=1e-9)
+    assert right[1] < left[1]  # a column to the right looks clockwise: towards -y
+    # Every tap lies on the sphere of radius r around the sensor origin shifted by the anchor offset.
+    np.testing.assert_allclose(np.linalg.norm(points[0] - [0.0, 0.0, 2.0], axis=1), r, rtol=1e-12)
+    top, bottom = points[0, 3], points[0, 7 * 8 + 3]
+    assert top[2] > bottom[2]  # row 0 of the grid is above

@@ -74,6 +74,7 @@ EXPECTED_ENTITIES = {
     "/range/mask",
     "/range/rcd/taps",
     "/range/rcd/centres",
+    "/world/rcd",
     "/labels/class",
     "/labels/instance",
     "/estimator/points",
@@ -131,6 +132,14 @@ def check_kitti_recording(rrd: Path, split: Path, index: int, overlay_pixels: in
         width = grid[:, 0].max() - grid[:, 0].min()
         # 8 taps span 7 dilations; one dilation is arctan(1 m / r) over 2 pi / W radians per column.
         assert width == pytest.approx(7 * math.atan(1.0 / r) / (2 * math.pi / rng.shape[1]), rel=1e-4)
+
+    # The same grids in 3D: vertically neighbouring taps (same column) are a chord of sigma apart
+    # on the sphere of the centre's range, i.e. about lambda = 1 m at any range.
+    patches = np.array(data["/world/rcd"]["Points3D:positions"]).reshape(overlay_pixels, 64, 3)
+    for k, (u, v) in enumerate(centres):
+        r = float(rng[int(v), int(u)])
+        chord = np.linalg.norm(patches[k, 8] - patches[k, 0])
+        assert chord == pytest.approx(2 * r * math.sin(math.atan(1.0 / r) / 2), rel=1e-4)
 
     views = read_views(rrd)
     assert ("3D", "world") in views
