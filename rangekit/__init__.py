@@ -14,9 +14,13 @@ from .sensor import LaserIntrinsics
 from .convert import ConvertConfig, convert
 from .shards import ShardDataset
 from . import synth
+from . import augment, targets
+from .assembly import assemble
+from .targets import ClassMap, build_sample
 
 __all__ = [
     "Boxes",
+    "ClassMap",
     "CHANNELS",
     "ConfigError",
     "ConvertConfig",
@@ -26,9 +30,13 @@ __all__ = [
     "LaserIntrinsics",
     "RangeImage",
     "RangekitError",
+    "assemble",
+    "augment",
+    "build_sample",
     "ShardDataset",
     "conventions",
     "convert",
     "kitti",
     "points_in_boxes",
+    "targets",
 ]
