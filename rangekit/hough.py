@@ -218,16 +218,17 @@ def accumulate(d: np.ndarray, z: np.ndarray, config: HoughConfig | None = None) 
 def _vote(acc: HoughAccumulator, d: np.ndarray, z: np.ndarray, weight: float, tan_step: float) -> None:
     """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin."""
     n_h, n_t = acc.votes.shape
-    t_lo = acc.tans[0] - 0.5 * tan_step
+    offset = (acc.tans[0] - 0.5 * tan_step) / tan_step
+    width = n_t + 2  # one spill column each side takes the votes that leave the slope range
+    base = np.arange(n_h, dtype=np.intp)[None, :] * width + 1
     chunk = max(1, 2_000_000 // n_h)
-    flat_votes = acc.votes.reshape(-1)
-    base = np.arange(n_h, dtype=np.int64)[None, :] * n_t
+    total = np.zeros(n_h * width, dtype=np.int64)
     for start in range(0, len(d), chunk):
-        dc, zc = d[start : start + chunk, None], z[start : start + chunk, None]
-        t_bin = np.floor(((zc - acc.heights[None, :]) / dc - t_lo) * (1.0 / tan_step)).astype(np.int64)
-        ok = (t_bin >= 0) & (t_bin < n_t)
-        counts = np.bincount((base + t_bin)[ok], minlength=n_h * n_t)
-        flat_votes += (weight * counts).astype(np.float32)
+        scale = 1.0 / (d[start : start + chunk] * tan_step)
+        t_bin = (z[start : start + chunk] * scale - offset)[:, None] - scale[:, None] * acc.heights[None, :]
+        t_bin = np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin).astype(np.intp)
+        total += np.bincount((t_bin + base).reshape(-1), minlength=n_h * width)
+    acc.votes += (weight * total.reshape(n_h, width)[:, 1:-1]).astype(np.float32)
 
 
 def _smoothed(votes: np.ndarray) -> np.ndarray:
@@ -259,10 +260,12 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         if top < floor or len(lines) >= cfg.max_lasers:
             break
         peaks = peak_local_max(smooth, min_distance=2, threshold_abs=max(floor, 0.5 * top), exclude_border=False, num_peaks=64)
-        claimed = np.zeros(len(d), dtype=bool)
+        free = np.flatnonzero(alive)
+        d_free, z_free = d[free], z[free]
+        claimed = np.zeros(len(free), dtype=bool)
         for hi, ti in peaks:
             need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
-            line, take = _grow(d, z, alive & ~claimed, acc.heights[hi], acc.tans[ti], cfg)
+            line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
             if line is None or take.sum() < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
                 continue
@@ -272,8 +275,8 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
             peaks_seen.append((hi, ti))
             claimed |= take
         if claimed.any():
-            _vote(work, d[claimed], z[claimed], -1.0, cfg.tan_step)
-            alive &= ~claimed
+            _vote(work, d_free[claimed], z_free[claimed], -1.0, cfg.tan_step)
+            alive[free[claimed]] = False
     acc.peaks = np.array(peaks_seen, dtype=np.int64).reshape(-1, 2)
     if not lines:
         raise EstimationError("no laser found: the Hough accumulator holds no peak that a set of points follows")
@@ -319,7 +322,7 @@ class _KLines:
     def assign(self, lines: np.ndarray) -> None:
         """Give each point to the line of least inclination error; lines sorted by slope, descending."""
         intr = LaserIntrinsics(np.arctan(lines[:, 1]), lines[:, 0])
-        table = _RowTable.build(intr, s_bins=64, q_step=1e-3)
+        table = _RowTable.build(intr, s_bins=128, q_step=5e-4)
         self.row = table.rows(self.inv_d, self.q, self.z, intr).astype(np.int64)
 
     def residual(self, lines: np.ndarray) -> np.ndarray:
@@ -367,33 +370,61 @@ class _KLines:
         self.support = n.astype(np.int64)
         return new
 
-    def _merge(self, lines: np.ndarray) -> np.ndarray:
-        """Drop the weaker of two neighbouring lines that agree within the noise gate over their distance span.
+    def _merge(self, lines: np.ndarray, reach: int = 3) -> np.ndarray:
+        """Merge lines (up to ``reach`` apart in slope order) that one line explains within the noise.
 
-        (Two lines can settle a fraction of a millimetre apart, each taking
-        one half of a laser's noise band; they are one laser.)
+        Two candidates can share one laser: each half of its noise band, or
+        one its points over a short distance span (a ground ring) and the
+        other the rest. Their pooled line (least squares on both point sets,
+        refitted once on the pooled points within the gate) then keeps 90%
+        of each set within the gate; the pair becomes that line. Two
+        distinct lasers fail: the pooled line misses one of them.
         """
-        if len(lines) < 2:
+        n_l = len(lines)
+        if n_l < 2:
             return lines
-        rows, dd = self.row[self.inlier], self.d[self.inlier]
-        d_lo = np.full(len(lines), np.inf)
-        d_hi = np.zeros(len(lines))
-        np.minimum.at(d_lo, rows, dd)
-        np.maximum.at(d_hi, rows, dd)
-        lo = np.minimum(d_lo[:-1], d_lo[1:])
-        hi = np.maximum(d_hi[:-1], d_hi[1:])
-        dh, dt = lines[1:, 0] - lines[:-1, 0], lines[1:, 1] - lines[:-1, 1]
-        sz, sa = self.sigma
-        same = np.ones(len(lines) - 1, dtype=bool)
-        for span in (lo, hi):
-            span = np.where(np.isfinite(span), span, 1.0)
-            same &= np.abs(dh + span * dt) <= 4.0 * (sz + sa * span) + 5e-4
-        drop = np.zeros(len(lines), dtype=bool)
-        for i in np.flatnonzero(same):
-            if not (drop[i] or drop[i + 1]):
-                drop[i if self.support[i] < self.support[i + 1] else i + 1] = True
-        self.support = self.support[~drop]
-        return lines[~drop]
+        idx = np.flatnonzero(self.inlier)
+        idx = idx[np.argsort(self.row[idx], kind="stable")]
+        rows, dd, zz = self.row[idx], self.d[idx], self.z[idx]
+        gate = self.gate()[idx]
+        starts = np.searchsorted(rows, np.arange(n_l + 1))
+        m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
+        # Cheap screen on the pooled moments: the pooled line must predict both lines' mean heights.
+        candidates = []
+        screen = 4.0 * float(np.median(gate))
+        for k in range(1, min(reach, n_l - 1) + 1):
+            i = np.arange(n_l - k)
+            line, _ = _pooled_fit(m[:, i] + m[:, i + k])
+            for a, b, (h, t) in zip(i, i + k, line.T):
+                if min(m[0, a], m[0, b]) == 0:
+                    continue
+                miss = [abs(m[3, j] / m[0, j] - h - t * m[1, j] / m[0, j]) for j in (a, b)]
+                if max(miss) <= screen:
+                    candidates.append((int(a), int(b)))
+        lines = lines.copy()
+        gone = np.zeros(n_l, dtype=bool)
+        for a, b in candidates:
+            if gone[a] or gone[b]:
+                continue
+            sa, sb = slice(starts[a], starts[a + 1]), slice(starts[b], starts[b + 1])
+            d2, z2, g2 = (np.concatenate([v[sa], v[sb]]) for v in (dd, zz, gate))
+            line = _line_fit(d2, z2)
+            if line is None:
+                continue
+            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
+            line = _line_fit(d2[near], z2[near]) if near.sum() >= 3 else None
+            if line is None:
+                continue
+            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
+            n_a = starts[a + 1] - starts[a]
+            if near[:n_a].mean() < 0.9 or near[n_a:].mean() < 0.9:
+                continue
+            keep, drop = (a, b) if n_a >= len(near) - n_a else (b, a)
+            lines[keep] = line
+            gone[drop] = True
+            self.support[keep] += self.support[drop]
+        self.support = self.support[~gone]
+        return lines[~gone]
 
     def _prune(self, lines: np.ndarray) -> np.ndarray:
         """Drop lines with too little support; the rest sorted by slope, descending."""
@@ -406,6 +437,30 @@ class _KLines:
 def _moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tuple[np.ndarray, ...]:
     """Per-line sums of 1, d, d^2, z and d z over the points of each line."""
     return tuple(np.bincount(row, weights=w, minlength=n_lines) for w in (None, d, d * d, z, d * z))
+
+
+def _line_fit(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary."""
+    if len(d) < 3:
+        return None
+    dm = d.mean()
+    var = float(np.mean((d - dm) ** 2))
+    if var <= 1e-10:
+        return None
+    slope = float(np.mean((d - dm) * (z - z.mean())) / var)
+    return np.array([float(z.mean()) - slope * dm, slope])
+
+
+def _pooled_fit(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares lines (2, K) of (height, slope) and their RMS residual from moments (6, K): 1, d, d^2, z, dz, z^2."""
+    n, sd, sdd, sz, sdz, szz = m
+    n_safe = np.maximum(n, 1)
+    var_d = sdd - sd * sd / n_safe
+    cov = sdz - sd * sz / n_safe
+    slope = np.where(var_d > 1e-9 * n_safe, cov / np.where(var_d > 0, var_d, 1.0), 0.0)
+    height = (sz - slope * sd) / n_safe
+    sse = szz - sz * sz / n_safe - slope * cov
+    return np.stack([height, slope]), np.sqrt(np.maximum(sse, 0.0) / n_safe)
 
 
 def _sorted(lines: np.ndarray) -> np.ndarray:

@@ -380,16 +380,22 @@ class _RowTable:
         with np.errstate(divide="ignore", invalid="ignore"):
             d = np.where(np.isfinite(inv_d[todo]), 1.0 / inv_d[todo].astype(np.float64), 0.0)
         zz = z[todo].astype(np.float64)
+        # Visit candidates lo, lo + 1, ... only for the points whose range reaches that far.
+        span = hi - lo
+        order = np.argsort(-span, kind="stable")
+        lo, span, d, zz = lo[order], span[order], d[order], zz[order]
+        reach = np.searchsorted(-span, -np.arange(int(span[0]) + 1), side="right")  # points with span >= k
         best = lo.copy()
         best_err = np.full(len(todo), np.inf)
-        for k in range(int((hi - lo).max()) + 1):
-            cand = lo + k
-            ok = cand <= hi
-            cand = np.minimum(cand, hi)
-            err = np.abs(np.arctan2(zz - intr.height[cand], d) - intr.inclination[cand])
-            better = ok & (err < best_err)
-            best[better], best_err[better] = cand[better], err[better]
-        return best.astype(np.int32)
+        for k, n in enumerate(reach):
+            cand = lo[:n] + k
+            err = np.abs(np.arctan2(zz[:n] - intr.height[cand], d[:n]) - intr.inclination[cand])
+            better = err < best_err[:n]
+            best[:n][better] = cand[better]
+            best_err[:n][better] = err[better]
+        out = np.empty(len(todo), dtype=np.int32)
+        out[order] = best
+        return out
 
 
 def _nearest_line(line_q: np.ndarray, q_edges: np.ndarray) -> np.ndarray:

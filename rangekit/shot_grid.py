@@ -27,16 +27,19 @@ from .conventions import TWO_PI
 _MAX_GAP_SHOTS = 8
 _OFFSET_LIMIT = 0.1
 """Largest horizontal offset searched, metres."""
-_OFFSET_STEP = 0.001
-_POINTS_PER_LASER = 256
+_OFFSET_STEP = 0.002
+_POINTS_PER_LASER = 128
+_OFFSET_SIGMA_MAX = 0.002
+"""A laser whose offset is less certain than this (m) takes the median of the others."""
 
 
 @dataclass
 class ShotGrid:
     """Shots per revolution, per-laser azimuth offset (rad) and horizontal offset (m), with fit scores.
 
-    ``score`` (per laser) and ``steps_score`` are mean phasor lengths in
-    [0, 1]: 1 when every point lies exactly on the grid.
+    ``score`` (per laser) is a mean phasor length and ``steps_score`` the
+    mean cosine of steps * gap, both 1 when every point lies exactly on
+    the grid.
     """
 
     steps: int
@@ -99,7 +102,8 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
         step = float(np.sum(gap[fit] * k[fit]) / np.sum(k[fit] ** 2))
     base = int(round(TWO_PI / step))
     candidates = sorted({base * m // n for m in (1, 2, 3, 4) for n in (1, 2, 3, 4) if base * m % n == 0 and base * m // n >= 8})
-    scores = {c: abs(np.exp(1j * c * gap).mean()) for c in candidates}
+    # Gaps are whole multiples of the shot spacing: c * gap should be a multiple of 2 pi (phase 0, not any phase).
+    scores = {c: float(np.cos(c * gap).mean()) for c in candidates}
     best = max(scores.values())
     if best < 0.5:
         return None, best, len(gap)
@@ -109,8 +113,9 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
 
 def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:
     """Horizontal offset (m) that puts one laser's points on its shot grid; NaN if not identifiable."""
-    # Offsets change the phase by steps * offset * (spread of 1/d): too little spread, no information.
-    if steps * _OFFSET_LIMIT * (np.percentile(s, 95) - np.percentile(s, 5)) < 1.0:
+    # Offsets change the phase by steps * offset * (spread of 1/d). With little spread the offset trades
+    # off against the phase (a laser seeing only a ground ring); such lasers take the others' median.
+    if steps * _OFFSET_LIMIT * (np.percentile(s, 95) - np.percentile(s, 5)) < 10.0:
         return math.nan
     s_coarse = 1.0 / (steps * _OFFSET_STEP)
     pick = np.flatnonzero(s <= s_coarse)
@@ -121,6 +126,7 @@ def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:
     phase = steps * (a[pick, None] - grid[None, :] * s[pick, None])
     strength = np.abs(np.exp(1j * phase).mean(axis=0))
     offset = float(grid[int(np.argmax(strength))])
+    sigma = math.inf
     # Least squares on the wrapped phase residuals, letting in nearer points as the offset firms up.
     for s_max in (s_coarse, 2 * s_coarse, 4 * s_coarse, np.inf):
         use = s <= s_max
@@ -133,5 +139,8 @@ def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:
         denom = float(np.sum(x * x))
         if denom <= 0:
             break
-        offset += float(np.sum((res - res.mean()) * x) / denom) / steps
-    return offset
+        slope = float(np.sum((res - res.mean()) * x) / denom)
+        offset += slope / steps
+        spread = float(np.std(res - res.mean() - slope * x))
+        sigma = spread / math.sqrt(denom) / steps
+    return offset if sigma <= _OFFSET_SIGMA_MAX else math.nan
