@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import os
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -120,31 +120,39 @@ def save_recording(content: ViewContent, path: str | Path, overlay: RcdOverlay |
         raise ConfigError(f"a Rerun recording file must end in .rrd, got {path.name!r}")
     if not path.parent.is_dir():
         raise InputError("the folder for the recording does not exist", path.parent)
+    overlay = resolve_overlay(content, overlay)
     partial = path.with_name(path.name + ".partial")
     rec = new_recording(content.title or str(path))
-    rec.save(partial)
-    log_content(rec, content, overlay)
-    rec.flush()
-    rec.disconnect()
-    os.replace(partial, path)
+    try:
+        rec.save(partial)
+        log_content(rec, content, overlay)
+        rec.flush()
+        rec.disconnect()
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
     return path
 
 
-def show_recording(content: ViewContent, overlay: RcdOverlay | None = None, connect: str | None = None) -> None:
-    """Send ``content`` to a running viewer at ``connect``, or spawn a local Rerun viewer."""
+def show_recording(
+    content: ViewContent, overlay: RcdOverlay | None = None, connect: str | None = None, timeout_s: float = 20.0
+) -> None:
+    """Send ``content`` to a running viewer at ``connect`` (HOST:PORT or URL), or spawn a local Rerun viewer."""
+    overlay = resolve_overlay(content, overlay)
     rec = new_recording(content.title or "view")
+    where = f"the Rerun viewer at {connect_url(connect)}" if connect else "a local Rerun viewer"
     try:
         if connect:
             rec.connect_grpc(connect_url(connect))
         else:
             rec.spawn()
-    except Exception as exc:  # rerun raises plain RuntimeErrors for a missing viewer or display
+        log_content(rec, content, overlay)
+        rec.flush(timeout_sec=timeout_s)
+    except RuntimeError as exc:  # rerun's errors for a missing viewer binary, display or server
         raise ConfigError(
-            f"could not reach a Rerun viewer ({exc}); use --save FILE.rrd to write a recording "
-            "and open it later with `rerun FILE.rrd`"
+            f"could not send to {where} ({str(exc).splitlines()[0]}); start one with `rerun`, or pass "
+            "--save FILE.rrd to write a recording and open it later with `rerun FILE.rrd`"
         ) from None
-    log_content(rec, content, overlay)
-    rec.flush()
 
 
 # ----------------------------------------------------------------------------- colours
@@ -313,6 +321,30 @@ def log_estimate(
         rec.log("range/residual", rr.Image(image), static=True)
 
 
+def choose_rcd_pixels(tensor: np.ndarray, mask: np.ndarray, overlay: RcdOverlay) -> np.ndarray:
+    """(P, 2) (row, column) of the overlay's pixels (or the default spread), checked to hold returns."""
+    height, width = mask.shape
+    if overlay.pixels is None:
+        return rcd.default_pixels(tensor[CHANNEL_INDEX["range"]], mask, overlay.count)
+    pixels = np.asarray(overlay.pixels, dtype=np.int64).reshape(-1, 2)
+    outside = (pixels[:, 0] < 0) | (pixels[:, 0] >= height) | (pixels[:, 1] < 0) | (pixels[:, 1] >= width)
+    if outside.any():
+        r, c = pixels[np.argmax(outside)]
+        raise ConfigError(f"RCD pixel ({r},{c}) is outside the {height} x {width} range image")
+    empty = ~mask[pixels[:, 0], pixels[:, 1]]
+    if empty.any():
+        r, c = pixels[np.argmax(empty)]
+        raise ConfigError(f"RCD pixel ({r},{c}) holds no return; pick a pixel with a return (see range/mask)")
+    return pixels
+
+
+def resolve_overlay(content: ViewContent, overlay: RcdOverlay | None) -> RcdOverlay | None:
+    """The overlay with its pixels chosen and checked (before any recording is opened)."""
+    if overlay is None or content.tensor is None or content.mask is None:
+        return overlay
+    return replace(overlay, pixels=choose_rcd_pixels(content.tensor, content.mask, overlay))
+
+
 def log_rcd(
     rec: rr.RecordingStream,
     tensor: np.ndarray,
@@ -326,18 +358,10 @@ def log_rcd(
     In 3D (``world/rcd``) each grid is drawn where its rays meet the sphere of
     the centre pixel's range: a patch of about (k - 1) lambda metres at any range.
     """
-    height, width = mask.shape
-    pixels = rcd.default_pixels(tensor[CHANNEL_INDEX["range"]], mask, overlay.count) if overlay.pixels is None else np.asarray(overlay.pixels).reshape(-1, 2)
+    width = mask.shape[1]
+    pixels = choose_rcd_pixels(tensor, mask, overlay)
     if len(pixels) == 0:
         return np.zeros((0, overlay.kernel_size**2, 2))
-    outside = (pixels[:, 0] < 0) | (pixels[:, 0] >= height) | (pixels[:, 1] < 0) | (pixels[:, 1] >= width)
-    if outside.any():
-        r, c = pixels[np.argmax(outside)]
-        raise ConfigError(f"RCD pixel ({r},{c}) is outside the {height} x {width} range image")
-    empty = ~mask[pixels[:, 0], pixels[:, 1]]
-    if empty.any():
-        r, c = pixels[np.argmax(empty)]
-        raise ConfigError(f"RCD pixel ({r},{c}) holds no return; pick a pixel with a return (see range/mask)")
     if intrinsics is not None:
         vertical = rcd.vertical_resolution(intrinsics.inclination)
     else:

@@ -207,7 +207,7 @@ def test_rcd_pixels_option_and_bad_pixels(tmp_path):
     result = runner.invoke(app, [*base, "--save", str(tmp_path / "x.rrd"), "--rcd-pixels", f"{empty_r},{empty_c}"])
     assert result.exit_code == 2
     assert "holds no return" in result.output
-    assert not (tmp_path / "x.rrd").exists()
+    assert not (tmp_path / "x.rrd").exists() and not list(tmp_path.glob("*.partial"))
     result = runner.invoke(app, [*base, "--save", str(tmp_path / "x.rrd"), "--rcd-pixels", "5000,3"])
     assert result.exit_code == 2 and "outside" in result.output
 
@@ -261,3 +261,29 @@ def test_view_of_waymo_segment(waymo_dir, tmp_path):
     labels = data["/world/boxes"]["Boxes3D:labels"]
     assert len(labels) == len(data["/world/boxes"]["Boxes3D:centers"]) > 0
     assert set(labels) <= {"Vehicle", "Pedestrian", "Sign", "Cyclist", "Unknown"}
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_connect_to_a_running_viewer_and_to_none():
+    import rerun as rr
+
+    port = free_port()
+    server = rr.RecordingStream("rangekit-test-viewer")  # stands in for `rerun`: a gRPC proxy that buffers what it gets
+    server.serve_grpc(grpc_port=port)
+    base = ["view", "frame", str(FIXTURE_KITTI), "--intrinsics", str(FIXTURE_INTRINSICS)]
+    result = CliRunner().invoke(app, [*base, "--connect", f"127.0.0.1:{port}"])
+    assert result.exit_code == 0, result.output
+    server.disconnect()
+
+    closed = free_port()
+    result = CliRunner().invoke(app, [*base, "--connect", f"127.0.0.1:{closed}"])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2, result.output
+    assert f"rerun+http://127.0.0.1:{closed}/proxy" in text and "--save FILE.rrd" in text
