@@ -29,7 +29,6 @@ from .sample import Sample
 
 _X, _Y, _AZ = CHANNEL_INDEX["x"], CHANNEL_INDEX["y"], CHANNEL_INDEX["azimuth"]
 _CHANNEL_IMAGES = (T.RANGE_IMAGE, T.LAYERS_RANGE_IMAGE)
-_BOX_PARAMS = (T.BOXES, T.TARGET_BOX)
 _PIXEL_IMAGES = (
     T.MASK,
     T.POINT_INDEX,
@@ -44,17 +43,24 @@ _UNCHANGED = (T.BOX_CLASS, T.BOX_DIFFICULTY, T.BOX_POINTS, T.BOX_PIXELS, T.TARGE
 
 
 def rotate_xy(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
-    """(x, y) rotated by ``angle`` (radians, counter-clockwise about +z), float64 maths, input dtype out."""
-    c, s = math.cos(angle), math.sin(angle)
-    x64, y64 = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    dtype = np.result_type(x, y)
-    return (c * x64 - s * y64).astype(dtype), (s * x64 + c * y64).astype(dtype)
+    """(x, y) float32 rotated by ``angle`` (radians, counter-clockwise about +z).
+
+    float32 maths in a fixed order (x c - y s, x s + y c), so rotating points
+    and rotating an image's x, y channels give the same bits.
+    """
+    c, s = np.float32(math.cos(angle)), np.float32(math.sin(angle))
+    x, y = np.asarray(x, dtype=np.float32), np.asarray(y, dtype=np.float32)
+    new_x = x * c
+    new_x -= y * s
+    new_y = x * s
+    new_y += y * c
+    return new_x, new_y
 
 
 def rotate_points(points: np.ndarray, angle: float) -> np.ndarray:
-    """A copy of (N, >=3) ``points`` rotated about +z by ``angle`` radians (x, y columns 0 and 1)."""
-    out = np.array(points, copy=True)
-    out[:, 0], out[:, 1] = rotate_xy(points[:, 0], points[:, 1], angle)
+    """A float32 copy of (N, >=3) ``points`` rotated about +z by ``angle`` radians (x, y = columns 0, 1)."""
+    out = np.array(points, dtype=np.float32, copy=True)
+    out[:, 0], out[:, 1] = rotate_xy(out[:, 0], out[:, 1], angle)
     return out
 
 
@@ -76,12 +82,11 @@ def _geometry(sample: Sample) -> tuple[int, int, int]:
         offset = int(sample.meta.get("column_offset", 0))
     except (KeyError, TypeError, ValueError):
         raise ConfigError("augment: the sample's meta needs full_width (and column_offset); build it with targets.build_sample") from None
-    width = sample[T.MASK].shape[-1]
-    return full_width, offset, width
+    return full_width, offset, sample[T.MASK].shape[-1]
 
 
 def _check_names(sample: Sample) -> None:
-    known = (*_CHANNEL_IMAGES, *_BOX_PARAMS, *_PIXEL_IMAGES, *_UNCHANGED, T.TARGET_LEFT_SAME, T.TARGET_BOX_RELATIVE)
+    known = (*_CHANNEL_IMAGES, *_PIXEL_IMAGES, *_UNCHANGED, T.BOXES, T.TARGET_BOX, T.TARGET_LEFT_SAME, T.TARGET_BOX_RELATIVE)
     unknown = [k for k in sample.tensors if k not in known and not k.startswith(T.FIELD_PREFIX)]
     if unknown:
         raise ConfigError(f"augment: no rule to transform tensor(s) {', '.join(sorted(unknown))}")
@@ -97,56 +102,9 @@ def _new_meta(sample: Sample, offset: int, width: int, full_width: int, step: di
     return meta
 
 
-def _negate(values: np.ndarray) -> np.ndarray:
-    """-values, with 0 staying +0 (empty pixels keep the bytes of an assembled image)."""
-    return np.subtract(values.dtype.type(0), values)
-
-
 def flip(sample: Sample) -> Sample:
-    """The sample mirrored about the sensor's x-z plane (y -> -y, azimuth and heading negated)."""
-    _check_names(sample)
-    full_width, offset, width = _geometry(sample)
-    out: dict[str, np.ndarray] = {}
-    for name, value in sample.tensors.items():
-        if name in _CHANNEL_IMAGES:
-            value = value[..., ::-1].copy()
-            value[..., _Y, :, :] = _negate(value[..., _Y, :, :])
-            value[..., _AZ, :, :] = _negate(value[..., _AZ, :, :])
-        elif name == T.BOXES:
-            value = value.copy()
-            value[:, 1] = _negate(value[:, 1])
-            value[:, 6] = T.wrap_angle(_negate(value[:, 6]))
-        elif name == T.TARGET_BOX:
-            value = value[..., ::-1].copy()
-            value[1] = _negate(value[1])
-            value[6] = T.wrap_angle(_negate(value[6]))
-        elif name == T.TARGET_BOX_RELATIVE:
-            value = value[..., ::-1].copy()
-            value[1] = _negate(value[1])
-            value[6] = T.wrap_angle(_negate(value[6]))
-        elif name == T.TARGET_LEFT_SAME:
-            value = _flip_left_same(value, wraps=width == full_width)
-        elif name in _PIXEL_IMAGES or name.startswith(T.FIELD_PREFIX):
-            value = value[..., ::-1].copy()
-        out[name] = value
-    new_offset = 0 if width == full_width else (full_width - offset - width) % full_width
-    return Sample(out, _new_meta(sample, new_offset, width, full_width, {"flip": True}))
-
-
-def _flip_left_same(left: np.ndarray, wraps: bool) -> np.ndarray:
-    """left_same after a flip: the old right neighbour becomes the left one."""
-    out = np.empty_like(left)
-    out[:, 1:] = left[:, :0:-1]
-    out[:, 0] = left[:, 0] if wraps else T.NEIGHBOUR_EMPTY
-    return out
-
-
-def _roll(value: np.ndarray, k: int) -> np.ndarray:
-    """``np.roll(value, k, axis=-1)`` for 0 < k < W, as two block copies."""
-    out = np.empty_like(value)
-    out[..., k:] = value[..., :-k]
-    out[..., :k] = value[..., -k:]
-    return out
+    """The sample mirrored about the sensor's x-z plane (y -> -y; azimuths and headings negated)."""
+    return transform(sample, flip=True, columns=0)
 
 
 def shift(sample: Sample, columns: int) -> Sample:
@@ -157,48 +115,118 @@ def shift(sample: Sample, columns: int) -> Sample:
     azimuth, box centres and headings rotate; range, inclination and the
     box-relative targets are rotation invariant and stay as they are.
     """
+    return transform(sample, flip=False, columns=columns)
+
+
+def transform(sample: Sample, flip: bool, columns: int) -> Sample:
+    """``shift(flip(sample), columns)`` (or just the shift) in one pass over the tensors."""
     _check_names(sample)
     full_width, offset, width = _geometry(sample)
     k = int(columns) % full_width
-    if k == 0:
-        return Sample(dict(sample.tensors), _new_meta(sample, offset, width, full_width, {"shift": 0}))
+    full = width == full_width
+    roll = k if full else 0
+    step: dict[str, Any] = {"flip": True} if flip else {}
+    if k or not flip:
+        step["shift"] = k
+    if flip:
+        offset = 0 if full else (full_width - offset - width) % full_width
+    if not full:
+        offset = (offset + k) % full_width
+    if not flip and k == 0:
+        return Sample(dict(sample.tensors), _new_meta(sample, offset, width, full_width, step))
     angle = shift_angle(k, full_width)
-    roll = width == full_width
-    mask = sample[T.MASK]
+    owned = None
     out: dict[str, np.ndarray] = {}
     for name, value in sample.tensors.items():
-        if name in _CHANNEL_IMAGES:
-            value = _rotate_channels(value, angle, mask if name == T.RANGE_IMAGE else sample[T.LAYERS_MASK])
-            value = _roll(value, k) if roll else value
+        if name in _UNCHANGED:
+            out[name] = value
         elif name == T.BOXES:
-            value = _rotate_boxes(value.T, angle, None).T.copy()
-        elif name == T.TARGET_BOX:
-            value = _rotate_boxes(value, angle, sample[T.TARGET_INSTANCE] >= 0)
-            value = _roll(value, k) if roll else value
-        elif roll and (name in _PIXEL_IMAGES or name in (T.TARGET_LEFT_SAME, T.TARGET_BOX_RELATIVE) or name.startswith(T.FIELD_PREFIX)):
-            value = _roll(value, k)
-        out[name] = value
-    new_offset = 0 if roll else (offset + k) % full_width
-    return Sample(out, _new_meta(sample, new_offset, width, full_width, {"shift": k}))
+            out[name] = _move_boxes(value.T.copy(), flip, angle).T.copy()
+        elif name == T.TARGET_LEFT_SAME:
+            out[name] = _permute_left_same(value, flip, roll, full)
+        elif not flip and roll == 0 and name not in (*_CHANNEL_IMAGES, T.TARGET_BOX):
+            out[name] = value  # a crop's window moves: its pixels stay
+        else:
+            moved = _permute_columns(value, flip, roll)
+            if name in _CHANNEL_IMAGES:
+                mask = _permute_columns(sample[T.MASK if name == T.RANGE_IMAGE else T.LAYERS_MASK], flip, roll)
+                _move_channels(moved, flip, angle, mask)
+            elif name == T.TARGET_BOX:
+                if owned is None:
+                    owned = np.flatnonzero(_permute_columns(sample[T.TARGET_INSTANCE], flip, roll) >= 0)
+                flat = moved.reshape(7, -1)
+                flat[:, owned] = _move_boxes(flat[:, owned], flip, angle)
+            elif name == T.TARGET_BOX_RELATIVE and flip:
+                _negate_into(moved[1])
+                _negate_heading(moved[6])
+            out[name] = moved
+    return Sample(out, _new_meta(sample, offset, width, full_width, step))
 
 
-def _rotate_channels(image: np.ndarray, angle: float, mask: np.ndarray) -> np.ndarray:
-    """A copy of a (..., 8, H, W) channel image with x, y and azimuth rotated; empty pixels stay 0."""
-    out = image.copy()
-    x, y = image[..., _X, :, :], image[..., _Y, :, :]
-    out[..., _X, :, :], out[..., _Y, :, :] = rotate_xy(x, y, angle)
-    azimuth = T.wrap_angle(image[..., _AZ, :, :].astype(np.float64) + angle).astype(np.float32)
-    out[..., _AZ, :, :] = np.where(mask, azimuth, np.float32(0))
+def _permute_columns(value: np.ndarray, flip: bool, roll: int) -> np.ndarray:
+    """A copy of ``value`` with its last axis reversed (``flip``) and then rolled by ``roll``, in block copies."""
+    source = value[..., ::-1] if flip else value
+    out = np.empty_like(value)
+    if roll == 0:
+        np.copyto(out, source)
+    else:
+        out[..., roll:] = source[..., :-roll]
+        out[..., :roll] = source[..., -roll:]
     return out
 
 
-def _rotate_boxes(params: np.ndarray, angle: float, owned: np.ndarray | None) -> np.ndarray:
-    """A copy of (7, ...) box parameters rotated about +z; where ``owned`` is False they stay 0."""
-    out = params.copy()
-    out[0], out[1] = rotate_xy(params[0], params[1], angle)
-    heading = T.wrap_angle(params[6].astype(np.float64) + angle).astype(params.dtype)
-    out[6] = heading if owned is None else np.where(owned, heading, params.dtype.type(0))
-    return out
+def _permute_left_same(left: np.ndarray, flip: bool, roll: int, full: bool) -> np.ndarray:
+    """left_same moved with the pixels; after a flip the old right neighbour is the new left one."""
+    if flip:
+        mirrored = np.empty_like(left)
+        mirrored[:, 1:] = left[:, :0:-1]
+        mirrored[:, 0] = left[:, 0] if full else T.NEIGHBOUR_EMPTY
+        left = mirrored
+    return _permute_columns(left, False, roll) if roll else left
+
+
+def _negate_into(values: np.ndarray) -> None:
+    """values = -values in place, with 0 staying +0 (empty pixels keep the bytes of an assembled image)."""
+    np.subtract(values.dtype.type(0), values, out=values)
+
+
+def _negate_heading(heading: np.ndarray) -> None:
+    """Negate float32 headings in [-pi, pi] in place, keeping them in [-pi, pi)."""
+    _negate_into(heading)
+    pi = np.float32(math.pi)
+    np.subtract(heading, np.float32(TWO_PI), out=heading, where=heading >= pi)
+
+
+def _wrap_into(angle: np.ndarray) -> None:
+    """Wrap float32 angles within one turn of [-pi, pi) into it, in place."""
+    pi = np.float32(math.pi)
+    np.subtract(angle, np.float32(TWO_PI), out=angle, where=angle >= pi)
+    np.add(angle, np.float32(TWO_PI), out=angle, where=angle < -pi)
+
+
+def _move_channels(image: np.ndarray, flip: bool, angle: float, mask: np.ndarray) -> None:
+    """Mirror and / or rotate the y, x and azimuth channels of a (..., 8, H, W) image in place."""
+    x, y, azimuth = image[..., _X, :, :], image[..., _Y, :, :], image[..., _AZ, :, :]
+    if flip:
+        _negate_into(y)
+        _negate_into(azimuth)
+    if angle:
+        x[...], y[...] = rotate_xy(x, y, angle)
+        azimuth += np.float32(angle)
+        _wrap_into(azimuth)
+        azimuth[~mask] = 0.0
+
+
+def _move_boxes(params: np.ndarray, flip: bool, angle: float) -> np.ndarray:
+    """(7, K) float32 box parameters mirrored and / or rotated about +z (in place; returned)."""
+    if flip:
+        _negate_into(params[1])
+        _negate_heading(params[6])
+    if angle:
+        params[0], params[1] = rotate_xy(params[0], params[1], angle)
+        params[6] += np.float32(angle)
+        _wrap_into(params[6])
+    return params
 
 
 @dataclass
@@ -242,6 +270,6 @@ class AugmentPolicy:
 
     def __call__(self, sample: Sample, index: int | None = None) -> Sample:
         flipped, columns = self.draw(int(sample.meta["full_width"]), index)
-        if flipped:
-            sample = flip(sample)
-        return shift(sample, columns) if columns % int(sample.meta["full_width"]) else sample
+        if not flipped and columns % int(sample.meta["full_width"]) == 0:
+            return sample
+        return transform(sample, flip=flipped, columns=columns)

@@ -176,3 +176,14 @@ def test_unknown_tensors_and_missing_geometry_are_errors(scene):
         A.flip(odd)
     with pytest.raises(ConfigError, match="full_width"):
         A.shift(Sample(sample.tensors, {}), 3)
+
+
+@pytest.mark.parametrize("fov", [None, "front90"])
+def test_one_pass_transform_equals_flip_then_shift(scene, fov):
+    spec, scan, boxes = scene
+    sample = make_sample(spec, scan.points, boxes, fov)
+    once = A.transform(sample, flip=True, columns=123)
+    twice = A.shift(A.flip(sample), 123)
+    assert_samples_equal(once, twice, exact_floats=True)
+    assert once.meta["augment"] == [{"flip": True, "shift": 123}]
+    assert_targets_recompute(once)
