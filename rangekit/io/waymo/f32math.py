@@ -48,33 +48,59 @@ _SIN_POLY = (
     F32(-0.1666666203982298255503735617821803316473960876464843750000000000),
 )
 _SIGN = np.int32(-(2**31))
+_MAGIC_BITS = int(_ROUND_MAGIC.view(np.int32))  # octant bits of a zero quarter-turn count
 
 
 def sincos(angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(sin, cos) of float32 radians as TensorFlow's CPU kernels compute them.
 
     Valid for |angle| < 18838 rad (beyond, Eigen switches to a slower exact
-    reduction; range-image angles never get there).
+    reduction; range-image angles never get there). Arrays whose angles all
+    fall in one quadrant (the usual case for a sweep's pose angles) take a
+    shorter path with the same results.
     """
     x = np.asarray(angle, dtype=F32)
-    if x.size and float(np.max(np.abs(x))) >= 18838.0:
-        raise ValueError("sincos: |angle| >= 18838 rad is outside the emulated range")
     ax = np.abs(x)
-    shifted = ax * _TWO_OVER_PI + _ROUND_MAGIC
+    if x.size == 0:
+        return x.copy(), x.copy()
+    if float(ax.max()) >= 18838.0:
+        raise ValueError("sincos: |angle| >= 18838 rad is outside the emulated range")
+    shifted = ax * _TWO_OVER_PI
+    shifted += _ROUND_MAGIC
     octant = shifted.view(np.int32)  # low mantissa bits hold round(ax * 2/pi)
-    quarter_turns = shifted - _ROUND_MAGIC
-    r = ax
-    for part in _PIO2_PARTS:
-        r = r + quarter_turns * part
+    lo, hi = int(octant.min()), int(octant.max())
+    if hi == lo == _MAGIC_BITS:
+        r = ax  # nearest quarter turn is 0: the reduction subtracts nothing
+    else:
+        quarter_turns = shifted - _ROUND_MAGIC
+        r = ax + quarter_turns * _PIO2_PARTS[0]
+        for part in _PIO2_PARTS[1:]:
+            r += quarter_turns * part
     r2 = r * r
-    cos_poly = _COS_POLY[0] * r2 + _COS_POLY[1]
+    cos_poly = r2 * _COS_POLY[0]
+    cos_poly += _COS_POLY[1]
     for c in _COS_POLY[2:]:
-        cos_poly = cos_poly * r2 + c
-    sin_poly = _SIN_POLY[0] * r2 + _SIN_POLY[1]
-    sin_poly = sin_poly * r2 + _SIN_POLY[2]
-    sin_poly = (sin_poly * r2) * r + r
+        cos_poly *= r2
+        cos_poly += c
+    sin_poly = r2 * _SIN_POLY[0]
+    sin_poly += _SIN_POLY[1]
+    sin_poly *= r2
+    sin_poly += _SIN_POLY[2]
+    sin_poly *= r2
+    sin_poly *= r
+    sin_poly += r
+    sign_of_x = x.view(np.int32) & _SIGN
+    if hi == lo:  # one quadrant: scalar selection and signs
+        even = (lo & 1) == 0
+        sin, cos = (sin_poly, cos_poly) if even else (cos_poly, sin_poly)
+        sin_bits = sin.view(np.int32) ^ sign_of_x
+        if (lo >> 1) & 1:
+            sin_bits ^= _SIGN
+        if ((lo + 1) >> 1) & 1:
+            cos = -cos
+        return sin_bits.view(F32), cos
     even = (octant & 1) == 0
-    sin_sign = (x.view(np.int32) ^ (octant << 30)) & _SIGN
+    sin_sign = ((octant << 30) & _SIGN) ^ sign_of_x
     cos_sign = ((octant + 1) << 30) & _SIGN
     sin = (np.where(even, sin_poly, cos_poly).view(np.int32) ^ sin_sign).view(F32)
     cos = (np.where(even, cos_poly, sin_poly).view(np.int32) ^ cos_sign).view(F32)
@@ -86,13 +112,23 @@ def fma(a, b, c) -> np.ndarray:
     return (np.multiply(a, b, dtype=F64) + c).astype(F32)
 
 
-def dot3(a0, a1, a2, b0, b1, b2) -> np.ndarray:
-    """float32 ``a0*b0 + a1*b1 + a2*b2`` as TensorFlow's matmul kernels round it (FMA chain)."""
-    acc = np.multiply(a0, b0, dtype=F32)
-    acc = np.multiply(a1, b1, dtype=F64) + acc
-    acc = acc.astype(F32)
-    acc = np.multiply(a2, b2, dtype=F64) + acc
-    return acc.astype(F32)
+def dot3_f64(a0, a1, a2, b0, b1, b2, out: np.ndarray | None = None, work: np.ndarray | None = None) -> np.ndarray:
+    """float32 ``a0*b0 + a1*b1 + a2*b2`` rounded as TensorFlow's matmul kernels round it.
+
+    That is an FMA chain ``c = a0*b0; c = fma(a1, b1, c); c = fma(a2, b2, c)``.
+    The ``a`` are float32 values (scalars or arrays), the ``b`` float32 values
+    held in float64 arrays, so that every product is exact. ``out`` (float32)
+    and ``work`` (float64), shaped like the result, avoid allocations.
+    """
+    work = np.multiply(b0, a0, out=work)
+    if out is None:
+        out = np.empty(work.shape, dtype=F32)
+    np.copyto(out, work, casting="same_kind")
+    for a, b in ((a1, b1), (a2, b2)):
+        np.multiply(b, a, out=work)
+        work += out
+        np.copyto(out, work, casting="same_kind")
+    return out
 
 
 def inverse(matrix: np.ndarray) -> np.ndarray:

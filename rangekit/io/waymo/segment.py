@@ -1,8 +1,9 @@
 """WaymoSegment: one WOD ``.tfrecord`` segment as a sequence of decoded frames."""
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -113,94 +114,156 @@ def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:
     )
 
 
-@dataclass
-class _RawImages:
-    """Inflated arrays of one frame: range images [H, W, 4] and the TOP pixel pose [H, W, 6]."""
+def inflate_laser(
+    record: FrameRecord, name: str, returns: Sequence[int]
+) -> tuple[dict[int, np.ndarray], "PixelPoses | None"]:
+    """Inflate and shape-check one laser's range images [H, W, 4] (and the TOP pixel pose)."""
+    if name not in record.lasers:
+        raise FrameDecodeError(f"frame has no {name} laser (has: {', '.join(record.lasers)})")
+    if name not in record.calibrations:
+        raise FrameDecodeError(f"context has no calibration for the {name} laser")
+    laser = record.lasers[name]
+    calibration = record.calibrations[name]
+    images: dict[int, np.ndarray] = {}
+    for ret in returns:
+        if ret not in laser.range_images:
+            raise FrameDecodeError(f"{name} laser has no return {ret} range image")
+        image = inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image")
+        if calibration.beam_inclinations is not None and len(calibration.beam_inclinations) != image.shape[0]:
+            raise FrameDecodeError(
+                f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
+                f"{len(calibration.beam_inclinations)} beam inclinations"
+            )
+        first = next(iter(images.values()), None)
+        if first is not None and image.shape != first.shape:
+            raise FrameDecodeError(f"{name} return {ret} range image is {image.shape[:2]}, return 1 is {first.shape[:2]}")
+        images[ret] = image
+    pixel_pose = None
+    if name == "TOP" and images:
+        if laser.pixel_pose is None:
+            raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
+        pose = inflate_matrix(laser.pixel_pose, 6, "TOP range image pose")
+        shape = next(iter(images.values())).shape
+        if pose.shape[:2] != shape[:2]:
+            raise FrameDecodeError(f"TOP pixel pose is {pose.shape[:2]}, its range image is {shape[:2]}")
+        pixel_pose = PixelPoses(pose)
+    return images, pixel_pose
 
-    images: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
-    pixel_pose: np.ndarray | None = None
 
-
-def inflate_frame(record: FrameRecord, lasers: Sequence[str], returns: Sequence[int]) -> _RawImages:
-    """Inflate and shape-check the range images (and TOP pixel pose) of ``record``."""
-    raw = _RawImages()
-    for name in lasers:
-        if name not in record.lasers:
-            raise FrameDecodeError(f"frame has no {name} laser (has: {', '.join(record.lasers)})")
-        if name not in record.calibrations:
-            raise FrameDecodeError(f"context has no calibration for the {name} laser")
-        laser = record.lasers[name]
-        calibration = record.calibrations[name]
-        for ret in returns:
-            if ret not in laser.range_images:
-                raise FrameDecodeError(f"{name} laser has no return {ret} range image")
-            image = inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image")
-            expected = raw.images[(name, 1)].shape if (name, 1) in raw.images else None
-            if expected is not None and image.shape != expected:
-                raise FrameDecodeError(f"{name} return {ret} range image is {image.shape[:2]}, return 1 is {expected[:2]}")
-            if calibration.beam_inclinations is not None and len(calibration.beam_inclinations) != image.shape[0]:
-                raise FrameDecodeError(
-                    f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
-                    f"{len(calibration.beam_inclinations)} beam inclinations"
-                )
-            raw.images[(name, ret)] = image
-        if name == "TOP":
-            if laser.pixel_pose is None:
-                raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
-            pose = inflate_matrix(laser.pixel_pose, 6, "TOP range image pose")
-            shape = next(raw.images[(name, r)].shape for r in returns) if returns else None
-            if shape is not None and pose.shape[:2] != shape[:2]:
-                raise FrameDecodeError(f"TOP pixel pose is {pose.shape[:2]}, its range image is {shape[:2]}")
-            raw.pixel_pose = pose
-    return raw
+def laser_range_images(
+    record: FrameRecord, name: str, returns: Sequence[int], world_to_vehicle: np.ndarray | None
+) -> dict[tuple[str, int], RangeImage]:
+    """Decode one laser of ``record``: {(name, return): RangeImage}."""
+    images, pixel_pose = inflate_laser(record, name, returns)
+    calibration = record.calibrations[name]
+    return {(name, ret): build_range_image(image, calibration, pixel_pose, world_to_vehicle) for ret, image in images.items()}
 
 
 def build_range_image(
     image: np.ndarray,
     calibration: LaserCalibration,
-    pixel_pose: np.ndarray | None = None,
+    pixel_pose: "PixelPoses | None" = None,
     world_to_vehicle: np.ndarray | None = None,
 ) -> RangeImage:
     """``RangeImage`` from an inflated [H, W, 4] WOD range image.
 
     Pixels with range > 0 are valid (``mask``); their range, intensity,
-    elongation and x, y, z (vehicle frame) fill the tensor, zeros elsewhere.
-    The inclination and azimuth channels hold every row's and column's angle
-    (laser frame, radians) at all pixels. ``pixel_pose`` / ``world_to_vehicle``
-    (TOP only) apply the rolling-shutter correction.
+    elongation and x, y, z (vehicle frame, metres) fill the tensor, zeros
+    elsewhere. The inclination and azimuth channels hold every row's and
+    column's angle (laser frame, radians) at all pixels. ``pixel_pose`` with
+    ``world_to_vehicle`` (TOP only) applies the rolling-shutter correction.
+    Images with mostly valid pixels are computed on the whole grid, sparse
+    ones (second returns) on their valid pixels only.
     """
     height, width = image.shape[:2]
     inclinations = calibration.row_inclinations(height)
     azimuths = calibration.column_azimuths(width)
-    flat = image.reshape(-1, 4)
-    ranges_all = flat[:, 0]
-    index = np.flatnonzero(ranges_all > 0)
-    rows, cols = np.divmod(index, width)
-    ranges = ranges_all[index]
-    xyz = geometry.laser_frame_points(ranges, rows, cols, inclinations, azimuths)
-    if pixel_pose is not None:
-        vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
-        points = geometry.motion_compensate(vehicle, pixel_pose.reshape(-1, 6)[index], world_to_vehicle)
-    else:
-        points = geometry.to_vehicle_fast(xyz, calibration.extrinsic)
-
-    tensor = np.zeros((len(CHANNELS), height * width), dtype=np.float32)
-    tensor[0:3, index] = flat[index, 0:3].T
-    tensor[5:8, index] = points.T
-    tensor = tensor.reshape(len(CHANNELS), height, width)
+    sin_inc, cos_inc = f32math.sincos(inclinations)
+    sin_az, cos_az = f32math.sincos(azimuths)
+    ranges = geometry.scratch("ranges", (height, width), np.float32)
+    np.copyto(ranges, image[..., 0])
+    valid = ranges > 0
+    count = int(np.count_nonzero(valid))
+    tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
-    mask = np.zeros(height * width, dtype=bool)
-    mask[index] = True
-    point_index = np.full(height * width, -1, dtype=np.int32)
-    point_index[index] = np.arange(len(index), dtype=np.int32)
+    if 2 * count > height * width:  # dense: compute the whole grid, then clear the empty pixels
+        xyz = geometry.laser_frame_points(ranges, sin_inc[:, None], cos_inc[:, None], sin_az[None, :], cos_az[None, :])
+        out = (tensor[5], tensor[6], tensor[7])
+        if pixel_pose is None:
+            geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=out)
+        else:
+            vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
+            rotation, translation = pixel_pose.grid()
+            geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle, out=out)
+        invalid = np.logical_not(valid, out=geometry.scratch("invalid", valid.shape, bool))
+        np.copyto(tensor[5:8], 0.0, where=invalid)
+        for c in range(3):
+            np.copyto(tensor[c], image[..., c], where=valid)
+        point_index = np.empty((height, width), dtype=np.int32)
+        np.cumsum(valid, dtype=np.int32, out=point_index.reshape(-1))
+        point_index -= 1
+        np.copyto(point_index, -1, where=invalid)
+    else:  # sparse: valid pixels only
+        index = np.flatnonzero(valid)
+        rows, cols = np.divmod(index, width)
+        xyz = geometry.laser_frame_points(ranges.reshape(-1)[index], sin_inc[rows], cos_inc[rows], sin_az[cols], cos_az[cols])
+        if pixel_pose is None:
+            points = geometry.to_vehicle_fast(xyz, calibration.extrinsic)
+        else:
+            vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
+            rotation, translation = pixel_pose.at(index, cols)
+            points = geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle)
+        flat = tensor.reshape(len(CHANNELS), -1)
+        pixels = image.reshape(-1, 4)[index]
+        for c in range(3):
+            flat[c, index] = pixels[:, c]
+            flat[5 + c, index] = points[c]
+        point_index = np.full(height * width, -1, dtype=np.int32)
+        point_index[index] = np.arange(count, dtype=np.int32)
+        point_index = point_index.reshape(height, width)
     return RangeImage(
         tensor,
-        mask.reshape(height, width),
-        point_index.reshape(height, width),
+        valid,
+        point_index,
         fields={"no_label_zone": image[..., 3] != 0},
-        stats={"valid": int(len(index))},
+        stats={"valid": count},
     )
+
+
+class PixelPoses:
+    """The TOP lidar's per-pixel vehicle poses [H, W, 6] (roll, pitch, yaw, x, y, z).
+
+    A lidar fires all rows of a column at once, so WOD's pose images are
+    constant down each column; then rotations are computed once per column
+    and broadcast (the same numbers as per pixel, at 1/H of the cost).
+    Otherwise they are computed per pixel.
+    """
+
+    def __init__(self, image: np.ndarray):
+        self.image = image
+        self.per_column = bool((image == image[:1]).all())
+        self._column_rotations = None
+
+    def _rotations(self, table: np.ndarray) -> tuple[list[list[np.ndarray]], tuple]:
+        rotation = geometry.pose_rotations(table[..., 0], table[..., 1], table[..., 2])
+        return rotation, (table[..., 3], table[..., 4], table[..., 5])
+
+    def _columns(self):
+        if self._column_rotations is None:
+            self._column_rotations = self._rotations(np.ascontiguousarray(self.image[0]))
+        return self._column_rotations
+
+    def grid(self):
+        """Rotation entries and translations broadcasting over the (H, W) grid."""
+        return self._columns() if self.per_column else self._rotations(self.image)
+
+    def at(self, index: np.ndarray, cols: np.ndarray):
+        """Rotation entries and translations of the pixels with flat ``index`` (columns ``cols``)."""
+        if self.per_column:
+            rotation, translation = self._columns()
+            return [[entry[cols] for entry in row] for row in rotation], tuple(t[cols] for t in translation)
+        return self._rotations(self.image.reshape(-1, 6)[index])
 
 
 class WaymoSegment:
@@ -208,7 +271,10 @@ class WaymoSegment:
 
     The file is streamed: ``len()`` reads only the record headers (an offset
     index built once), ``seg[i]`` reads and decodes one record. ``lasers`` and
-    ``returns`` restrict what is decoded.
+    ``returns`` restrict what is decoded. ``workers`` threads decode a
+    frame's lasers concurrently (inflating and numpy release the GIL);
+    ``workers=1`` decodes in the calling thread. The output does not depend
+    on ``workers``.
 
     Bad records (truncated, CRC mismatch, corrupt zlib data, a range image
     whose shape does not match its calibration, a record that is not a
@@ -225,17 +291,43 @@ class WaymoSegment:
         skip_bad: bool = False,
         lasers: Sequence[str] = tuple(LASER_NAMES.values()),
         returns: Sequence[int] = RETURNS,
+        workers: int | None = None,
     ):
         self.path = Path(path)
         self.skip_bad = skip_bad
         unknown = [name for name in lasers if name not in LASER_IDS]
-        if unknown or not set(returns) <= set(RETURNS):
-            raise ValueError(f"lasers must be among {tuple(LASER_IDS)} and returns among {RETURNS}")
-        self.lasers = tuple(lasers)
-        self.returns = tuple(returns)
+        if unknown or not returns or not set(returns) <= set(RETURNS):
+            raise ValueError(f"lasers must be among {tuple(LASER_IDS)} and returns a non-empty subset of {RETURNS}")
+        # TOP first: it is the largest job, so it starts while the others queue.
+        self.lasers = tuple(sorted(dict.fromkeys(lasers), key=lambda name: LASER_IDS[name]))
+        self.returns = tuple(sorted(set(returns)))
+        self.workers = max(1, min(len(self.lasers), workers if workers is not None else (os.cpu_count() or 1)))
         self.records = TFRecordFile(self.path, stop_at_bad_framing=skip_bad)
         self.skipped: list[tuple[int, str]] = []
         self._good: list[int] | None = None
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid: int | None = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_pool"] = None
+        state["_pool_pid"] = None
+        return state
+
+    def _executor(self) -> ThreadPoolExecutor | None:
+        if self.workers == 1:
+            return None
+        if self._pool is None or self._pool_pid != os.getpid():  # threads do not survive fork
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="rangekit-waymo")
+            self._pool_pid = os.getpid()
+        return self._pool
+
+    def close(self) -> None:
+        """Stop the decoding threads and close the file."""
+        if self._pool is not None and self._pool_pid == os.getpid():
+            self._pool.shutdown()
+        self._pool = None
+        self.records.close()
 
     # -- record level --------------------------------------------------------------
     def _error(self, record: int, exc: Exception) -> InputError:
@@ -254,20 +346,18 @@ class WaymoSegment:
         """Fully decode record ``record`` (file order) into a ``WaymoFrame``."""
         try:
             parsed = parse_frame(self.records.read(record) if payload is None else payload)
-            raw = inflate_frame(parsed, self.lasers, self.returns)
-        except FrameDecodeError as exc:
-            raise self._error(record, exc) from None
-        return self._assemble(record, parsed, raw)
-
-    def _assemble(self, record: int, parsed: FrameRecord, raw: _RawImages) -> WaymoFrame:
-        world_to_vehicle = f32math.inverse(parsed.pose) if raw.pixel_pose is not None else None
-        images: dict[tuple[str, int], RangeImage] = {}
-        for (name, ret), image in raw.images.items():
-            calibration = parsed.calibrations[name]
-            if name == "TOP":
-                images[(name, ret)] = build_range_image(image, calibration, raw.pixel_pose, world_to_vehicle)
+            world_to_vehicle = f32math.inverse(parsed.pose) if "TOP" in self.lasers else None
+            pool = self._executor()
+            if pool is None:
+                parts = [laser_range_images(parsed, name, self.returns, world_to_vehicle) for name in self.lasers]
             else:
-                images[(name, ret)] = build_range_image(image, calibration)
+                futures = [
+                    pool.submit(laser_range_images, parsed, name, self.returns, world_to_vehicle) for name in self.lasers
+                ]
+                parts = [future.result() for future in futures]
+        except (FrameDecodeError, np.linalg.LinAlgError) as exc:
+            raise self._error(record, exc) from None
+        images = {key: image for part in parts for key, image in part.items()}
         return WaymoFrame(
             frame_id=f"{parsed.context_name}_{parsed.timestamp_micros}",
             range_images=images,
@@ -280,33 +370,39 @@ class WaymoSegment:
             record=record,
         )
 
-    def _check(self, record: int, payload: bytes | memoryview) -> None:
-        parsed = parse_frame(payload)
-        inflate_frame(parsed, self.lasers, self.returns)
+    def check(self, record: int, payload: bytes | memoryview | None = None) -> None:
+        """Raise ``InputError`` if record ``record`` would not decode (inflates, no geometry)."""
+        try:
+            parsed = parse_frame(self.records.read(record) if payload is None else payload)
+            for name in self.lasers:
+                inflate_laser(parsed, name, self.returns)
+        except FrameDecodeError as exc:
+            raise self._error(record, exc) from None
 
     def _good_records(self) -> list[int]:
         if self._good is None:
             if not self.skip_bad:
                 self._good = list(range(len(self.records)))
             else:
-                self._good = []
+                good = []
                 self.skipped = []
                 for record, payload in enumerate(self.records):
                     try:
                         if isinstance(payload, InputError):
                             raise payload
-                        self._check(record, payload)
-                    except (InputError, FrameDecodeError) as exc:
-                        self.skipped.append((record, self._error(record, exc).reason))
+                        self.check(record, payload)
+                    except InputError as exc:
+                        self.skipped.append((record, exc.reason))
                         continue
-                    self._good.append(record)
+                    good.append(record)
                 self._note_framing()
+                self._good = good
         return self._good
 
     def _note_framing(self) -> None:
         error = self.records.framing_error
-        if error is not None and all(r != error.record for r, _ in self.skipped):
-            self.skipped.append((len(self.records), error.reason + " (the rest of the file is unreadable)"))
+        if error is not None:
+            self.skipped.append((len(self.records), error.reason + " (the rest of the file cannot be read)"))
 
     # -- sequence protocol ------------------------------------------------------------
     def __len__(self) -> int:
