@@ -51,6 +51,8 @@ def view_frame(
     overlay = viz.RcdOverlay(pixels=pixels, nominal_width=rcd_lambda)
     if rcd_pixels is not None and len(pixels) == 0:
         overlay = None
+    if save is None and connect is None:
+        viz.require_display()
     options = ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by)
     if intrinsics is None and source_kind(source).startswith("kitti"):
         err_console.print("estimating the laser intrinsics from this frame (pass --intrinsics FILE.json to reuse an estimate)")

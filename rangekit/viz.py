@@ -26,6 +26,7 @@ source's sensor (KITTI) or vehicle (Waymo) frame in metres.
 from __future__ import annotations
 
 import os
+import sys
 import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -134,10 +135,21 @@ def save_recording(content: ViewContent, path: str | Path, overlay: RcdOverlay |
     return path
 
 
+def require_display() -> None:
+    """Raise a ``ConfigError`` saying what to do when a local viewer cannot open a window (Linux without X / Wayland)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ConfigError(
+            "no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are unset); pass --save FILE.rrd "
+            "to write a recording and open it where there is a display with `rerun FILE.rrd`, or --connect HOST:PORT"
+        )
+
+
 def show_recording(
     content: ViewContent, overlay: RcdOverlay | None = None, connect: str | None = None, timeout_s: float = 20.0
 ) -> None:
     """Send ``content`` to a running viewer at ``connect`` (HOST:PORT or URL), or spawn a local Rerun viewer."""
+    if not connect:
+        require_display()
     overlay = resolve_overlay(content, overlay)
     rec = new_recording(content.title or "view")
     where = f"the Rerun viewer at {connect_url(connect)}" if connect else "a local Rerun viewer"

@@ -1,6 +1,8 @@
 """The command line as a new user meets it: help for every command, clear errors for bad paths."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import typer
 from typer.testing import CliRunner
@@ -116,3 +118,12 @@ def test_view_index_out_of_range(kitti_root, tmp_path):
     result = runner.invoke(app, ["view", "frame", str(kitti_root), "--index", "3", "--save", str(tmp_path / "x.rrd")])
     assert result.exit_code == 2
     assert "--index 3 is out of range" in result.output and "3 frames" in result.output
+
+
+def test_view_without_a_display_says_save(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    fixture = Path(__file__).resolve().parents[1] / "fixtures" / "kitti"
+    result = runner.invoke(app, ["view", "frame", str(fixture), "--intrinsics", str(fixture / "intrinsics_true.json")])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "no display" in text and "--save FILE.rrd" in text
