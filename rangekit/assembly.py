@@ -251,7 +251,17 @@ def assemble(
     main = _layer_image(channels, pix, ids, None, *geometry)
     closest = shared[shared_rank == 0]
     _scatter(main, channels, pix, ids, closest)
-    extra = [_layer_image(channels, pix, ids, shared[shared_rank == k], *geometry) for k in range(1, num_layers)]
+    # The extra layers are views of one (L, ...) block, so a Sample stacks them without a copy.
+    block = (
+        np.zeros((num_layers - 1, len(CHANNELS), height, crop_width), dtype=np.float32),
+        np.zeros((num_layers - 1, height, crop_width), dtype=bool),
+        np.full((num_layers - 1, height, crop_width), -1, dtype=np.int32),
+    )
+    extra = []
+    for k in range(1, num_layers):
+        layer = RangeImage(block[0][k - 1], block[1][k - 1], block[2][k - 1], column_offset=offset, full_width=full_width)
+        _scatter(layer, channels, pix, ids, shared[shared_rank == k])
+        extra.append(layer)
     stats = {name: int(np.count_nonzero(status == code)) for code, name in POINT_STATUS.items() if code != POINT_KEPT}
     stats.update(
         input=n,

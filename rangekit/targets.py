@@ -205,8 +205,18 @@ def _fov_edges(range_image: RangeImage) -> list[float] | None:
 
 
 def _stack(images: list[np.ndarray], like: np.ndarray, dtype) -> np.ndarray:
+    """The (L, ...) stack of ``images``: their common base array when they are its consecutive views."""
     if not images:
         return np.zeros((0, *like.shape), dtype=dtype)
+    base = images[0].base
+    if (
+        isinstance(base, np.ndarray)
+        and base.dtype == dtype
+        and base.shape == (len(images), *like.shape)
+        and base.flags.c_contiguous
+        and all(image.base is base and image.ctypes.data == base[i].ctypes.data for i, image in enumerate(images))
+    ):
+        return base
     return np.stack(images).astype(dtype, copy=False)
 
 
