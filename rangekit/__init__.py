@@ -9,6 +9,7 @@ from .conventions import CHANNELS
 from .errors import ConfigError, EstimationError, InputError, RangekitError
 from .frame import Frame
 from .io import kitti
+from .io import waymo
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
 from .convert import ConvertConfig, convert
@@ -39,4 +40,5 @@ __all__ = [
     "kitti",
     "points_in_boxes",
     "targets",
+    "waymo",
 ]

@@ -9,6 +9,7 @@ included. ``WaymoDataset`` spans a folder or list of segments.
 """
 from __future__ import annotations
 
+from .dataset import WaymoDataset, segment_paths
 from .frame import LABEL_TYPES, LASER_IDS, LASER_NAMES, FrameRecord, LaserCalibration, label_difficulty, parse_frame
 from .segment import POINT_FIELDS, RETURNS, WaymoFrame, WaymoSegment, build_range_image, frame_boxes
 from .tfrecord import TFRecordFile, masked_crc32c
@@ -22,6 +23,7 @@ __all__ = [
     "POINT_FIELDS",
     "RETURNS",
     "TFRecordFile",
+    "WaymoDataset",
     "WaymoFrame",
     "WaymoSegment",
     "build_range_image",
@@ -29,4 +31,5 @@ __all__ = [
     "label_difficulty",
     "masked_crc32c",
     "parse_frame",
+    "segment_paths",
 ]
