@@ -51,10 +51,11 @@ def view_frame(
     overlay = viz.RcdOverlay(pixels=pixels, nominal_width=rcd_lambda)
     if rcd_pixels is not None and len(pixels) == 0:
         overlay = None
+    options = ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by)
+    kind = source_kind(source)
     if save is None and connect is None:
         viz.require_display()
-    options = ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by)
-    if intrinsics is None and source_kind(source).startswith("kitti"):
+    if intrinsics is None and kind.startswith("kitti"):
         err_console.print("estimating the laser intrinsics from this frame (pass --intrinsics FILE.json to reuse an estimate)")
     content = open_view(source, index, options)
     if save is not None:
