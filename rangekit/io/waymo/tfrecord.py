@@ -40,14 +40,14 @@ class TFRecordFile:
     """
 
     def __init__(self, path: str | Path, stop_at_bad_framing: bool = False):
+        self._fd: int | None = None
+        self._pid: int | None = None
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError("file not found" if not self.path.exists() else "not a regular file", self.path)
         self.stop_at_bad_framing = stop_at_bad_framing
         self.framing_error: InputError | None = None
         self._offsets: list[tuple[int, int]] | None = None
-        self._fd: int | None = None
-        self._pid: int | None = None
 
     # -- low level -----------------------------------------------------------------
     def _descriptor(self) -> int:
