@@ -50,7 +50,8 @@ PAINTED_CHANNELS = ("intensity", "elongation")
 
 @dataclass
 class RcdOverlay:
-    """Which RCD receptive fields to draw: pixels (P, 2) (row, column), or None for a default spread.
+    """Which RCD receptive fields to draw: ``pixels`` (P, 2) (row, column), or None for ``count``
+    pixels spread across the image (:func:`rangekit.rcd.default_pixels`).
 
     ``nominal_width`` is lambda in metres; ``kernel_size`` the grid's taps per side.
     """

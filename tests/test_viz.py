@@ -287,3 +287,22 @@ def test_connect_to_a_running_viewer_and_to_none():
     text = " ".join(result.output.split())
     assert result.exit_code == 2, result.output
     assert f"rerun+http://127.0.0.1:{closed}/proxy" in text and "--save FILE.rrd" in text
+
+
+def test_range_image_without_targets(tmp_path):
+    """A bare RangeImage (no Sample) logs its channels and every stored point, main image and layers."""
+    from rangekit.assembly import assemble
+    from rangekit.viz import content_from_range_image
+
+    frame = KittiDataset(FIXTURE_KITTI)[1]
+    image = assemble(frame, LaserIntrinsics.from_json(FIXTURE_INTRINSICS), width=1024, fov="front90")
+    rrd = save_recording(content_from_range_image(image, "bare"), tmp_path / "bare.rrd", RcdOverlay(count=3))
+    data = read_rrd(rrd)
+    assert len(data["/world/points"]["Points3D:positions"]) == image.stats["layer0"] + image.stats["extra_layers"]
+    assert image_of(data["/range/range"], "DepthImage").shape == (64, 256)  # a quarter of 1024 columns
+    assert "/labels/class" not in data and "/estimator/points" not in data
+    # The crop keeps the full sweep's angular resolution: one dilation is arctan(1/r) / (2 pi / 1024).
+    taps = np.array(data["/range/rcd/taps"]["Points2D:positions"])[:64]
+    u, v = np.array(data["/range/rcd/centres"]["Points2D:positions"])[0]
+    r = float(image.range[int(v), int(u)])
+    assert taps[1, 0] - taps[0, 0] == pytest.approx(math.atan(1.0 / r) / (2 * math.pi / 1024), rel=1e-5)
