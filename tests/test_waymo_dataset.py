@@ -1,0 +1,69 @@
+"""WaymoDataset over folders and lists of segments, and its box-target samples."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import rangekit
+from rangekit import CHANNELS, InputError
+from rangekit.boxes import points_in_boxes
+from rangekit.io.waymo import WaymoDataset, WaymoSegment
+from rangekit.targets import WAYMO_CLASS_MAP
+
+
+@pytest.fixture(scope="module")
+def segment_path(waymo_dir):
+    return waymo_dir / "segment.tfrecord"
+
+
+def test_public_names():
+    assert rangekit.waymo.WaymoSegment is WaymoSegment
+    assert rangekit.waymo.WaymoDataset is WaymoDataset
+
+
+def test_folder_and_list_sources(waymo_dir, segment_path):
+    folder = WaymoDataset(waymo_dir)  # the folder also holds reference_points.npz, which is not a segment
+    assert len(folder) == 2 and folder.paths == [segment_path]
+    twice = WaymoDataset([segment_path, segment_path], lasers=("TOP",))
+    assert len(twice) == 4
+    first, third, last = twice[0], twice[2], twice[-1]
+    assert first.frame_id == third.frame_id
+    assert last.frame_id == twice[1].frame_id != first.frame_id
+    assert set(first.range_images) == {("TOP", 1), ("TOP", 2)}
+    assert np.array_equal(first.range_images[("TOP", 1)].tensor, third.range_images[("TOP", 1)].tensor)
+    with pytest.raises(IndexError):
+        twice[4]
+    assert [f.record for f in twice] == [0, 1, 0, 1]
+
+
+def test_bad_sources(tmp_path):
+    with pytest.raises(InputError, match="no .tfrecord segments"):
+        WaymoDataset(tmp_path)
+    with pytest.raises(InputError, match="no such file"):
+        WaymoDataset(tmp_path / "missing")
+
+
+def test_frames_have_images_points_and_boxes(segment_path):
+    frame = WaymoDataset([segment_path])[0]
+    assert len(frame.range_images) == 10
+    assert frame.points.shape[1] == len(frame.point_fields) and len(frame.points) > 500_000
+    assert len(frame.boxes) == 75
+    assert frame.boxes.params.shape == (75, 7)
+
+
+def test_sample_targets_come_from_the_labels(segment_path):
+    dataset = WaymoDataset([segment_path])
+    frame = dataset[0]
+    sample = dataset.sample(0)
+    image = frame.range_images[("TOP", 1)]
+    assert np.array_equal(sample["range_image"], image.tensor)
+    assert sample["layers/range_image"].shape == (1, len(CHANNELS), *image.shape)  # return 2 as the layer
+    assert sample.meta["dataset"] == "waymo" and sample.meta["frame_id"] == frame.frame_id
+    # classes: Vehicle 1, Pedestrian 2, Cyclist 3, Sign 4
+    assert np.array_equal(sample["box_class"], WAYMO_CLASS_MAP.lookup(frame.boxes.class_names))
+    assert np.array_equal(sample["box_difficulty"], frame.boxes.difficulty)
+    # each valid pixel's instance is the box holding its point
+    xyz = image.unproject()[:, [CHANNELS.index(c) for c in "xyz"]]
+    owner = points_in_boxes(xyz, frame.boxes.params)
+    assert np.array_equal(sample["target/instance"][image.mask], owner)
+    assert (owner >= 0).sum() > 1000
