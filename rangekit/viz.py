@@ -122,6 +122,8 @@ def save_recording(content: ViewContent, path: str | Path, overlay: RcdOverlay |
         raise ConfigError(f"a Rerun recording file must end in .rrd, got {path.name!r}")
     if not path.parent.is_dir():
         raise InputError("the folder for the recording does not exist", path.parent)
+    if path.is_dir():
+        raise ConfigError(f"{path} is a folder; pass a file name ending in .rrd")
     overlay = resolve_overlay(content, overlay)
     partial = path.with_name(path.name + ".partial")
     rec = new_recording(content.title or str(path))

@@ -105,6 +105,11 @@ def check_kitti_recording(rrd: Path, split: Path, index: int, overlay_pixels: in
     quats = np.array(boxes["Boxes3D:quaternions"])
     np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, rtol=1e-6)
     np.testing.assert_allclose(quats[:, :2], 0.0, atol=1e-7)  # yaw only
+    # KITTI's rotation_y (field 15) is the yaw about the camera's downward y axis, measured from
+    # the camera's x (the velodyne's -y): heading = -rotation_y - pi/2 up to the calibration's small tilt.
+    yaw = 2 * np.arctan2(quats[:, 2], quats[:, 3])
+    expected = -np.array([float(r[14]) for r in objects]) - np.pi / 2
+    assert np.all(np.abs(np.angle(np.exp(1j * (yaw - expected)))) < 0.03)
     assert len(data["/world/boxes/heading"]["Arrows3D:vectors"]) == len(objects)
 
     rng = image_of(data["/range/range"], "DepthImage")
