@@ -116,16 +116,14 @@ def dot3_f64(a0, a1, a2, b0, b1, b2, out: np.ndarray | None = None, work: np.nda
     """float32 ``a0*b0 + a1*b1 + a2*b2`` rounded as TensorFlow's matmul kernels round it.
 
     That is an FMA chain ``c = a0*b0; c = fma(a1, b1, c); c = fma(a2, b2, c)``.
-    The ``a`` are float32 values (scalars or arrays), the ``b`` float32 values
-    held in float64 arrays, so that every product is exact. ``out`` (float32)
-    and ``work`` (float64), shaped like the result, avoid allocations.
+    The ``a`` are float32 values (scalars or arrays); ``b0`` is float32,
+    ``b1`` and ``b2`` are float32 values held in float64 arrays, so that their
+    products are exact. ``out`` (float32) and ``work`` (float64), shaped like
+    the result, avoid allocations.
     """
-    work = np.multiply(b0, a0, out=work)
-    if out is None:
-        out = np.empty(work.shape, dtype=F32)
-    np.copyto(out, work, casting="same_kind")
+    out = np.multiply(b0, a0, out=out, dtype=F32)
     for a, b in ((a1, b1), (a2, b2)):
-        np.multiply(b, a, out=work)
+        work = np.multiply(b, a, out=work, dtype=F64)
         work += out
         np.copyto(out, work, casting="same_kind")
     return out

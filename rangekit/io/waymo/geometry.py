@@ -69,9 +69,9 @@ def _outputs(out: Triple | None, shape: tuple[int, ...], name: str) -> Triple:
 
 
 def _widened(values: Triple, name: str) -> list[np.ndarray]:
-    """float64 copies (exact) of float32 arrays, in scratch arrays."""
-    wide = []
-    for k, v in enumerate(values):
+    """The first array as is, the others as exact float64 copies (scratch): ``dot3_f64``'s ``b``."""
+    wide = [values[0]]
+    for k, v in enumerate(values[1:], start=1):
         w = scratch(f"{name}_{k}", v.shape, F64)
         np.copyto(w, v)
         wide.append(w)
@@ -140,16 +140,14 @@ def motion_compensate(
     """
     shape = vehicle_xyz[0].shape
     wide = _widened(vehicle_xyz, "motion_in")
-    rotation64 = [[np.asarray(entry, dtype=F64) for entry in row] for row in rotation]
+    rotation64 = [[row[0], *(np.asarray(entry, dtype=F64) for entry in row[1:])] for row in rotation]
     work = scratch("work", shape, F64)
-    world_f32 = scratch("world_f32", shape, F32)
     world = []
     for k in range(3):
-        dot3_f64(*rotation64[k], *wide, out=world_f32, work=work)
-        world_f32 += translation[k]
-        w = scratch(f"world_{k}", shape, F64)
-        np.copyto(w, world_f32)
+        w = dot3_f64(*rotation64[k], *wide, out=scratch(f"world_{k}", shape, F32), work=work)
+        w += translation[k]
         world.append(w)
+    world = _widened(tuple(world), "world")
     m = world_to_vehicle
     out = _outputs(out, shape, "compensated")
     for k in range(3):
