@@ -212,9 +212,11 @@ def _move_channels(image: np.ndarray, flip: bool, angle: float, mask: np.ndarray
         _negate_into(azimuth)
     if angle:
         x[...], y[...] = rotate_xy(x, y, angle)
+        # Assembled images hold 0 at empty pixels, Waymo's the column's angle everywhere: keep either.
+        held = mask | (azimuth != 0)
         azimuth += np.float32(angle)
         _wrap_into(azimuth)
-        azimuth[~mask] = 0.0
+        azimuth[~held] = 0.0
 
 
 def _move_boxes(params: np.ndarray, flip: bool, angle: float) -> np.ndarray:

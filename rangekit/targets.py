@@ -18,7 +18,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .boxes import Boxes, points_in_boxes
-from .conventions import CHANNEL_INDEX, TWO_PI, column_to_azimuth
+from .conventions import CHANNEL_INDEX, TWO_PI
 from .errors import ConfigError, InputError
 from .range_image import RangeImage
 from .sample import Sample
@@ -277,8 +277,9 @@ def relative_boxes(box: np.ndarray, channels: np.ndarray) -> np.ndarray:
     ``box`` (K, 7) x, y, z, l, w, h, heading; ``channels`` (8, K) the pixels'
     ``CHANNELS``. Returns (dx, dy, dz, l, w, h, dheading): the offset from the
     pixel's point to the box centre, dx / dy rotated into the frame of the
-    pixel's measured azimuth a (dx along the horizontal ray, dy to its left),
-    and heading - a wrapped to [-pi, pi).
+    pixel's azimuth channel a (an assembled image: the point's measured
+    azimuth; dx along the horizontal ray, dy to its left), and heading - a
+    wrapped to [-pi, pi).
     """
     azimuth = channels[CHANNEL_INDEX["azimuth"]].astype(np.float64)
     c, s = np.cos(azimuth), np.sin(azimuth)
@@ -319,19 +320,23 @@ def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray, full_w
     """(H, W) int32 index of the box containing each valid pixel's point, -1 for none.
 
     Same test as :func:`rangekit.boxes.points_in_boxes` on the pixels' x, y,
-    z, but each box only looks at the columns its azimuth span can reach, so
-    the work is O(pixels in the boxes' column windows), not O(pixels x boxes).
+    z, but each box only visits the columns whose points' azimuths (atan2(y,
+    x) of the x, y channels, whatever frame they are in) can fall in the box's
+    azimuth span, so the work is O(pixels in those columns), not O(pixels x
+    boxes). ``full_width`` and ``column_offset`` are not needed for the result.
     """
     height, width = mask.shape
     owner = np.full((height, width), -1, dtype=np.int32)
     if len(params) == 0 or not mask.any():
         return owner
     xyz = image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1]
-    slack = _column_slack(image[CHANNEL_INDEX["azimuth"]], mask, full_width, column_offset)
+    arcs = _column_arcs(xyz, mask)
     for m in range(len(params) - 1, -1, -1):  # reverse so the lowest index wins
-        for cols in _box_column_slices(params[m], full_width, column_offset, width, slack):
-            inside = mask[:, cols] & _inside(xyz[:, :, cols], params[m])
-            owner[:, cols][inside] = m
+        cols = _box_columns(params[m], arcs)
+        if cols is not None:
+            sub = owner[:, cols]  # a view for a slice, a copy for an index array
+            sub[mask[:, cols] & _inside(xyz[:, :, cols], params[m])] = m
+            owner[:, cols] = sub
     return owner
 
 
@@ -348,36 +353,48 @@ def _inside(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
     )
 
 
-def _column_slack(azimuth: np.ndarray, mask: np.ndarray, full_width: int, column_offset: int) -> int:
-    """Columns by which a pixel's measured azimuth may sit outside its column (azimuth offsets), plus one."""
-    centre = column_to_azimuth(np.arange(mask.shape[1]) + column_offset, full_width).astype(np.float32)
-    off = np.abs(azimuth - centre[None, :])
-    off = np.minimum(off, np.float32(TWO_PI) - off)
-    worst = float(np.max(off, where=mask, initial=0.0))
-    return int(math.ceil(worst * full_width / TWO_PI)) + 1
+_ARC_MARGIN = 1e-5
+"""Radians added to every azimuth arc: covers float32 atan2 rounding."""
 
 
-def _box_column_slices(box: np.ndarray, full_width: int, column_offset: int, width: int, slack: int) -> list[slice]:
-    """Column slices of the image that points inside ``box`` can occupy (at most two: the window may wrap)."""
+def _column_arcs(xyz: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(middle, half-width) of the arc of azimuths the valid points of each column cover (radians).
+
+    Empty columns get half-width -inf, so no box ever visits them.
+    """
+    azimuth = np.arctan2(xyz[1], xyz[0]).astype(np.float64)
+    valid = mask.any(axis=0)
+    # Reference: the column's first valid point; offsets from it wrap into [-pi, pi).
+    first = np.argmax(mask, axis=0)
+    ref = azimuth[first, np.arange(mask.shape[1])]
+    offset = wrap_angle(azimuth - ref[None, :])
+    low = np.min(offset, axis=0, where=mask, initial=0.0)
+    high = np.max(offset, axis=0, where=mask, initial=0.0)
+    middle = ref + (low + high) / 2
+    half = np.where(valid, (high - low) / 2 + _ARC_MARGIN, -np.inf)
+    return middle, half
+
+
+def _box_columns(box: np.ndarray, arcs: tuple[np.ndarray, np.ndarray]) -> slice | np.ndarray | None:
+    """The columns (a slice, or an index array) whose azimuth arcs meet the box's azimuth span; None if none."""
+    middle, half = arcs
+    width = len(middle)
     cx, cy, _, length, box_width, _, heading = (float(v) for v in box)
     c, s = math.cos(heading), math.sin(heading)
     # The sensor's axis lies inside the footprint: the box spans every azimuth.
     if abs(-c * cx - s * cy) <= length / 2 and abs(s * cx - c * cy) <= box_width / 2:
-        return [slice(0, width)]
+        return slice(0, width)
     corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64) * [length / 2, box_width / 2]
     x = cx + c * corners[:, 0] - s * corners[:, 1]
     y = cy + s * corners[:, 0] + c * corners[:, 1]
     centre = math.atan2(cy, cx)
     delta = wrap_angle(np.arctan2(y, x) - centre)
-    scale = full_width / TWO_PI
-    first = math.floor((math.pi - centre - float(delta.max())) * scale) - slack  # left edge: largest azimuth
-    count = math.floor((math.pi - centre - float(delta.min())) * scale) + slack - first + 1
-    if count >= full_width:
-        return [slice(0, width)]
-    start = (first - column_offset) % full_width
-    out = []
-    if start < width:
-        out.append(slice(start, min(start + count, width)))
-    if start + count > full_width:
-        out.append(slice(0, min(start + count - full_width, width)))
-    return out
+    box_middle = centre + (delta.max() + delta.min()) / 2
+    box_half = (delta.max() - delta.min()) / 2
+    hit = np.abs(wrap_angle(middle - box_middle)) <= half + box_half
+    cols = np.flatnonzero(hit)
+    if cols.size == 0:
+        return None
+    if cols[-1] - cols[0] + 1 == cols.size:
+        return slice(int(cols[0]), int(cols[-1]) + 1)
+    return cols

@@ -67,6 +67,26 @@ def test_boxes_behind_across_the_seam_and_around_the_sensor():
         assert set(np.unique(expected)) >= {0, 1, 2}
 
 
+def test_owners_need_only_the_xyz_channels(sim):
+    """Waymo-like images: x, y, z in a frame whose origin is 1.4 m behind the sensor, the
+    azimuth channel the column's angle in the sensor frame (as Waymo stores it)."""
+    spec, scan = sim
+    sample = build_sample(assemble(scan.points, spec.intrinsics()), Boxes.empty())
+    image = sample["range_image"].copy()
+    mask = sample["mask"]
+    image[5] = np.where(mask, image[5] + 1.4, 0.0)
+    image[4] = np.linspace(math.pi, -math.pi, image.shape[2], endpoint=False)[None, :]
+    xyz = np.moveaxis(image[5:8], 0, -1)[mask]
+    params = scan.boxes.params.astype(np.float32) + np.float32([1.4, 0, 0, 0, 0, 0, 0])
+    # On the ground 4.5 m from the sensor: azimuths 6 degrees (35 columns) apart in the two frames.
+    params = np.vstack([params, [[5.4, 2.0, -1.73, 2.0, 1.0, 0.5, 0.0]]]).astype(np.float32)
+    owners = T.pixel_owners(image, mask, params, 2048)
+    expected = np.full(mask.size, -1, dtype=np.int32)
+    expected[np.flatnonzero(mask)] = points_in_boxes(xyz, params)
+    assert np.array_equal(owners.reshape(-1), expected)
+    assert (expected >= 0).sum() > 500 and (expected == len(params) - 1).sum() > 20
+
+
 def test_instances_follow_simulator_truth(sim):
     spec, scan = sim
     # Simulated returns lie on the faces (+- range noise): labels 10 cm larger hold every object point.
