@@ -106,7 +106,8 @@ _NAMESPACES: dict[Path, dict] = {}
 def workdir_for(path: Path, factory: pytest.TempPathFactory) -> Path:
     if path not in _WORKDIRS:
         work = factory.mktemp(path.stem)
-        (work / "fixtures").symlink_to(REPO / "fixtures", target_is_directory=True)
+        for name in ("fixtures", "docs"):
+            (work / name).symlink_to(REPO / name, target_is_directory=True)
         _WORKDIRS[path] = work
         _NAMESPACES[path] = {"__name__": "__doc__"}
     return _WORKDIRS[path]
