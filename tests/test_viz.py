@@ -311,3 +311,23 @@ def test_range_image_without_targets(tmp_path):
     u, v = np.array(data["/range/rcd/centres"]["Points2D:positions"])[0]
     r = float(image.range[int(v), int(u)])
     assert taps[1, 0] - taps[0, 0] == pytest.approx(math.atan(1.0 / r) / (2 * math.pi / 1024), rel=1e-5)
+
+
+def test_view_of_a_bin_file_in_and_out_of_its_kitti_layout(tmp_path):
+    scan = FIXTURE_KITTI / "training" / "velodyne" / "000001.bin"
+    raw = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    objects = label_rows(FIXTURE_KITTI / "training" / "label_2" / "000001.txt")
+    base = ["view", "frame", "--intrinsics", str(FIXTURE_INTRINSICS), "--rcd-pixels", ""]
+    result = CliRunner().invoke(app, [*base, str(scan), "--save", str(tmp_path / "in.rrd")])
+    assert result.exit_code == 0, result.output
+    data = read_rrd(tmp_path / "in.rrd")
+    assert len(data["/world/points"]["Points3D:positions"]) == len(raw)
+    assert data["/world/boxes"]["Boxes3D:labels"] == [r[0] for r in objects]  # labels found beside the scan
+
+    alone = tmp_path / "scan.bin"
+    alone.write_bytes(scan.read_bytes())
+    result = CliRunner().invoke(app, [*base, str(alone), "--save", str(tmp_path / "alone.rrd")])
+    assert result.exit_code == 0, result.output
+    data = read_rrd(tmp_path / "alone.rrd")
+    assert len(data["/world/points"]["Points3D:positions"]) == len(raw)
+    assert data["/world/boxes"]["Boxes3D:labels"] == []
