@@ -127,11 +127,10 @@ def hough_estimate(
     cfg = config or HoughConfig()
     if num_lasers is not None and not 1 <= int(num_lasers) <= cfg.max_lasers:
         raise ConfigError(f"num_lasers must be between 1 and {cfg.max_lasers}, got {num_lasers}")
-    xyz, num_frames = _gather(clouds)
-    xyz = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
-    d = np.hypot(xyz[:, 0], xyz[:, 1])
-    near = d >= cfg.min_distance
-    xyz, d = xyz[near], d[near]
+    frames = [_prepare(xyz, cfg) for xyz in _gather(clouds)]
+    xyz = np.concatenate([f[0] for f in frames])
+    d = np.concatenate([f[1] for f in frames])
+    frame = np.concatenate([np.full(len(f[1]), i, dtype=np.int64) for i, f in enumerate(frames)])
     z = xyz[:, 2]
     if len(z) < cfg.min_points:
         raise EstimationError(
@@ -140,19 +139,45 @@ def hough_estimate(
         )
     _require_volume(xyz)
 
-    stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
-    acc = accumulate(d[::stride], z[::stride], cfg)
-    lines, _ = _extract(d[::stride], z[::stride], acc, cfg)
-    fit = _KLines(d, z, cfg)
-    lines = fit.run(lines)
+    # Each frame finds its own lasers (a laser seen only as a ground ring is one tight cluster of points
+    # per frame, and a line through rings of two frames would be a ghost); all frames then refine together.
+    found = [_frame_lines(f_xyz[:, 2], f_d, cfg) for f_xyz, f_d in frames if len(f_d) >= cfg.min_points]
+    if not found:
+        raise EstimationError(f"no frame has the {cfg.min_points} points one frame needs")
+    if len(found) == 1:
+        lines, acc, fit = found[0]
+    else:
+        stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
+        acc = accumulate(d[::stride], z[::stride], cfg)
+        fit = _KLines(d, z, cfg, reach=len(found) + 2)
+        lines = fit.run(np.vstack([f[0] for f in found]), first=False)
     lines = _choose(fit, lines, num_lasers, cfg)
-    intrinsics = _finish(xyz, d, z, lines, acc, fit, num_frames, cfg)
+    acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
+    intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg)
     return HoughResult(intrinsics, acc)
 
 
+def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, HoughAccumulator, "_KLines"]:
+    """One frame's lasers: greedy Hough extraction on a subsample, refined on all its points."""
+    stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
+    acc = accumulate(d[::stride], z[::stride], cfg)
+    lines, _ = _extract(d[::stride], z[::stride], acc, cfg)
+    lines = _KLines(d[::stride], z[::stride], cfg, exhaustive=True).run(lines)
+    fit = _KLines(d, z, cfg)
+    return fit.run(lines, first=False), acc, fit
+
+
+def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
+    """One frame in canonical (lexicographic) order, without the returns nearer than ``min_distance``."""
+    xyz = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
+    d = np.hypot(xyz[:, 0], xyz[:, 1])
+    near = d >= cfg.min_distance
+    return xyz[near], d[near]
+
+
 # --------------------------------------------------------------------- input
-def _gather(clouds) -> tuple[np.ndarray, int]:
-    """Stack the xyz of one or several (N, >=3) clouds as float64, rejecting malformed ones."""
+def _gather(clouds) -> list[np.ndarray]:
+    """The xyz (float64) of one or several (N, >=3) clouds, rejecting malformed ones."""
     if isinstance(clouds, np.ndarray) or not isinstance(clouds, (list, tuple)):
         clouds = [clouds]
     if not clouds:
@@ -174,7 +199,7 @@ def _gather(clouds) -> tuple[np.ndarray, int]:
                 record=where,
             )
         parts.append(xyz)
-    return np.concatenate(parts), len(parts)
+    return parts
 
 
 def _require_volume(xyz: np.ndarray) -> None:
@@ -299,6 +324,8 @@ def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.nd
             line = np.array([zz.mean() - slope * dm, slope])
         else:
             line = np.array([zz.mean() - line[1] * dm, line[1]])
+        if not cfg.height_range[0] <= line[0] <= cfg.height_range[1]:
+            return None, take  # drifted off the lasers' heights: a flat surface (the ground), not a laser
         e = z - line[0] - d * line[1]
         sigma = 1.4826 * float(np.median(np.abs(e[take])))
         take = alive & (np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * d, gate))
@@ -307,23 +334,46 @@ def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.nd
 
 # --------------------------------------------------------------- refinement
 class _KLines:
-    """Alternating assignment / gated least-squares refit of lines z = h + d t to all points."""
+    """Alternating assignment / gated least-squares refit of lines z = h + d t to points (d, z).
 
-    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig):
-        self.d, self.z, self.cfg = d, z, cfg
+    ``exhaustive`` compares every point with every line, so that points
+    within the gate of two lines can be left out of both fits: such a point
+    cannot tell the lines apart, and a ghost line through a laser's compact
+    ground ring and a few points of another laser would otherwise hold on
+    to both. Without it, a lookup table finds each point's nearest line
+    (fast, for all points once the lines are right).
+    """
+
+    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig, reach: int = 3, exhaustive: bool = False):
+        self.d, self.z, self.cfg, self.reach, self.exhaustive = d, z, cfg, reach, exhaustive
         with np.errstate(divide="ignore"):
             self.inv_d = 1.0 / d
         self.q = z * self.inv_d
         self.row = np.zeros(len(d), dtype=np.int64)
         self.inlier = np.zeros(len(d), dtype=bool)
+        self.second = np.full(len(d), np.inf)
         self.support = np.zeros(0, dtype=np.int64)
         self.sigma = (cfg.height_step, cfg.tan_step)
 
     def assign(self, lines: np.ndarray) -> None:
-        """Give each point to the line of least inclination error; lines sorted by slope, descending."""
+        """Give each point to its nearest line (least inclination error); lines sorted by slope, descending."""
+        if self.exhaustive:
+            self._assign_all(lines)
+            return
         intr = LaserIntrinsics(np.arctan(lines[:, 1]), lines[:, 0])
         table = _RowTable.build(intr, s_bins=128, q_step=5e-4)
         self.row = table.rows(self.inv_d, self.q, self.z, intr).astype(np.int64)
+
+    def _assign_all(self, lines: np.ndarray) -> None:
+        """Nearest line by z residual over all lines, keeping the second-nearest residual too."""
+        chunk = max(1, 4_000_000 // len(lines))
+        for start in range(0, len(self.d), chunk):
+            part = slice(start, start + chunk)
+            err = np.abs(self.z[part, None] - lines[None, :, 0] - self.d[part, None] * lines[None, :, 1])
+            best = np.argmin(err, axis=1)
+            self.row[part] = best
+            err[np.arange(len(best)), best] = np.inf
+            self.second[part] = err.min(axis=1) if len(lines) > 1 else np.inf
 
     def residual(self, lines: np.ndarray) -> np.ndarray:
         return self.z - lines[self.row, 0] - self.d * lines[self.row, 1]
@@ -339,12 +389,11 @@ class _KLines:
         for it in range(self.cfg.iterations):
             self.assign(lines)
             e = self.residual(lines)
-            if first and it == 0:
-                self.inlier = np.abs(e) <= self.cfg.height_step + self.cfg.tan_step * self.d
-            else:
-                self.inlier = np.abs(e) <= self.gate()
+            gate = self.cfg.height_step + self.cfg.tan_step * self.d if first and it == 0 else self.gate()
+            self.inlier = np.abs(e) <= gate
             self._update_sigma(e)
-            lines = self._prune(self._merge(self._refit(lines)))
+            fit = self.inlier & (self.second > gate) if self.exhaustive else self.inlier
+            lines = self._prune(self._merge(self._refit(lines, fit), self.reach))
         self.assign(lines)
         self.inlier = np.abs(self.residual(lines)) <= self.gate()
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
@@ -359,15 +408,19 @@ class _KLines:
         sa = 1.4826 * float(np.median(a[far] / dd[far])) if far.sum() > 50 else self.sigma[1]
         self.sigma = (max(sz, 1e-5), max(sa, 1e-7))
 
-    def _refit(self, lines: np.ndarray) -> np.ndarray:
-        """Least-squares (h, t) of every line on its inliers; lines with a degenerate fit keep their values."""
-        n, sd, sdd, sz, sdz = _moments(self.row[self.inlier], self.d[self.inlier], self.z[self.inlier], len(lines))
+    def _refit(self, lines: np.ndarray, use: np.ndarray) -> np.ndarray:
+        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values."""
+        n, sd, sdd, sz, sdz = _moments(self.row[use], self.d[use], self.z[use], len(lines))
         det = n * sdd - sd * sd
         ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
         new = lines.copy()
         new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
         new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
-        self.support = n.astype(np.int64)
+        self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
+        # A line that drifts out of the height range searched is no laser (e.g. the ground plane itself,
+        # z = ground height for every d, which a set of ground rings fits); its support goes.
+        lo, hi = self.cfg.height_range
+        self.support[(new[:, 0] < lo) | (new[:, 0] > hi)] = 0
         return new
 
     def _merge(self, lines: np.ndarray, reach: int = 3) -> np.ndarray:
@@ -389,18 +442,16 @@ class _KLines:
         gate = self.gate()[idx]
         starts = np.searchsorted(rows, np.arange(n_l + 1))
         m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
-        # Cheap screen on the pooled moments: the pooled line must predict both lines' mean heights.
+        # Cheap screen on moments: each set's RMS about the pooled line must be near the noise.
+        screen = 3.0 * float(np.median(gate))
         candidates = []
-        screen = 4.0 * float(np.median(gate))
         for k in range(1, min(reach, n_l - 1) + 1):
             i = np.arange(n_l - k)
             line, _ = _pooled_fit(m[:, i] + m[:, i + k])
-            for a, b, (h, t) in zip(i, i + k, line.T):
-                if min(m[0, a], m[0, b]) == 0:
-                    continue
-                miss = [abs(m[3, j] / m[0, j] - h - t * m[1, j] / m[0, j]) for j in (a, b)]
-                if max(miss) <= screen:
-                    candidates.append((int(a), int(b)))
+            rms = np.maximum(_rms_about(m[:, i], line), _rms_about(m[:, i + k], line))
+            ok = (np.minimum(m[0, i], m[0, i + k]) > 0) & (rms <= screen)
+            candidates += [(float(rms[a]), int(i[a]), int(i[a]) + k) for a in np.flatnonzero(ok)]
+        candidates = [(a, b) for _, a, b in sorted(candidates)]
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
         for a, b in candidates:
@@ -463,6 +514,14 @@ def _pooled_fit(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([height, slope]), np.sqrt(np.maximum(sse, 0.0) / n_safe)
 
 
+def _rms_about(m: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """RMS residual about lines (2, K) of the point sets with moments (6, K): 1, d, d^2, z, dz, z^2."""
+    n, sd, sdd, sz, sdz, szz = m
+    h, t = line
+    sse = szz - 2 * h * sz - 2 * t * sdz + h * h * n + 2 * h * t * sd + t * t * sdd
+    return np.sqrt(np.maximum(sse, 0.0) / np.maximum(n, 1))
+
+
 def _sorted(lines: np.ndarray) -> np.ndarray:
     return lines[np.argsort(-lines[:, 1], kind="stable")]
 
@@ -494,7 +553,7 @@ def _choose(fit: _KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughC
 
 
 # -------------------------------------------------------------------- result
-def _finish(xyz, d, z, lines, acc: HoughAccumulator, fit: _KLines, num_frames: int, cfg: HoughConfig) -> LaserIntrinsics:
+def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: _KLines, num_frames: int, cfg: HoughConfig) -> LaserIntrinsics:
     """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first)."""
     n_l = len(lines)
     row, inl = fit.row, fit.inlier
@@ -536,7 +595,7 @@ def _finish(xyz, d, z, lines, acc: HoughAccumulator, fit: _KLines, num_frames: i
     steps = 2048
     if cfg.estimate_azimuth:
         azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
-        grid = estimate_shot_grid(azimuth[inl], 1.0 / d[inl], row[inl], n_l)
+        grid = estimate_shot_grid(azimuth[inl], 1.0 / d[inl], row[inl], n_l, frame[inl])
         if grid is None:
             diagnostics["warnings"].append(
                 "no regular shot grid explains the azimuths (motion-compensated or resampled cloud?): "

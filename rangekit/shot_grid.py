@@ -50,18 +50,25 @@ class ShotGrid:
     pairs: int
 
 
-def estimate_shot_grid(azimuth: np.ndarray, inv_d: np.ndarray, row: np.ndarray, num_lasers: int) -> ShotGrid | None:
+def estimate_shot_grid(
+    azimuth: np.ndarray, inv_d: np.ndarray, row: np.ndarray, num_lasers: int, frame: np.ndarray | None = None
+) -> ShotGrid | None:
     """Fit the shot grid to points with azimuth (rad), 1 / horizontal distance (1/m) and laser ``row``.
+
+    ``frame`` (optional) tells the frames of several sweeps apart: gaps are
+    only taken between points of one frame; phases pool all frames.
 
     Returns None when no regular grid explains the azimuth gaps (too few
     neighbouring points, or a motion-compensated cloud whose shots no longer
     sit on one grid).
     """
-    order = np.lexsort((azimuth, row))
-    a, s, r = azimuth[order], inv_d[order], row[order]
-    steps, steps_score, pairs = _steps(a, s, r)
+    frame = np.zeros(len(row), dtype=np.int64) if frame is None else np.asarray(frame)
+    order = np.lexsort((azimuth, row, frame))
+    steps, steps_score, pairs = _steps(azimuth[order], inv_d[order], row[order] + (num_lasers * frame[order]))
     if steps is None:
         return None
+    order = np.lexsort((azimuth, row))
+    a, s, r = azimuth[order], inv_d[order], row[order]
     offset = np.zeros(num_lasers)
     horizontal = np.full(num_lasers, np.nan)
     score = np.zeros(num_lasers)
