@@ -127,3 +127,13 @@ def test_view_without_a_display_says_save(tmp_path, monkeypatch):
     result = runner.invoke(app, ["view", "frame", str(fixture), "--intrinsics", str(fixture / "intrinsics_true.json")])
     text = " ".join(result.output.split())
     assert result.exit_code == 2 and "no display" in text and "--save FILE.rrd" in text
+
+
+def test_convert_waymo_wrong_path_and_folder(tmp_path):
+    missing = tmp_path / "segment.tfrecord"
+    result = runner.invoke(app, ["convert", "waymo", str(missing), "--out", str(tmp_path / "shards")])
+    assert_clear_error(result, missing, "not found")
+    folder = tmp_path / "segments"
+    folder.mkdir()
+    result = runner.invoke(app, ["convert", "waymo", str(folder), "--out", str(tmp_path / "shards")])
+    assert_clear_error(result, folder, ".tfrecord")  # say what to pass, not only "not a regular file"
