@@ -115,14 +115,28 @@ class LaserReturns:
 
 @dataclass
 class FrameRecord:
-    """One decoded Frame proto; range images still compressed (see ``inflate_matrix``)."""
+    """One decoded Frame proto; range images still compressed (see ``inflate_matrix``).
+
+    ``labels`` (the laser labels' columns, see ``decode_labels``) is decoded
+    on first access.
+    """
 
     context_name: str
     timestamp_micros: int
     pose: np.ndarray
     calibrations: dict[str, LaserCalibration]
     lasers: dict[str, LaserReturns]
-    labels: dict[str, np.ndarray]
+    label_messages: list[memoryview] = field(default_factory=list, repr=False)
+    _labels: dict[str, np.ndarray] | None = field(default=None, repr=False)
+
+    @property
+    def labels(self) -> dict[str, np.ndarray]:
+        if self._labels is None:
+            try:
+                self._labels = decode_labels(self.label_messages)
+            except WireError as exc:
+                raise FrameDecodeError(f"malformed laser label ({exc})") from None
+        return self._labels
 
 
 def parse_frame(buf: bytes | memoryview) -> FrameRecord:
@@ -159,7 +173,7 @@ def _parse_frame(buf: memoryview) -> FrameRecord:
     name, calibrations = _context(context)
     if not calibrations:
         raise FrameDecodeError("not a WOD Frame proto (context has no laser calibrations)")
-    return FrameRecord(name, timestamp, pose, calibrations, lasers, _labels(labels))
+    return FrameRecord(name, timestamp, pose, calibrations, lasers, labels)
 
 
 def _transform(buf: memoryview, what: str) -> np.ndarray:
@@ -218,7 +232,7 @@ def _laser(buf: memoryview) -> LaserReturns:
     return laser
 
 
-def _labels(messages: list[memoryview]) -> dict[str, np.ndarray]:
+def decode_labels(messages: list[memoryview]) -> dict[str, np.ndarray]:
     """Columns of the 3D laser labels: box (M, 7), type, id, points, difficulty."""
     m = len(messages)
     box = np.zeros((m, 7), dtype=np.float64)

@@ -1,6 +1,7 @@
 """WaymoSegment: one WOD ``.tfrecord`` segment as a sequence of decoded frames."""
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -159,6 +160,36 @@ def laser_range_images(
     return {(name, ret): build_range_image(image, calibration, pixel_pose, world_to_vehicle) for ret, image in images.items()}
 
 
+def angle_tables(calibration: LaserCalibration, height: int, width: int) -> tuple[np.ndarray, ...]:
+    """(inclinations, azimuths, sin_inc, cos_inc, sin_az, cos_az) float32 of a laser's rows and columns.
+
+    Cached: a segment's calibrations are the same in every frame.
+    """
+    beams = calibration.beam_inclinations
+    return _angle_tables(
+        calibration.name,
+        calibration.extrinsic.tobytes(),
+        None if beams is None else beams.tobytes(),
+        calibration.beam_inclination_min,
+        calibration.beam_inclination_max,
+        height,
+        width,
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def _angle_tables(name, extrinsic, beams, lo, hi, height, width) -> tuple[np.ndarray, ...]:
+    calibration = LaserCalibration(
+        name, np.frombuffer(extrinsic).reshape(4, 4), None if beams is None else np.frombuffer(beams), lo, hi
+    )
+    inclinations = calibration.row_inclinations(height)
+    azimuths = calibration.column_azimuths(width)
+    tables = (inclinations, azimuths, *f32math.sincos(inclinations), *f32math.sincos(azimuths))
+    for table in tables:
+        table.flags.writeable = False
+    return tables
+
+
 def build_range_image(
     image: np.ndarray,
     calibration: LaserCalibration,
@@ -176,10 +207,7 @@ def build_range_image(
     ones (second returns) on their valid pixels only.
     """
     height, width = image.shape[:2]
-    inclinations = calibration.row_inclinations(height)
-    azimuths = calibration.column_azimuths(width)
-    sin_inc, cos_inc = f32math.sincos(inclinations)
-    sin_az, cos_az = f32math.sincos(azimuths)
+    inclinations, azimuths, sin_inc, cos_inc, sin_az, cos_az = angle_tables(calibration, height, width)
     ranges = geometry.scratch("ranges", (height, width), np.float32)
     np.copyto(ranges, image[..., 0])
     valid = ranges > 0
@@ -198,7 +226,8 @@ def build_range_image(
             geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle, out=out)
         invalid = np.logical_not(valid, out=geometry.scratch("invalid", valid.shape, bool))
         np.copyto(tensor[5:8], 0.0, where=invalid)
-        for c in range(3):
+        np.fmax(ranges, 0.0, out=tensor[0])  # empty pixels have range <= 0 (or NaN)
+        for c in (1, 2):
             np.copyto(tensor[c], image[..., c], where=valid)
         point_index = np.empty((height, width), dtype=np.int32)
         np.cumsum(valid, dtype=np.int32, out=point_index.reshape(-1))
