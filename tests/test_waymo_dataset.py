@@ -67,3 +67,12 @@ def test_sample_targets_come_from_the_labels(segment_path):
     owner = points_in_boxes(xyz, frame.boxes.params)
     assert np.array_equal(sample["target/instance"][image.mask], owner)
     assert (owner >= 0).sum() > 1000
+
+
+def test_per_frame_sample_matches_the_dataset(segment_path):
+    frame = WaymoSegment(segment_path, lasers=("TOP",))[1]
+    direct = frame.sample()
+    via_dataset = WaymoDataset([segment_path]).sample(1)
+    assert set(direct.tensors) == set(via_dataset.tensors)
+    for name in direct.tensors:
+        assert np.array_equal(direct[name], via_dataset[name]), name

@@ -91,26 +91,8 @@ class WaymoDataset:
             yield from segment
 
     def sample(self, index: int):
-        """A ``rangekit.Sample``: ``target_laser``'s return-1 image (return 2 as layer) with box targets."""
-        from ...range_image import RangeImage
-        from ...targets import build_sample
-
-        frame = self[index]
-        first = frame.range_images[(self.target_laser, 1)]
-        second = frame.range_images.get((self.target_laser, 2))
-        layers = [] if second is None or not second.mask.any() else [second]
-        image = RangeImage(first.tensor, first.mask, first.point_index, fields=dict(first.fields), layers=layers, stats=dict(first.stats))
-        meta = {
-            "frame_id": frame.frame_id,
-            "dataset": "waymo",
-            "source": frame.source,
-            "record": frame.record,
-            "laser": self.target_laser,
-            "context_name": frame.context_name,
-            "timestamp_micros": int(frame.timestamp_micros),
-            "pose": frame.pose.tolist(),
-        }
-        return build_sample(image, frame.boxes, self.class_map, meta)
+        """Frame ``index`` as a ``rangekit.Sample`` with box targets (see ``WaymoFrame.sample``)."""
+        return self[index].sample(self.target_laser, self.class_map)
 
     def skipped(self) -> list[tuple[str, int, str]]:
         """(segment path, record, reason) of every record skipped so far (``skip_bad``)."""

@@ -88,6 +88,32 @@ class WaymoFrame(Frame):
             self._points = np.concatenate(parts) if parts else np.zeros((0, len(POINT_FIELDS)), np.float32)
         return self._points
 
+    def sample(self, laser: str = "TOP", class_map=None):
+        """A ``rangekit.Sample``: ``laser``'s return-1 image (return 2 as the extra layer) with box targets.
+
+        Goes through ``rangekit.targets.build_sample``, the same target code as
+        KITTI, with the Waymo class map unless ``class_map`` is given.
+        """
+        from ...targets import build_sample
+
+        first = self.range_images[(laser, 1)]
+        second = self.range_images.get((laser, 2))
+        layers = [] if second is None or not second.mask.any() else [second]
+        image = RangeImage(
+            first.tensor, first.mask, first.point_index, fields=dict(first.fields), layers=layers, stats=dict(first.stats)
+        )
+        meta = {
+            "frame_id": self.frame_id,
+            "dataset": "waymo",
+            "source": self.source,
+            "record": self.record,
+            "laser": laser,
+            "context_name": self.context_name,
+            "timestamp_micros": int(self.timestamp_micros),
+            "pose": self.pose.tolist(),
+        }
+        return build_sample(image, self.boxes, class_map, meta)
+
     def laser_points(self, laser: str = "TOP", ret: int = 1) -> np.ndarray:
         """(K, 8) float32 points of one laser and return, channels ``CHANNELS``, row-major pixel order."""
         return self.range_images[(laser, ret)].unproject()
