@@ -109,19 +109,21 @@ def _kitti_frame(path: Path, index: int, kind: str) -> Frame:
     return Frame(frame_id=path.stem, points=read_velodyne(path), boxes=Boxes.empty(), source=str(path))
 
 
-def _intrinsics(frame: Frame, options: ViewOptions) -> LaserIntrinsics:
+def _intrinsics(frame: Frame, options: ViewOptions):
+    """(intrinsics, Hough accumulator or None): loaded from ``options.intrinsics`` or estimated from the frame."""
     if options.intrinsics is not None:
-        return LaserIntrinsics.from_json(options.intrinsics)
-    from .hough import estimate_intrinsics
+        return LaserIntrinsics.from_json(options.intrinsics), None
+    from .hough import hough_estimate
 
-    return estimate_intrinsics([frame.points])
+    result = hough_estimate([frame.points])
+    return result.intrinsics, result.accumulator
 
 
 def _kitti_view(frame: Frame, options: ViewOptions) -> ViewContent:
     from .assembly import assemble
     from .targets import build_sample
 
-    intrinsics = _intrinsics(frame, options)
+    intrinsics, accumulator = _intrinsics(frame, options)
     image = assemble(frame, intrinsics, width=options.width, fov=options.fov)
     sample = build_sample(image, frame.boxes, meta={"frame_id": frame.frame_id, "dataset": "kitti"})
     content = content_from_sample(sample, with_targets=options.with_targets, title=frame.source)
@@ -131,6 +133,7 @@ def _kitti_view(frame: Frame, options: ViewOptions) -> ViewContent:
     content.boxes = frame.boxes.params
     content.box_names = frame.boxes.class_names  # the dataset's own names; box_class_ids keep the training ids
     content.intrinsics = intrinsics
+    content.accumulator = accumulator
     content.point_index = image.point_index
     where = f"loaded from {options.intrinsics}" if options.intrinsics is not None else "estimated from this frame alone"
     content.notes = {"frame id": frame.frame_id, "intrinsics": where, "assembly": _stats(image.stats)}

@@ -18,6 +18,8 @@ paths, so a recording can be checked by path:
 ``estimator/points``        Points3D coloured by |inclination residual|
 ``estimator/inclination``   BarChart, degrees per laser row (highest beam first)
 ``estimator/residual_rms``  BarChart, mrad per laser row
+``estimator/accumulator``   Image of the Hough votes, log(1 + votes), rows = heights, columns = slopes;
+                            ``estimator/accumulator/lasers`` Points2D at each laser's (slope, height)
 ``summary``                 TextDocument (markdown): source, counts, sensor
 
 Image coordinates are pixel (u, v) = (column, row); 3D coordinates are the
@@ -73,7 +75,8 @@ class ViewContent:
     and (H, W) validity; ``layers`` a list of (tensor, mask) collision layers;
     ``class_image``/``instance_image`` per-pixel targets; ``targets`` further
     per-pixel target arrays by name; ``class_names`` training id -> name;
-    ``intrinsics`` the estimator's result (KITTI raw data only);
+    ``intrinsics`` the estimator's result (KITTI raw data only) and
+    ``accumulator`` its ``rangekit.hough.HoughAccumulator`` when it was estimated here;
     ``full_width`` columns of the full sweep (for the horizontal resolution);
     ``title`` names the source and ``notes`` further lines of the summary.
     """
@@ -92,6 +95,7 @@ class ViewContent:
     targets: dict[str, np.ndarray] = field(default_factory=dict)
     class_names: dict[int, str] = field(default_factory=dict)
     intrinsics: LaserIntrinsics | None = None
+    accumulator: object | None = None
     full_width: int | None = None
     title: str = ""
     notes: dict[str, str] = field(default_factory=dict)
@@ -360,6 +364,18 @@ def resolve_overlay(content: ViewContent, overlay: RcdOverlay | None) -> RcdOver
     return replace(overlay, pixels=choose_rcd_pixels(content.tensor, content.mask, overlay))
 
 
+def log_accumulator(rec: rr.RecordingStream, accumulator, intrinsics: LaserIntrinsics) -> None:
+    """Log the Hough accumulator (votes over laser height x slope) and where each estimated laser sits in it."""
+    rec.log("estimator/accumulator", rr.Image(np.log1p(accumulator.votes).astype(np.float32)), static=True)
+    hi, ti = accumulator.cell(intrinsics.height, np.tan(intrinsics.inclination))
+    labels = [f"row {l}: {np.degrees(a):+.2f} deg, {h:.3f} m" for l, (a, h) in enumerate(zip(intrinsics.inclination, intrinsics.height))]
+    rec.log(
+        "estimator/accumulator/lasers",
+        rr.Points2D(np.stack([ti + 0.5, hi + 0.5], axis=1), labels=labels, show_labels=False, radii=1.0, colors=(255, 255, 255)),
+        static=True,
+    )
+
+
 def log_rcd(
     rec: rr.RecordingStream,
     tensor: np.ndarray,
@@ -442,12 +458,13 @@ def blueprint(content: ViewContent, target_paths: list[str], rcd_drawn: bool) ->
     views3d = [rrb.Spatial3DView(origin="world", name="3D points and boxes")]
     if content.intrinsics is not None:
         views3d.append(rrb.Spatial3DView(origin="estimator", contents=["+ $origin/points"], name="estimator residuals"))
-        panels.append(
-            rrb.Horizontal(
-                rrb.BarChartView(origin="estimator/inclination", name="inclination per laser [deg]"),
-                rrb.BarChartView(origin="estimator/residual_rms", name="RMS residual per laser [mrad]"),
-            )
-        )
+        estimator = [
+            rrb.BarChartView(origin="estimator/inclination", name="inclination per laser [deg]"),
+            rrb.BarChartView(origin="estimator/residual_rms", name="RMS residual per laser [mrad]"),
+        ]
+        if content.accumulator is not None:
+            estimator.append(rrb.Spatial2DView(origin="estimator/accumulator", name="Hough accumulator (height x slope)"))
+        panels.append(rrb.Horizontal(*estimator))
     left = rrb.Tabs(*views3d, rrb.TextDocumentView(origin="summary", name="summary"))
     if not panels:
         return rrb.Blueprint(left, collapse_panels=True)
@@ -489,6 +506,8 @@ def log_content(rec: rr.RecordingStream, content: ViewContent, overlay: RcdOverl
     log_labels(rec, content.class_image, content.instance_image)
     if content.intrinsics is not None:
         log_estimate(rec, content.points, content.intrinsics, content.point_index)
+        if content.accumulator is not None:
+            log_accumulator(rec, content.accumulator, content.intrinsics)
     rec.send_blueprint(blueprint(content, target_paths, rcd_drawn))
 
 

@@ -187,6 +187,12 @@ def test_view_cli_saves_real_kitti_frame(kitti_root, tmp_path):
     length = image_of(data["/targets/box/length"], "Image")
     assert (cls > 0).any()
     assert np.all(length[cls == 0] == 0) and np.all(length[(cls > 0) & (cls < 255)] > 0)
+    # Estimated here, so the Hough accumulator is shown, one marker per laser row, each on a vote peak.
+    votes = image_of(data["/estimator/accumulator"], "Image")
+    lasers = np.array(data["/estimator/accumulator/lasers"]["Points2D:positions"])
+    assert len(lasers) == cls.shape[0]
+    at = votes[lasers[:, 1].astype(int), lasers[:, 0].astype(int)]
+    assert np.median(at) > np.quantile(votes, 0.99)
 
 
 def test_rcd_pixels_option_and_bad_pixels(tmp_path):
