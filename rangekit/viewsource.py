@@ -157,21 +157,14 @@ def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
 
 def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
     """The TOP lidar's first return as the range image (second return as its layer), every laser in 3D."""
-    from dataclasses import replace
-
     from .io.waymo import WaymoSegment
-    from .targets import build_sample
 
     segment = WaymoSegment(path)
     _check_index(index, len(segment), "frames", path)
     frame = segment[index]
     if ("TOP", 1) not in frame.range_images:
         raise InputError("frame has no TOP lidar range image", path, f"frame {index}")
-    image = frame.range_images[("TOP", 1)]
-    if ("TOP", 2) in frame.range_images:
-        image = replace(image, layers=[frame.range_images[("TOP", 2)]])
-    sample = build_sample(image, frame.boxes, meta={"frame_id": frame.frame_id, "dataset": "waymo"})
-    content = content_from_sample(sample, with_targets=options.with_targets, title=f"{path}[{index}]")
+    content = content_from_sample(frame.sample("TOP"), with_targets=options.with_targets, title=f"{path}[{index}]")
     content.points = frame.points[:, :3]
     content.rows = None  # five lasers: colour by range
     content.box_names = frame.boxes.class_names
