@@ -97,8 +97,8 @@ def read_payloads(path) -> list[bytes]:
     return out
 
 
-def replace_top_return1(frame: bytes, new_compressed: bytes) -> bytes:
-    """The Frame with the TOP laser's ri_return1.range_image_compressed replaced."""
+def replace_top_return1(frame: bytes, new_compressed: bytes, field_number: int = 2) -> bytes:
+    """The Frame with a field of the TOP laser's ri_return1 replaced (2: range image, 4: pixel pose)."""
     fields = []
     for field, wire, value in pb_fields(frame):
         if field == 5:  # Frame.lasers
@@ -107,7 +107,7 @@ def replace_top_return1(frame: bytes, new_compressed: bytes) -> bytes:
                 rebuilt = []
                 for f, w, v in laser:
                     if f == 2:  # Laser.ri_return1
-                        v = pb_encode([(rf, rw, new_compressed if rf == 2 else rv) for rf, rw, rv in pb_fields(v)])
+                        v = pb_encode([(rf, rw, new_compressed if rf == field_number else rv) for rf, rw, rv in pb_fields(v)])
                     rebuilt.append((f, w, v))
                 value = pb_encode(rebuilt)
         fields.append((field, wire, value))
@@ -242,6 +242,16 @@ def test_matrix_size_must_match_its_shape(tmp_path, payloads):
     path = tmp_path / "size.tfrecord"
     write_tfrecord(path, [replace_top_return1(payloads[0], short)])
     _expect_error(path, 0, "holds 100 floats")
+
+
+def test_pixel_pose_with_nan_is_an_input_error(tmp_path, payloads):
+    shape = pb_encode([(1, 0, 64), (1, 0, 2650), (1, 0, 6)])
+    pose = np.zeros((64, 2650, 6), dtype="<f4")
+    pose[3, 7, 2] = np.nan
+    blob = zlib.compress(pb_encode([pb_len(1, pose.tobytes()), pb_len(2, shape)]))
+    path = tmp_path / "pose.tfrecord"
+    write_tfrecord(path, [replace_top_return1(payloads[0], blob, field_number=4)])
+    _expect_error(path, 0, "TOP range image pose", "non-finite")
 
 
 @pytest.mark.parametrize(

@@ -296,6 +296,9 @@ class PixelPoses:
     """
 
     def __init__(self, image: np.ndarray):
+        largest = float(np.abs(image).max(initial=0.0))
+        if not largest < 1e7:  # also catches NaN; legit poses: angles within pi, positions within ~1e4 km
+            raise FrameDecodeError(f"TOP range image pose holds a non-finite or absurd value ({largest})")
         self.image = image
         self.per_column = bool((image == image[:1]).all())
         self._column_rotations = None
