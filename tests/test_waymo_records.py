@@ -330,3 +330,26 @@ def test_boxes_enclose_the_decoded_points(waymo_dir):
     assert np.corrcoef(labelled, inside)[0, 1] > 0.8
     biggest = int(np.argmax(labelled))
     assert inside[biggest] > 0.5 * labelled[biggest]
+
+
+def _child_decode(segment, queue):
+    frame = segment[1]
+    queue.put(float(frame.range_images[("TOP", 1)].tensor.sum(dtype=np.float64)))
+
+
+def test_segment_survives_fork_and_pickle(waymo_dir):
+    """Data loaders fork or pickle datasets: the decoding threads and file handle are recreated."""
+    import multiprocessing
+    import pickle
+
+    segment = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=2)
+    expected = float(segment[1].range_images[("TOP", 1)].tensor.sum(dtype=np.float64))  # pool and fd now exist
+    context = multiprocessing.get_context("fork")
+    queue = context.Queue()
+    child = context.Process(target=_child_decode, args=(segment, queue))
+    child.start()
+    got = queue.get(timeout=120)
+    child.join(timeout=120)
+    assert child.exitcode == 0 and got == expected
+    clone = pickle.loads(pickle.dumps(segment))
+    assert float(clone[1].range_images[("TOP", 1)].tensor.sum(dtype=np.float64)) == expected
