@@ -17,7 +17,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .boxes import Boxes, points_in_boxes
+from .boxes import Boxes
 from .conventions import CHANNEL_INDEX, TWO_PI
 from .errors import ConfigError, InputError
 from .range_image import RangeImage
@@ -261,11 +261,10 @@ def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int, column_o
     out[TARGET_BOX_RELATIVE] = relative.reshape(7, height, width)
 
     points = pixels.copy()
-    if LAYERS_MASK in tensors and len(tensors[LAYERS_MASK]) and len(params):
-        layer_mask = tensors[LAYERS_MASK]
-        xyz = np.moveaxis(tensors[LAYERS_RANGE_IMAGE][:, CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1], 1, -1)[layer_mask]
-        inside = points_in_boxes(xyz, params)
-        points += np.bincount(inside[inside >= 0], minlength=len(params)).astype(np.int32)
+    if LAYERS_MASK in tensors and len(params):
+        for layer_image, layer_mask in zip(tensors[LAYERS_RANGE_IMAGE], tensors[LAYERS_MASK]):
+            inside = point_owners(layer_image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1, layer_mask], params)
+            points += np.bincount(inside[inside >= 0], minlength=len(params)).astype(np.int32)
     out[BOX_PIXELS] = pixels
     out[BOX_POINTS] = points
     return out
@@ -330,14 +329,33 @@ def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray, full_w
     if len(params) == 0 or not mask.any():
         return owner
     xyz = image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1]
-    arcs = _column_arcs(xyz, mask)
+    middle, half = _column_arcs(xyz, mask)
+    span_middle, span_half = _box_spans(params)
+    # (boxes, columns) hits: a column is visited when its arc of point azimuths meets the box's span.
+    hits = np.abs(wrap_angle(middle[None, :] - span_middle[:, None])) <= half[None, :] + span_half[:, None]
     for m in range(len(params) - 1, -1, -1):  # reverse so the lowest index wins
-        cols = _box_columns(params[m], arcs)
-        if cols is not None:
-            sub = owner[:, cols]  # a view for a slice, a copy for an index array
-            sub[mask[:, cols] & _inside(xyz[:, :, cols], params[m])] = m
-            owner[:, cols] = sub
+        cols = _as_columns(np.flatnonzero(hits[m]))
+        if cols is None:
+            continue
+        sub = xyz[:, :, cols]
+        rows, at = np.nonzero(mask[:, cols] & _near(sub, params[m]))
+        if rows.size == 0:
+            continue
+        inside = _inside(sub[:, rows, at], params[m])
+        columns = np.arange(width)[cols][at[inside]]
+        owner[rows[inside], columns] = m
     return owner
+
+
+def _near(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """A cheap float32 superset of ``_inside``: within the box's height band and bounding square (+1 mm)."""
+    cx, cy, cz, length, width, height, _ = (float(v) for v in box)
+    reach = np.float32(math.hypot(length, width) / 2 + 1e-3)
+    return (
+        (np.abs(xyz[2] - np.float32(cz)) <= np.float32(height / 2 + 1e-3))
+        & (np.abs(xyz[0] - np.float32(cx)) <= reach)
+        & (np.abs(xyz[1] - np.float32(cy)) <= reach)
+    )
 
 
 def _inside(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
@@ -371,28 +389,59 @@ def _column_arcs(xyz: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndar
     low = np.min(offset, axis=0, where=mask, initial=0.0)
     high = np.max(offset, axis=0, where=mask, initial=0.0)
     middle = ref + (low + high) / 2
-    half = np.where(valid, (high - low) / 2 + _ARC_MARGIN, -np.inf)
+    half = np.where(valid, (high - low) / 2, -np.inf)
     return middle, half
 
 
-def _box_columns(box: np.ndarray, arcs: tuple[np.ndarray, np.ndarray]) -> slice | np.ndarray | None:
-    """The columns (a slice, or an index array) whose azimuth arcs meet the box's azimuth span; None if none."""
-    middle, half = arcs
-    width = len(middle)
-    cx, cy, _, length, box_width, _, heading = (float(v) for v in box)
-    c, s = math.cos(heading), math.sin(heading)
-    # The sensor's axis lies inside the footprint: the box spans every azimuth.
-    if abs(-c * cx - s * cy) <= length / 2 and abs(s * cx - c * cy) <= box_width / 2:
-        return slice(0, width)
-    corners = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64) * [length / 2, box_width / 2]
-    x = cx + c * corners[:, 0] - s * corners[:, 1]
-    y = cy + s * corners[:, 0] + c * corners[:, 1]
-    centre = math.atan2(cy, cx)
-    delta = wrap_angle(np.arctan2(y, x) - centre)
-    box_middle = centre + (delta.max() + delta.min()) / 2
-    box_half = (delta.max() - delta.min()) / 2
-    hit = np.abs(wrap_angle(middle - box_middle)) <= half + box_half
-    cols = np.flatnonzero(hit)
+def point_owners(xyz: np.ndarray, params: np.ndarray) -> np.ndarray:
+    """(K,) int32 box index of each of the points ``xyz`` (3, K), -1 for none; ``points_in_boxes``'s result.
+
+    For sparse sets (extra layers): the points are sorted by azimuth once and
+    each box tests only those within its azimuth span.
+    """
+    owner = np.full(xyz.shape[1], -1, dtype=np.int32)
+    if len(params) == 0 or xyz.shape[1] == 0:
+        return owner
+    azimuth = np.arctan2(xyz[1], xyz[0]).astype(np.float64)
+    order = np.argsort(azimuth, kind="stable")
+    ordered = azimuth[order]
+    span_middle, span_half = _box_spans(params)
+    for m in range(len(params) - 1, -1, -1):  # reverse so the lowest index wins
+        if span_half[m] >= math.pi:
+            candidates = order
+        else:
+            pieces = []
+            for shift in (-TWO_PI, 0.0, TWO_PI):  # the span may cross +-pi
+                lo, hi = span_middle[m] - span_half[m] + shift, span_middle[m] + span_half[m] + shift
+                pieces.append(order[np.searchsorted(ordered, lo) : np.searchsorted(ordered, hi, side="right")])
+            candidates = np.concatenate(pieces)
+        inside = _inside(xyz[:, candidates], params[m])
+        owner[candidates[inside]] = m
+    return owner
+
+
+def _box_spans(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(middle, half-width) of the azimuths (radians) each box covers, plus ``_ARC_MARGIN``.
+
+    A box whose footprint holds the z axis covers every azimuth: half-width 4 (> pi).
+    """
+    params = np.asarray(params, dtype=np.float64)
+    cx, cy, length, width, heading = params[:, 0], params[:, 1], params[:, 3], params[:, 4], params[:, 6]
+    c, s = np.cos(heading), np.sin(heading)
+    signs = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]], dtype=np.float64)
+    along, across = signs[None, :, 0] * (length / 2)[:, None], signs[None, :, 1] * (width / 2)[:, None]
+    x = cx[:, None] + c[:, None] * along - s[:, None] * across
+    y = cy[:, None] + s[:, None] * along + c[:, None] * across
+    centre = np.arctan2(cy, cx)
+    delta = wrap_angle(np.arctan2(y, x) - centre[:, None])
+    middle = centre + (delta.max(axis=1) + delta.min(axis=1)) / 2
+    half = (delta.max(axis=1) - delta.min(axis=1)) / 2 + _ARC_MARGIN
+    holds_axis = (np.abs(-c * cx - s * cy) <= length / 2) & (np.abs(s * cx - c * cy) <= width / 2)
+    return middle, np.where(holds_axis, 4.0, half)
+
+
+def _as_columns(cols: np.ndarray) -> slice | np.ndarray | None:
+    """A slice for a contiguous run of column indices, the indices otherwise, None for none."""
     if cols.size == 0:
         return None
     if cols[-1] - cols[0] + 1 == cols.size:

@@ -87,6 +87,24 @@ def test_owners_need_only_the_xyz_channels(sim):
     assert (expected >= 0).sum() > 500 and (expected == len(params) - 1).sum() > 20
 
 
+def test_point_owners_of_sparse_points():
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform([-30, -30, -3], [30, 30, 3], size=(100000, 3)).astype(np.float32)
+    params = np.array(
+        [
+            [-10.0, 0.2, 0.0, 6.0, 3.0, 2.0, 0.4],  # across the +-pi seam
+            [0.0, 0.0, 0.0, 4.0, 4.0, 1.0, 1.0],  # holds the z axis
+            [12.0, 5.0, 0.5, 8.0, 2.5, 3.0, -2.0],
+            [11.0, 5.5, 0.5, 3.0, 3.0, 3.0, 0.0],  # overlaps box 2: box 2 wins
+        ],
+        dtype=np.float32,
+    )
+    got = T.point_owners(xyz.T, params)
+    assert np.array_equal(got, points_in_boxes(xyz, params))
+    assert all((got == m).sum() > 10 for m in range(4))
+    assert (points_in_boxes(xyz, params[3:]) == 0).sum() > (got == 3).sum()  # the overlap went to box 2
+
+
 def test_instances_follow_simulator_truth(sim):
     spec, scan = sim
     # Simulated returns lie on the faces (+- range noise): labels 10 cm larger hold every object point.
