@@ -298,7 +298,7 @@ def test_label_fields_follow_label_proto():
     calib = record.calibrations["TOP"]
     assert calib.beam_inclinations is None and (calib.beam_inclination_min, calib.beam_inclination_max) == (-0.3, 0.04)
     with pytest.raises(FrameDecodeError, match="range image"):
-        from rangekit.io.waymo.segment import inflate_laser
+        from rangekit.io.waymo.images import inflate_laser
 
         inflate_laser(record, "TOP", (1,))
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from .dataset import WaymoDataset, segment_paths
 from .frame import LABEL_TYPES, LASER_IDS, LASER_NAMES, FrameRecord, LaserCalibration, label_difficulty, parse_frame
-from .segment import POINT_FIELDS, RETURNS, WaymoFrame, WaymoSegment, build_range_image, frame_boxes
+from .images import build_range_image
+from .segment import POINT_FIELDS, RETURNS, WaymoFrame, WaymoSegment, frame_boxes
 from .tfrecord import TFRecordFile, masked_crc32c
 
 __all__ = [

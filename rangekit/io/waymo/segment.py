@@ -1,7 +1,6 @@
 """WaymoSegment: one WOD ``.tfrecord`` segment as a sequence of decoded frames."""
 from __future__ import annotations
 
-import functools
 import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -10,11 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from ...boxes import Boxes
-from ...conventions import CHANNEL_INDEX, CHANNELS
+from ...conventions import CHANNEL_INDEX
 from ...errors import InputError
 from ...frame import Frame
 from ...range_image import RangeImage
-from . import f32math, geometry
+from . import f32math
 from .frame import (
     LABEL_TYPES,
     LASER_IDS,
@@ -22,10 +21,10 @@ from .frame import (
     FrameDecodeError,
     FrameRecord,
     LaserCalibration,
-    inflate_matrix,
     label_difficulty,
     parse_frame,
 )
+from .images import inflate_laser, laser_range_images
 from .tfrecord import TFRecordFile
 
 RETURNS: tuple[int, int] = (1, 2)
@@ -139,189 +138,6 @@ def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:
             "speed": labels["speed"],
         },
     )
-
-
-def inflate_laser(
-    record: FrameRecord, name: str, returns: Sequence[int]
-) -> tuple[dict[int, np.ndarray], "PixelPoses | None"]:
-    """Inflate and shape-check one laser's range images [H, W, 4] (and the TOP pixel pose)."""
-    if name not in record.lasers:
-        raise FrameDecodeError(f"frame has no {name} laser (has: {', '.join(record.lasers)})")
-    if name not in record.calibrations:
-        raise FrameDecodeError(f"context has no calibration for the {name} laser")
-    laser = record.lasers[name]
-    calibration = record.calibrations[name]
-    images: dict[int, np.ndarray] = {}
-    for ret in returns:
-        if ret not in laser.range_images:
-            raise FrameDecodeError(f"{name} laser has no return {ret} range image")
-        image = inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image")
-        if calibration.beam_inclinations is not None and len(calibration.beam_inclinations) != image.shape[0]:
-            raise FrameDecodeError(
-                f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
-                f"{len(calibration.beam_inclinations)} beam inclinations"
-            )
-        first = next(iter(images.values()), None)
-        if first is not None and image.shape != first.shape:
-            raise FrameDecodeError(f"{name} return {ret} range image is {image.shape[:2]}, return 1 is {first.shape[:2]}")
-        images[ret] = image
-    pixel_pose = None
-    if name == "TOP" and images:
-        if laser.pixel_pose is None:
-            raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
-        pose = inflate_matrix(laser.pixel_pose, 6, "TOP range image pose")
-        shape = next(iter(images.values())).shape
-        if pose.shape[:2] != shape[:2]:
-            raise FrameDecodeError(f"TOP pixel pose is {pose.shape[:2]}, its range image is {shape[:2]}")
-        pixel_pose = PixelPoses(pose)
-    return images, pixel_pose
-
-
-def laser_range_images(
-    record: FrameRecord, name: str, returns: Sequence[int], world_to_vehicle: np.ndarray | None
-) -> dict[tuple[str, int], RangeImage]:
-    """Decode one laser of ``record``: {(name, return): RangeImage}."""
-    images, pixel_pose = inflate_laser(record, name, returns)
-    calibration = record.calibrations[name]
-    return {(name, ret): build_range_image(image, calibration, pixel_pose, world_to_vehicle) for ret, image in images.items()}
-
-
-def angle_tables(calibration: LaserCalibration, height: int, width: int) -> tuple[np.ndarray, ...]:
-    """(inclinations, azimuths, sin_inc, cos_inc, sin_az, cos_az) float32 of a laser's rows and columns.
-
-    Cached: a segment's calibrations are the same in every frame.
-    """
-    beams = calibration.beam_inclinations
-    return _angle_tables(
-        calibration.name,
-        calibration.extrinsic.tobytes(),
-        None if beams is None else beams.tobytes(),
-        calibration.beam_inclination_min,
-        calibration.beam_inclination_max,
-        height,
-        width,
-    )
-
-
-@functools.lru_cache(maxsize=64)
-def _angle_tables(name, extrinsic, beams, lo, hi, height, width) -> tuple[np.ndarray, ...]:
-    calibration = LaserCalibration(
-        name, np.frombuffer(extrinsic).reshape(4, 4), None if beams is None else np.frombuffer(beams), lo, hi
-    )
-    inclinations = calibration.row_inclinations(height)
-    azimuths = calibration.column_azimuths(width)
-    tables = (inclinations, azimuths, *f32math.sincos(inclinations), *f32math.sincos(azimuths))
-    for table in tables:
-        table.flags.writeable = False
-    return tables
-
-
-def build_range_image(
-    image: np.ndarray,
-    calibration: LaserCalibration,
-    pixel_pose: "PixelPoses | None" = None,
-    world_to_vehicle: np.ndarray | None = None,
-) -> RangeImage:
-    """``RangeImage`` from an inflated [H, W, 4] WOD range image.
-
-    Pixels with range > 0 are valid (``mask``); their range, intensity,
-    elongation and x, y, z (vehicle frame, metres) fill the tensor, zeros
-    elsewhere. The inclination and azimuth channels hold every row's and
-    column's angle (laser frame, radians) at all pixels. ``pixel_pose`` with
-    ``world_to_vehicle`` (TOP only) applies the rolling-shutter correction.
-    Images with mostly valid pixels are computed on the whole grid, sparse
-    ones (second returns) on their valid pixels only.
-    """
-    height, width = image.shape[:2]
-    inclinations, azimuths, sin_inc, cos_inc, sin_az, cos_az = angle_tables(calibration, height, width)
-    ranges = geometry.scratch("ranges", (height, width), np.float32)
-    np.copyto(ranges, image[..., 0])
-    valid = ranges > 0
-    count = int(np.count_nonzero(valid))
-    tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
-    tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
-    tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
-    if 2 * count > height * width:  # dense: compute the whole grid, then clear the empty pixels
-        xyz = geometry.laser_frame_points(ranges, sin_inc[:, None], cos_inc[:, None], sin_az[None, :], cos_az[None, :])
-        out = (tensor[5], tensor[6], tensor[7])
-        if pixel_pose is None:
-            geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=out)
-        else:
-            vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
-            rotation, translation = pixel_pose.grid()
-            geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle, out=out)
-        invalid = np.logical_not(valid, out=geometry.scratch("invalid", valid.shape, bool))
-        np.copyto(tensor[5:8], 0.0, where=invalid)
-        np.fmax(ranges, 0.0, out=tensor[0])  # empty pixels have range <= 0 (or NaN)
-        for c in (1, 2):
-            np.copyto(tensor[c], image[..., c], where=valid)
-        point_index = np.empty((height, width), dtype=np.int32)
-        np.cumsum(valid, dtype=np.int32, out=point_index.reshape(-1))
-        point_index -= 1
-        np.copyto(point_index, -1, where=invalid)
-    else:  # sparse: valid pixels only
-        index = np.flatnonzero(valid)
-        rows, cols = np.divmod(index, width)
-        xyz = geometry.laser_frame_points(ranges.reshape(-1)[index], sin_inc[rows], cos_inc[rows], sin_az[cols], cos_az[cols])
-        if pixel_pose is None:
-            points = geometry.to_vehicle_fast(xyz, calibration.extrinsic)
-        else:
-            vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
-            rotation, translation = pixel_pose.at(index, cols)
-            points = geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle)
-        flat = tensor.reshape(len(CHANNELS), -1)
-        pixels = image.reshape(-1, 4)[index]
-        for c in range(3):
-            flat[c, index] = pixels[:, c]
-            flat[5 + c, index] = points[c]
-        point_index = np.full(height * width, -1, dtype=np.int32)
-        point_index[index] = np.arange(count, dtype=np.int32)
-        point_index = point_index.reshape(height, width)
-    return RangeImage(
-        tensor,
-        valid,
-        point_index,
-        fields={"no_label_zone": image[..., 3] != 0},
-        stats={"valid": count},
-    )
-
-
-class PixelPoses:
-    """The TOP lidar's per-pixel vehicle poses [H, W, 6] (roll, pitch, yaw, x, y, z).
-
-    A lidar fires all rows of a column at once, so WOD's pose images are
-    constant down each column; then rotations are computed once per column
-    and broadcast (the same numbers as per pixel, at 1/H of the cost).
-    Otherwise they are computed per pixel.
-    """
-
-    def __init__(self, image: np.ndarray):
-        largest = float(np.abs(image).max(initial=0.0))
-        if not largest < 1e7:  # also catches NaN; legit poses: angles within pi, positions within ~1e4 km
-            raise FrameDecodeError(f"TOP range image pose holds a non-finite or absurd value ({largest})")
-        self.image = image
-        self.per_column = bool((image == image[:1]).all())
-        self._column_rotations = None
-
-    def _rotations(self, table: np.ndarray) -> tuple[list[list[np.ndarray]], tuple]:
-        rotation = geometry.pose_rotations(table[..., 0], table[..., 1], table[..., 2])
-        return rotation, (table[..., 3], table[..., 4], table[..., 5])
-
-    def _columns(self):
-        if self._column_rotations is None:
-            self._column_rotations = self._rotations(np.ascontiguousarray(self.image[0]))
-        return self._column_rotations
-
-    def grid(self):
-        """Rotation entries and translations broadcasting over the (H, W) grid."""
-        return self._columns() if self.per_column else self._rotations(self.image)
-
-    def at(self, index: np.ndarray, cols: np.ndarray):
-        """Rotation entries and translations of the pixels with flat ``index`` (columns ``cols``)."""
-        if self.per_column:
-            rotation, translation = self._columns()
-            return [[entry[cols] for entry in row] for row in rotation], tuple(t[cols] for t in translation)
-        return self._rotations(self.image.reshape(-1, 6)[index])
 
 
 class WaymoSegment:
