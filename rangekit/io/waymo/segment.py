@@ -224,10 +224,12 @@ class WaymoSegment:
             pool = self._executor()
             if pool is None:
                 parts = [laser_range_images(parsed, name, self.returns, world_to_vehicle) for name in self.lasers]
+                boxes = frame_boxes(parsed.labels)
             else:
                 futures = [
                     pool.submit(laser_range_images, parsed, name, self.returns, world_to_vehicle) for name in self.lasers
                 ]
+                boxes = frame_boxes(parsed.labels)  # meanwhile, in this thread
                 parts = [future.result() for future in futures]
         except (FrameDecodeError, np.linalg.LinAlgError) as exc:
             raise self._error(record, exc) from None
@@ -235,7 +237,7 @@ class WaymoSegment:
         return WaymoFrame(
             frame_id=f"{parsed.context_name}_{parsed.timestamp_micros}",
             range_images=images,
-            boxes=frame_boxes(parsed.labels),
+            boxes=boxes,
             pose=parsed.pose,
             calibrations=parsed.calibrations,
             timestamp_micros=parsed.timestamp_micros,
