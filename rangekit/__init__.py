@@ -12,6 +12,7 @@ from .io import kitti
 from .io import waymo
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
+from .hough import HoughConfig, estimate_intrinsics
 from .convert import ConvertConfig, convert
 from .shards import ShardDataset
 from . import synth
@@ -27,6 +28,7 @@ __all__ = [
     "ConvertConfig",
     "EstimationError",
     "Frame",
+    "HoughConfig",
     "InputError",
     "LaserIntrinsics",
     "RangeImage",
@@ -37,6 +39,7 @@ __all__ = [
     "ShardDataset",
     "conventions",
     "convert",
+    "estimate_intrinsics",
     "kitti",
     "points_in_boxes",
     "targets",

@@ -184,19 +184,19 @@ def _gather(clouds) -> list[np.ndarray]:
         raise InputError("no point clouds given")
     parts = []
     for i, cloud in enumerate(clouds):
-        where = f"cloud {i}"
+        where = f"cloud {i} of {len(clouds)}: "
         arr = np.asarray(cloud)
         if arr.ndim != 2 or arr.shape[1] < 3:
-            raise InputError(f"expected an (N, >=3) array of x, y, z, got shape {arr.shape}", record=where)
+            raise InputError(where + f"expected an (N, >=3) array of x, y, z, got shape {arr.shape}", record=i)
         if not np.issubdtype(arr.dtype, np.number):
-            raise InputError(f"expected numbers, got dtype {arr.dtype}", record=where)
+            raise InputError(where + f"expected numbers, got dtype {arr.dtype}", record=i)
         xyz = arr[:, :3].astype(np.float64)
         bad = ~np.isfinite(xyz).all(axis=1)
         if bad.any():
             raise InputError(
-                f"{int(bad.sum())} of {len(xyz)} points have non-finite coordinates (first at point "
+                where + f"{int(bad.sum())} of {len(xyz)} points have non-finite coordinates (first at point "
                 f"{int(np.argmax(bad))}); drop them before estimating",
-                record=where,
+                record=i,
             )
         parts.append(xyz)
     return parts
@@ -569,7 +569,9 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: _KLines, num_fr
     var_d = np.maximum(sdd / np.maximum(n, 1) - (sd / np.maximum(n, 1)) ** 2, 1e-12)
     sigma_t = rms / np.sqrt(np.maximum(n, 1) * var_d)
     hi, ti = acc.cell(lines[:, 0], lines[:, 1])
-    smooth = _smoothed(acc.votes)
+    # Peak strength: the strongest smoothed cell within 3 bins of the laser's line (a laser seen over a short
+    # distance span leaves a ridge, not a point, and the refined line need not sit on its top).
+    smooth = cv2.dilate(_smoothed(acc.votes), np.ones((7, 7), np.uint8))
     peak = smooth[hi, ti]
     flags = _flags(count, rms, peak, d_max - d_min, hi, ti)
     inclination = np.arctan(lines[:, 1])

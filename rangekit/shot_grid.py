@@ -78,17 +78,33 @@ def estimate_shot_grid(
         if hi - lo >= 8:
             horizontal[laser] = _horizontal_offset(a[lo:hi], s[lo:hi], steps)
     known = np.isfinite(horizontal)
-    fallback = float(np.median(horizontal[known])) if known.any() else 0.0
-    horizontal[~known] = fallback
+    # Lasers whose own offset is not pinned down take whichever typical value fits their points best:
+    # the others' median, zero, or the others' typical size with either sign (emitters often alternate sides).
+    typical = [0.0]
+    if known.any():
+        size = float(np.median(np.abs(horizontal[known])))
+        typical += [float(np.median(horizontal[known])), size, -size]
     step = TWO_PI / steps
     for laser in range(num_lasers):
         lo, hi = starts[laser], starts[laser + 1]
         if hi == lo:
+            horizontal[laser] = typical[0] if not known[laser] else horizontal[laser]
             continue
-        phasor = np.exp(1j * steps * (a[lo:hi] - np.arcsin(np.clip(horizontal[laser] * s[lo:hi], -1, 1)))).mean()
-        score[laser] = abs(phasor)
-        offset[laser] = np.mod(np.angle(phasor) / steps + 0.5 * step, step) - 0.5 * step
+        # A laser's own estimate stands unless a typical value fits its points clearly better
+        # (its own search can settle on a side lobe).
+        options = ([horizontal[laser]] if known[laser] else []) + typical
+        phasors = [_phasor(a[lo:hi], s[lo:hi], r, steps) for r in options]
+        strength = np.array([abs(p) for p in phasors])
+        best = 0 if known[laser] and strength[0] >= strength.max() - 0.01 else int(np.argmax(strength))
+        horizontal[laser] = options[best]
+        score[laser] = abs(phasors[best])
+        offset[laser] = np.mod(np.angle(phasors[best]) / steps + 0.5 * step, step) - 0.5 * step
     return ShotGrid(steps, offset, horizontal, score, steps_score, pairs)
+
+
+def _phasor(a: np.ndarray, s: np.ndarray, horizontal: float, steps: int) -> complex:
+    """Mean of exp(i steps * firing azimuth) over one laser's points, for a horizontal offset (m)."""
+    return complex(np.exp(1j * steps * (a - np.arcsin(np.clip(horizontal * s, -1.0, 1.0)))).mean())
 
 
 def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, float, int]:
