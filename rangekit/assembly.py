@@ -152,7 +152,7 @@ def assemble(
     points,
     intrinsics: LaserIntrinsics,
     width: int | str = 2048,
-    fov=None,
+    fov: str | tuple[float, float] | None = None,
     layers: int | None = None,
     point_fields: tuple[str, ...] | None = None,
     invalid: str = "drop",
@@ -174,46 +174,16 @@ def assemble(
     empty image.
     """
     points, fields = _point_columns(points, point_fields)
-    if not isinstance(intrinsics, LaserIntrinsics):
-        raise ConfigError(f"intrinsics must be a LaserIntrinsics, got {type(intrinsics).__name__}")
-    if width == "native":
-        width = int(intrinsics.azimuth_steps)
-    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 1:
-        raise ConfigError(f"width must be a positive number of columns or 'native', got {width!r}")
-    full_width = int(width)
-    if layers is not None and (isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1):
-        raise ConfigError(f"layers must be a positive layer count or None, got {layers!r}")
-    if invalid not in ("drop", "raise"):
-        raise ConfigError(f"invalid must be 'drop' or 'raise', got {invalid!r}")
+    full_width = _check_options(intrinsics, width, layers, invalid, vertical_margin)
     offset, crop_width = fov_columns(fov, full_width)
-    height = intrinsics.num_lasers
-    n = len(points)
+    height, n = intrinsics.num_lasers, len(points)
 
-    ix, iy, iz = (fields.index(k) for k in ("x", "y", "z"))
-    x, y, z = (np.ascontiguousarray(points[:, k], dtype=np.float32) for k in (ix, iy, iz))
-    finite = np.ones(n, dtype=bool)
-    for k in range(points.shape[1]):
-        finite &= np.isfinite(points[:, k])
-    with np.errstate(invalid="ignore", over="ignore"):  # float64 maths: the range rounded once, to float32
-        rng = np.sqrt(np.square(x, dtype=np.float64) + np.square(y, dtype=np.float64) + np.square(z, dtype=np.float64))
-    rng = rng.astype(np.float32)
-    status = np.zeros(n, dtype=np.int8)
-    status[~finite] = POINT_NONFINITE
-    status[finite & ~(rng > 0)] = POINT_ZERO_RANGE
-    if invalid == "raise":
-        _raise_invalid(status, POINT_NONFINITE, "have non-finite values")
-        _raise_invalid(status, POINT_ZERO_RANGE, "have zero range")
-
-    ids = np.flatnonzero(status == POINT_KEPT)
-    if ids.size < n:
-        x, y, z, rng = x[ids], y[ids], z[ids], rng[ids]
-    plain = ids.size == n and points.dtype == np.float32 and (ix, iy, iz) == (0, 1, 2)
-    row, col = intrinsics.assign(points if plain else np.stack([x, y, z], axis=1), full_width)
-    row = row.astype(np.int64)
-    j = col.astype(np.int64)
+    status, ids, xyzr = _valid_points(points, fields, invalid)
+    row, col = intrinsics.assign(_assign_input(points, fields, ids, xyzr), full_width)
+    row, j = row.astype(np.int64), col.astype(np.int64)
     if offset:
         j = (j - offset) % full_width
-    vertical_out = _outside_vertical_fov(x, y, z, row, intrinsics, vertical_margin)
+    vertical_out = _outside_vertical_fov(*xyzr[:3], row, intrinsics, vertical_margin)
     status[ids[vertical_out]] = POINT_OUTSIDE_VERTICAL_FOV
     if invalid == "raise":
         _raise_invalid(status, POINT_OUTSIDE_VERTICAL_FOV, "lie outside the lasers' vertical field of view")
@@ -222,46 +192,27 @@ def assemble(
     inside = in_crop & ~vertical_out
     if not inside.all():
         sel = np.flatnonzero(inside)
-        ids, row, j, x, y, z, rng = ids[sel], row[sel], j[sel], x[sel], y[sel], z[sel], rng[sel]
+        ids, row, j, xyzr = ids[sel], row[sel], j[sel], tuple(a[sel] for a in xyzr)
 
     pix = row * crop_width + j
-    shared, shared_rank = _layer_ranks(pix, rng, height * crop_width)
+    shared, shared_rank = _layer_ranks(pix, xyzr[3], height * crop_width)
     num_layers = int(shared_rank.max()) + 1 if shared.size else 1
     if layers is not None and num_layers > layers:
         status[ids[shared[shared_rank >= layers]]] = POINT_LAYER_CAP
         num_layers = layers
-
     point_row, point_col, point_layer = (_per_point(values, ids, n) for values in (row, j, 0))
     point_layer[ids[shared]] = np.where(shared_rank < num_layers, shared_rank, -1)
 
-    channels = {
-        "range": rng,
-        "inclination": np.arctan2(z, np.sqrt(x * x + y * y)),
-        "azimuth": np.arctan2(y, x),
-        "x": x,
-        "y": y,
-        "z": z,
-    }
-    for name in ("intensity", "elongation"):
-        if name in fields:
-            column = points[:, fields.index(name)]
-            channels[name] = np.ascontiguousarray(column if ids.size == n else column[ids], dtype=np.float32)
+    channels = _channels(points, fields, ids, xyzr)
     geometry = (height, crop_width, offset, full_width)
     # Layer 0: write every point, then rewrite the shared pixels with their closest point.
-    main = _layer_image(channels, pix, ids, None, *geometry)
-    closest = shared[shared_rank == 0]
-    _scatter(main, channels, pix, ids, closest)
+    main = _layer_images(1, *geometry)[0]
+    _scatter(main, channels, pix, ids, None)
+    _scatter(main, channels, pix, ids, shared[shared_rank == 0])
     # The extra layers are views of one (L, ...) block, so a Sample stacks them without a copy.
-    block = (
-        np.zeros((num_layers - 1, len(CHANNELS), height, crop_width), dtype=np.float32),
-        np.zeros((num_layers - 1, height, crop_width), dtype=bool),
-        np.full((num_layers - 1, height, crop_width), -1, dtype=np.int32),
-    )
-    extra = []
-    for k in range(1, num_layers):
-        layer = RangeImage(block[0][k - 1], block[1][k - 1], block[2][k - 1], column_offset=offset, full_width=full_width)
+    extra = _layer_images(num_layers - 1, *geometry)
+    for k, layer in enumerate(extra, start=1):
         _scatter(layer, channels, pix, ids, shared[shared_rank == k])
-        extra.append(layer)
     stats = {name: int(np.count_nonzero(status == code)) for code, name in POINT_STATUS.items() if code != POINT_KEPT}
     stats.update(
         input=n,
@@ -284,6 +235,66 @@ def assemble(
     )
 
 
+def _check_options(intrinsics, width, layers, invalid: str, vertical_margin: float) -> int:
+    """The full sweep's width in columns, after checking every option."""
+    if not isinstance(intrinsics, LaserIntrinsics):
+        raise ConfigError(f"intrinsics must be a LaserIntrinsics, got {type(intrinsics).__name__}")
+    if width == "native":
+        width = int(intrinsics.azimuth_steps)
+    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 1:
+        raise ConfigError(f"width must be a positive number of columns or 'native', got {width!r}")
+    if layers is not None and (isinstance(layers, bool) or not isinstance(layers, (int, np.integer)) or layers < 1):
+        raise ConfigError(f"layers must be a positive layer count or None, got {layers!r}")
+    if invalid not in ("drop", "raise"):
+        raise ConfigError(f"invalid must be 'drop' or 'raise', got {invalid!r}")
+    if not vertical_margin >= 0:
+        raise ConfigError(f"vertical_margin is a non-negative number of beam spacings, got {vertical_margin!r}")
+    return int(width)
+
+
+def _valid_points(points: np.ndarray, fields: tuple[str, ...], invalid: str):
+    """Status of every point (non-finite, zero range) and the x, y, z, range (float32) of the valid ones.
+
+    Returns ``(status, ids, (x, y, z, range))`` with ``ids`` the valid points' indices.
+    """
+    n = len(points)
+    x, y, z = (np.ascontiguousarray(points[:, fields.index(k)], dtype=np.float32) for k in ("x", "y", "z"))
+    finite = np.ones(n, dtype=bool)
+    for k in range(points.shape[1]):
+        finite &= np.isfinite(points[:, k])
+    with np.errstate(invalid="ignore", over="ignore"):  # float64 maths: the range rounded once, to float32
+        rng = np.sqrt(np.square(x, dtype=np.float64) + np.square(y, dtype=np.float64) + np.square(z, dtype=np.float64))
+    rng = rng.astype(np.float32)
+    status = np.zeros(n, dtype=np.int8)
+    status[~finite] = POINT_NONFINITE
+    status[finite & ~(rng > 0)] = POINT_ZERO_RANGE
+    if invalid == "raise":
+        _raise_invalid(status, POINT_NONFINITE, "have non-finite values")
+        _raise_invalid(status, POINT_ZERO_RANGE, "have zero range")
+    ids = np.flatnonzero(status == POINT_KEPT)
+    xyzr = (x, y, z, rng)
+    if ids.size < n:
+        xyzr = tuple(a[ids] for a in xyzr)
+    return status, ids, xyzr
+
+
+def _assign_input(points: np.ndarray, fields: tuple[str, ...], ids: np.ndarray, xyzr) -> np.ndarray:
+    """(K, 3) points for ``LaserIntrinsics.assign``: the input itself when it already is that, no copy."""
+    plain = ids.size == len(points) and points.dtype == np.float32 and fields[:3] == ("x", "y", "z")
+    return points if plain else np.stack(xyzr[:3], axis=1)
+
+
+def _channels(points: np.ndarray, fields: tuple[str, ...], ids: np.ndarray, xyzr) -> dict[str, np.ndarray]:
+    """Per-point float32 channel values by ``CHANNELS`` name (absent ones stay 0 in the image)."""
+    x, y, z, rng = xyzr
+    channels = {"range": rng, "inclination": np.arctan2(z, np.sqrt(x * x + y * y)), "azimuth": np.arctan2(y, x), "x": x, "y": y, "z": z}
+    for name in ("intensity", "elongation"):
+        if name in fields:
+            column = points[:, fields.index(name)]
+            channels[name] = np.ascontiguousarray(column if ids.size == len(points) else column[ids], dtype=np.float32)
+    return channels
+
+
 def _per_point(values, ids: np.ndarray, n: int) -> np.ndarray:
     """(n,) int32 holding ``values`` at ``ids`` and -1 elsewhere."""
     if ids.size == n:
@@ -293,26 +304,12 @@ def _per_point(values, ids: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _layer_image(
-    channels: dict[str, np.ndarray],
-    pix: np.ndarray,
-    ids: np.ndarray,
-    sel: np.ndarray | None,
-    height: int,
-    width: int,
-    offset: int,
-    full_width: int,
-) -> RangeImage:
-    """The image of the points ``sel`` (all when None; one per pixel) at flat pixels ``pix``."""
-    image = RangeImage(
-        np.zeros((len(CHANNELS), height, width), dtype=np.float32),
-        np.zeros((height, width), dtype=bool),
-        np.full((height, width), -1, dtype=np.int32),
-        column_offset=offset,
-        full_width=full_width,
-    )
-    _scatter(image, channels, pix, ids, sel)
-    return image
+def _layer_images(count: int, height: int, width: int, offset: int, full_width: int) -> list[RangeImage]:
+    """``count`` empty images, views of one (count, ...) block of tensors, masks and point indices."""
+    tensor = np.zeros((count, len(CHANNELS), height, width), dtype=np.float32)
+    mask = np.zeros((count, height, width), dtype=bool)
+    point_index = np.full((count, height, width), -1, dtype=np.int32)
+    return [RangeImage(tensor[k], mask[k], point_index[k], column_offset=offset, full_width=full_width) for k in range(count)]
 
 
 def _scatter(image: RangeImage, channels: dict[str, np.ndarray], pix: np.ndarray, ids: np.ndarray, sel: np.ndarray | None) -> None:
