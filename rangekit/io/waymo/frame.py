@@ -9,10 +9,10 @@ laser labels. Camera images and projections are skipped without copying.
 from __future__ import annotations
 
 import math
-import zlib
 from dataclasses import dataclass, field
 
 import numpy as np
+from isal import isal_zlib  # inflates these payloads about twice as fast as zlib
 
 from .wire import (
     WireError,
@@ -27,10 +27,6 @@ from .wire import (
     repeated_ints,
 )
 
-try:  # isal's inflate is about twice as fast as zlib's on these payloads
-    from isal import isal_zlib as _inflate_module
-except ImportError:  # pragma: no cover - isal is a declared dependency
-    _inflate_module = zlib
 
 LASER_NAMES: dict[int, str] = {1: "TOP", 2: "FRONT", 3: "SIDE_LEFT", 4: "SIDE_RIGHT", 5: "REAR"}
 LASER_IDS: dict[str, int] = {name: i for i, name in LASER_NAMES.items()}
@@ -297,8 +293,8 @@ def label_difficulty(detection_level: np.ndarray, num_points: np.ndarray) -> np.
 def inflate_matrix(blob: bytes | memoryview, channels: int, what: str) -> np.ndarray:
     """Inflate a zlib-compressed ``MatrixFloat`` into a float32 (H, W, channels) array."""
     try:
-        raw = _inflate_module.decompress(blob)
-    except (zlib.error, _inflate_module.error) as exc:
+        raw = isal_zlib.decompress(blob)
+    except isal_zlib.error as exc:
         raise FrameDecodeError(f"corrupt zlib data in {what} ({exc})") from None
     try:
         fields = group_fields(memoryview(raw))
