@@ -10,7 +10,7 @@ import json
 import struct
 
 import numpy as np
-from safetensors.numpy import load, save
+from safetensors.numpy import save
 
 from ..errors import InputError
 from ..sample import Sample
@@ -67,12 +67,31 @@ def blob_header(blob: bytes | memoryview) -> dict:
     return json.loads(bytes(blob[8 : 8 + length]))
 
 
-def decode_sample(blob: bytes, where: str = "<blob>") -> Sample:
-    """Parse a blob written by :func:`encode_sample` back into a :class:`Sample`."""
+_DTYPES = {"BOOL": "|b1", "U8": "|u1", "I8": "|i1", "U16": "<u2", "I16": "<i2", "F16": "<f2",
+           "U32": "<u4", "I32": "<i4", "F32": "<f4", "U64": "<u8", "I64": "<i8", "F64": "<f8"}
+"""safetensors dtype codes -> numpy dtypes (safetensors stores little-endian)."""
+
+
+def decode_sample(blob: bytes | memoryview, where: str = "<blob>") -> Sample:
+    """Parse a blob written by :func:`encode_sample` back into a :class:`Sample`.
+
+    The arrays are views of ``blob`` (writable when ``blob`` is), not copies.
+    """
     try:
         header = blob_header(blob)
-        tensors = load(bytes(blob))
-    except Exception as exc:  # safetensors raises its own error types
+        (length,) = struct.unpack_from("<Q", blob, 0)
+        start = 8 + length
+        tensors = {}
+        for name, entry in header.items():
+            if name == "__metadata__":
+                continue
+            dtype = np.dtype(_DTYPES[entry["dtype"]])
+            begin, end = entry["data_offsets"]
+            count = (end - begin) // dtype.itemsize
+            if start + end > len(blob) or count != int(np.prod(entry["shape"], dtype=np.int64)):
+                raise ValueError(f"tensor {name!r} does not fit the blob")
+            tensors[name] = np.frombuffer(blob, dtype=dtype, count=count, offset=start + begin).reshape(entry["shape"])
+    except (ValueError, KeyError, TypeError, struct.error, json.JSONDecodeError) as exc:
         raise InputError(f"not a safetensors frame blob: {exc}", where) from None
     meta = json.loads(header.get("__metadata__", {}).get("meta", "{}"))
     return Sample(tensors, meta)

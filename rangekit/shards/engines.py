@@ -8,6 +8,7 @@ KeyboardInterrupt) stops the remaining work.
 from __future__ import annotations
 
 import multiprocessing
+import sys
 from typing import Any, Callable, Iterator, Sequence
 
 from ..errors import ConfigError
@@ -22,8 +23,8 @@ def run_local(fn: TaskFn, tasks: Sequence[Task], workers: int) -> Iterator[dict]
         for task in tasks:
             yield fn(task)
         return
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["rangekit.convert"])
+    # fork on Linux: workers start in milliseconds with everything imported; elsewhere spawn.
+    context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
     pool = context.Pool(min(workers, len(tasks)))
     try:
         yield from pool.imap_unordered(fn, tasks)

@@ -1,8 +1,8 @@
 """Random access to the frames of one shard through its MCAP chunk index.
 
 A shard keeps one frame per zstd chunk, so frame ``k`` is one ``pread`` of
-its chunk (offset from the summary's chunk index), one decompression and one
-safetensors parse. Reads use ``os.pread`` on a per-process descriptor, so a
+its chunk (offset from the summary's chunk index) and one decompression into
+a fresh buffer whose slices become the frame's arrays (no further copy). Reads use ``os.pread`` on a per-process descriptor, so a
 reader is safe to share with forked DataLoader workers and to pickle.
 """
 from __future__ import annotations
@@ -12,6 +12,7 @@ import os
 import struct
 from pathlib import Path
 
+import numpy as np
 import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
@@ -67,8 +68,8 @@ class ShardReader:
             self._pid = os.getpid()
         return self._fd
 
-    def read_blob(self, k: int) -> bytes:
-        """The raw safetensors payload of frame ``k`` of this shard."""
+    def read_blob(self, k: int) -> memoryview:
+        """The raw safetensors payload of frame ``k`` of this shard (a view of a fresh, writable buffer)."""
         if not 0 <= k < len(self._chunks):
             raise IndexError(f"frame {k} out of range for shard {self.path} with {len(self._chunks)} frames")
         offset, length = self._chunks[k]
@@ -76,17 +77,26 @@ class ShardReader:
         if len(record) != length:
             raise InputError(f"truncated chunk for frame {k}", self.path, self.frame_ids[k])
         pos = 1 + 8  # opcode, record length
-        uncompressed_size = struct.unpack_from("<Q", record, pos + 16)[0]
+        (uncompressed_size,) = struct.unpack_from("<Q", record, pos + 16)
         pos += _CHUNK_FIXED
         (name_len,) = struct.unpack_from("<I", record, pos)
         compression = record[pos + 4 : pos + 4 + name_len].decode()
         pos += 4 + name_len
         (data_len,) = struct.unpack_from("<Q", record, pos)
         pos += 8
-        data = memoryview(record)[pos : pos + data_len]
+        compressed = memoryview(record)[pos : pos + data_len]
         if compression == "zstd":
-            data = memoryview(self._zstd.decompress(data, max_output_size=uncompressed_size))
-        elif compression:
+            # Decompress straight into one numpy buffer: the arrays of the frame become views of it.
+            data = np.empty(uncompressed_size, dtype=np.uint8)
+            with self._zstd.stream_reader(compressed) as stream:
+                got = stream.readinto(data)
+            if got != uncompressed_size:
+                raise InputError(f"chunk of frame {k} inflates to {got} bytes, expected {uncompressed_size}",
+                                 self.path, self.frame_ids[k])
+            data = memoryview(data)
+        elif not compression:
+            data = memoryview(bytearray(compressed))
+        else:
             raise InputError(f"unsupported chunk compression {compression!r}", self.path, self.frame_ids[k])
         pos = 0
         while pos < len(data):
@@ -95,7 +105,7 @@ class ShardReader:
             body = pos + 9
             if opcode == _MESSAGE_OPCODE:
                 # channel id u16, sequence u32, log time u64, publish time u64, then the payload
-                return bytes(data[body + 22 : body + rec_len])
+                return data[body + 22 : body + rec_len]
             pos = body + rec_len
         raise InputError(f"chunk of frame {k} holds no message", self.path, self.frame_ids[k])
 
