@@ -1,7 +1,7 @@
 """Speed of writing a viewer recording, against the same arrays written with ``np.save``.
 
 Input: the shipped fixture frame 0 (or ``--source``), opened once with
-``rangekit.viewsource.open_view`` (the true intrinsics are passed, so no timing
+``rangekit.viz.open_view`` (the true intrinsics are passed, so no timing
 includes the estimator). Timed, each ``--repeat`` times, best and median:
 
 1. ``rangekit.viz.save_recording``: everything ``rangekit view frame --save`` logs
@@ -25,8 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rangekit.viewsource import ViewOptions, open_view
-from rangekit.viz import RcdOverlay, save_recording
+from rangekit.viz import RcdOverlay, ViewOptions, open_view, save_recording
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -43,7 +43,7 @@ def view_frame(
     """Show one frame: 3D points and boxes beside the range image, masks, labels, layers and RCD fields."""
     from rangekit import rcd, viz
     from rangekit.errors import ConfigError
-    from rangekit.viewsource import ViewOptions, open_view, source_kind
+    from rangekit.viz import ViewOptions, open_view, source_kind
 
     if save is not None and connect is not None:
         raise ConfigError("pass either --save FILE.rrd or --connect HOST:PORT, not both")

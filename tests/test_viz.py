@@ -19,8 +19,7 @@ from rangekit.conventions import CHANNEL_INDEX
 from rangekit.io.kitti import KittiDataset
 from rangekit.rcd import horizontal_resolution, vertical_resolution
 from rangekit.sensor import LaserIntrinsics
-from rangekit.viewsource import ViewOptions, open_view
-from rangekit.viz import RcdOverlay, save_recording
+from rangekit.viz import RcdOverlay, ViewOptions, open_view, save_recording
 
 FIXTURE_KITTI = Path(__file__).resolve().parents[1] / "fixtures" / "kitti"
 FIXTURE_INTRINSICS = FIXTURE_KITTI / "intrinsics_true.json"

@@ -11,13 +11,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from .errors import ConfigError, InputError
-from .frame import Frame
-from .io.kitti import KittiDataset, read_velodyne
-from .sensor import LaserIntrinsics
-from .viz import ViewContent, content_from_range_image, content_from_sample
+from ..errors import ConfigError, InputError
+from ..frame import Frame
+from ..io.kitti import KittiDataset, read_velodyne
+from ..sensor import LaserIntrinsics
+from .content import ViewContent, content_from_sample
 
 SOURCE_HELP = (
     "pass a shards folder (holding manifest.json, made by `rangekit convert`), a KITTI object root "
@@ -104,7 +102,7 @@ def _kitti_frame(path: Path, index: int, kind: str) -> Frame:
         ds = KittiDataset(split)
         if path.stem in ds.frame_ids:
             return ds[ds.frame_ids.index(path.stem)]
-    from .boxes import Boxes
+    from ..boxes import Boxes
 
     return Frame(frame_id=path.stem, points=read_velodyne(path), boxes=Boxes.empty(), source=str(path))
 
@@ -113,15 +111,15 @@ def _intrinsics(frame: Frame, options: ViewOptions):
     """(intrinsics, Hough accumulator or None): loaded from ``options.intrinsics`` or estimated from the frame."""
     if options.intrinsics is not None:
         return LaserIntrinsics.from_json(options.intrinsics), None
-    from .hough import hough_estimate
+    from ..hough import hough_estimate
 
     result = hough_estimate([frame.points])
     return result.intrinsics, result.accumulator
 
 
 def _kitti_view(frame: Frame, options: ViewOptions) -> ViewContent:
-    from .assembly import assemble
-    from .targets import build_sample
+    from ..assembly import assemble
+    from ..targets import build_sample
 
     intrinsics, accumulator = _intrinsics(frame, options)
     image = assemble(frame, intrinsics, width=options.width, fov=options.fov)
@@ -145,7 +143,7 @@ def _stats(stats: dict) -> str:
 
 
 def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
-    from .shards import ShardDataset
+    from ..shards import ShardDataset
 
     ds = ShardDataset(path)
     _check_index(index, len(ds), "frames", path)
@@ -157,7 +155,7 @@ def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
 
 def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
     """The TOP lidar's first return as the range image (second return as its layer), every laser in 3D."""
-    from .io.waymo import WaymoSegment
+    from ..io.waymo import WaymoSegment
 
     segment = WaymoSegment(path)
     _check_index(index, len(segment), "frames", path)
