@@ -380,27 +380,39 @@ def _column_arcs(xyz: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndar
 
     Empty columns get half-width -inf, so no box ever visits them.
     """
-    azimuth = np.arctan2(xyz[1], xyz[0]).astype(np.float64)
+    azimuth = np.arctan2(xyz[1], xyz[0])
     valid = mask.any(axis=0)
-    # Reference: the column's first valid point; offsets from it wrap into [-pi, pi).
-    first = np.argmax(mask, axis=0)
-    ref = azimuth[first, np.arange(mask.shape[1])]
-    offset = wrap_angle(azimuth - ref[None, :])
-    low = np.min(offset, axis=0, where=mask, initial=0.0)
-    high = np.max(offset, axis=0, where=mask, initial=0.0)
-    middle = ref + (low + high) / 2
+    # Reference: the column's first valid point; offsets from it wrap into [-pi, pi].
+    ref = azimuth[np.argmax(mask, axis=0), np.arange(mask.shape[1])]
+    offset = azimuth - ref[None, :]
+    np.subtract(offset, np.float32(TWO_PI), out=offset, where=offset > np.float32(math.pi))
+    np.add(offset, np.float32(TWO_PI), out=offset, where=offset < np.float32(-math.pi))
+    offset[~mask] = 0.0  # the reference's own offset is 0, so a zero never widens an arc
+    low = offset.min(axis=0).astype(np.float64)
+    high = offset.max(axis=0).astype(np.float64)
+    middle = ref.astype(np.float64) + (low + high) / 2
     half = np.where(valid, (high - low) / 2, -np.inf)
     return middle, half
+
+
+_FEW_BOXES = 8
+"""Up to this many boxes, point_owners scans all points per box instead of sorting them by azimuth."""
 
 
 def point_owners(xyz: np.ndarray, params: np.ndarray) -> np.ndarray:
     """(K,) int32 box index of each of the points ``xyz`` (3, K), -1 for none; ``points_in_boxes``'s result.
 
-    For sparse sets (extra layers): the points are sorted by azimuth once and
-    each box tests only those within its azimuth span.
+    For sparse sets (extra layers). With many boxes the points are sorted by
+    azimuth once and each box tests only those within its azimuth span; with
+    a few, each box prefilters all points by its bounding square.
     """
     owner = np.full(xyz.shape[1], -1, dtype=np.int32)
     if len(params) == 0 or xyz.shape[1] == 0:
+        return owner
+    if len(params) <= _FEW_BOXES:
+        for m in range(len(params) - 1, -1, -1):
+            near = np.flatnonzero(_near(xyz, params[m]))
+            owner[near[_inside(xyz[:, near], params[m])]] = m
         return owner
     azimuth = np.arctan2(xyz[1], xyz[0]).astype(np.float64)
     order = np.argsort(azimuth, kind="stable")

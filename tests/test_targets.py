@@ -103,6 +103,10 @@ def test_point_owners_of_sparse_points():
     assert np.array_equal(got, points_in_boxes(xyz, params))
     assert all((got == m).sum() > 10 for m in range(4))
     assert (points_in_boxes(xyz, params[3:]) == 0).sum() > (got == 3).sum()  # the overlap went to box 2
+    # Many boxes: the azimuth-sorted search.
+    more = np.vstack([params, rng.uniform([-25, -25, -1, 1, 1, 1, -3], [25, 25, 1, 6, 3, 2, 3], size=(20, 7))]).astype(np.float32)
+    assert len(more) > T._FEW_BOXES
+    assert np.array_equal(T.point_owners(xyz.T, more), points_in_boxes(xyz, more))
 
 
 def test_instances_follow_simulator_truth(sim):
