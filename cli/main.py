@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import typer
 
+from . import calibrate
 from . import convert as convert_cmd
 from . import info as info_cmd
 from . import inspect_cmd
@@ -17,6 +18,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(inspect_cmd.app, name="inspect")
+app.add_typer(calibrate.app, name="calibrate")
 app.add_typer(convert_cmd.app, name="convert")
 app.command("info")(info_cmd.info)
 app.add_typer(view.app, name="view")

@@ -220,14 +220,15 @@ def accumulate(d: np.ndarray, z: np.ndarray, config: HoughConfig | None = None) 
 
     Each point votes once per height bin, at the slope t = (z - h) / d of
     its line. The slope axis spans the points' z / d range widened by the
-    height range. (``hough_estimate`` passes an even subsample of at most
-    ``vote_points`` points.)
+    height range over the points beyond 3 m. (``hough_estimate`` passes an
+    even subsample of at most ``vote_points`` points.)
     """
     cfg = config or HoughConfig()
     lo_h, hi_h = cfg.height_range
     n_h = int(round((hi_h - lo_h) / cfg.height_step))
     heights = lo_h + (np.arange(n_h) + 0.5) * cfg.height_step
-    far = d >= 5.0 if np.count_nonzero(d >= 5.0) >= 100 else np.ones(len(d), bool)
+    # Slope bounds from the points beyond 3 m (nearer ones would stretch the axis by height / d).
+    far = d >= 3.0 if np.count_nonzero(d >= 3.0) >= 100 else np.ones(len(d), bool)
     t_lo = float(np.min((z[far] - hi_h) / d[far])) - 4 * cfg.tan_step
     t_hi = float(np.max((z[far] - lo_h) / d[far])) + 4 * cfg.tan_step
     t_lo, t_hi = max(t_lo, -4.0), min(t_hi, 4.0)

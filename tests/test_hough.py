@@ -17,6 +17,7 @@ from rangekit import estimate_intrinsics
 from rangekit.errors import ConfigError, EstimationError, InputError
 from rangekit.hough import HoughConfig, accumulate, hough_estimate
 from rangekit.io.kitti import read_velodyne
+from rangekit.sensor import LaserIntrinsics
 from rangekit.synth import Scene, SensorSpec, simulate
 
 FRAMES = ("000000", "000001", "000002")
@@ -245,3 +246,24 @@ def test_accumulator_stays_small_and_diagnostics_are_per_laser(kitti):
     assert max(diag["residual_rms_mm"]) < 1.0  # KITTI stores coordinates to the millimetre
     assert min(diag["peak_strength"]) > 0
     assert sum(diag["points"]) >= 0.999 * len(points)
+
+
+def test_cli_calibrate_writes_json_png_and_a_table(kitti_root, tmp_path):
+    import cv2
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    out = tmp_path / "intrinsics.json"
+    result = CliRunner().invoke(app, ["calibrate", "kitti", str(kitti_root), "--frames", "1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    intr = LaserIntrinsics.from_json(out)
+    assert intr.num_lasers == 64 and intr.azimuth_steps == 4000
+    points = read_velodyne(kitti_root / "training/velodyne/000000.bin")
+    assert np.mean(intr.rows(points) == kitti_rows_from_storage(points)) >= 0.999
+    picture = cv2.imread(str(tmp_path / "intrinsics.hough.png"))
+    assert picture is not None and picture.shape[0] > 400 and picture.shape[1] > 1000
+    assert "64 lasers" in result.output and "4000 shots per revolution" in result.output
+
+    bad = CliRunner().invoke(app, ["calibrate", "kitti", str(tmp_path / "nowhere"), "--out", str(out)])
+    assert bad.exit_code == 2 and "no such folder" in " ".join(bad.output.split())
