@@ -71,7 +71,8 @@ def parse_blocks(path: Path) -> list[Block]:
         i += 1
         if lang not in PYTHON + SHELL:
             continue
-        block = Block(path, start + 1, "python" if lang in PYTHON else "shell", "\n".join(body) + "\n")
+        kind = "python" if lang in PYTHON else "console" if lang == "console" else "shell"
+        block = Block(path, start + 1, kind, "\n".join(body) + "\n")
         previous = next((lines[j] for j in range(start - 1, -1, -1) if lines[j].strip()), "")
         for kind, value in MARK.findall(previous):
             if kind == "no-run":
@@ -84,12 +85,17 @@ def parse_blocks(path: Path) -> list[Block]:
     return blocks
 
 
-def shell_steps(code: str) -> list[str]:
-    """The commands of a shell block: continuation lines joined, comments and prompts dropped, split at &&."""
+def shell_steps(code: str, console: bool = False) -> list[str]:
+    """The commands of a shell block: continuation lines joined, comments dropped, split at &&.
+
+    In a ``console`` block only ``$ `` lines are commands (the rest is their output).
+    """
     joined = re.sub(r"\s*\\\n\s*", " ", code)
     steps = []
     for line in joined.splitlines():
         line = line.strip()
+        if console and not line.startswith("$ "):
+            continue
         if line.startswith("$ "):
             line = line[2:]
         if not line or line.startswith("#"):
@@ -126,7 +132,7 @@ def test_doc_block_runs(block: Block, tmp_path_factory, monkeypatch):
         exec(compile(block.code, block.id, "exec"), _NAMESPACES[block.path])
         return
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
-    for step in shell_steps(block.code):
+    for step in shell_steps(block.code, console=block.lang == "console"):
         if any(p.match(step) for p in NOT_RUN):
             continue
         run = subprocess.run(
@@ -138,12 +144,13 @@ def test_doc_block_runs(block: Block, tmp_path_factory, monkeypatch):
 def test_every_doc_block_is_found():
     """The parser sees the README's commands and the docs' python blocks (guards against a broken parser)."""
     readme = [b for b in ALL_BLOCKS if b.path.name == "README.md"]
-    assert any(b.lang == "shell" and "rangekit" in b.code for b in readme)
+    assert any(b.lang in ("shell", "console") and "rangekit" in b.code for b in readme)
     assert any(b.lang == "python" for b in readme)
     steps = shell_steps("pip install . && rangekit a \\\n  --b c\n# note\n$ rangekit d\n")
     assert steps == ["pip install .", "rangekit a --b c", "rangekit d"]
     assert [bool(any(p.match(s) for p in NOT_RUN)) for s in steps] == [True, False, False]
     assert shlex.split(steps[1]) == ["rangekit", "a", "--b", "c"]
+    assert shell_steps("$ rangekit info shards/\nframes  2\n", console=True) == ["rangekit info shards/"]
 
 
 def test_cli_reference_is_in_step_with_help():
