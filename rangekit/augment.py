@@ -48,13 +48,20 @@ def rotate_xy(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, n
     float32 maths in a fixed order (x c - y s, x s + y c), so rotating points
     and rotating an image's x, y channels give the same bits.
     """
-    c, s = np.float32(math.cos(angle)), np.float32(math.sin(angle))
     x, y = np.asarray(x, dtype=np.float32), np.asarray(y, dtype=np.float32)
+    new_x, new_y = x.copy(), y.copy()
+    _rotate_into(new_x, new_y, angle)
+    return new_x, new_y
+
+
+def _rotate_into(x: np.ndarray, y: np.ndarray, angle: float) -> None:
+    """``rotate_xy`` in place on float32 arrays (the same operations, so the same bits)."""
+    c, s = np.float32(math.cos(angle)), np.float32(math.sin(angle))
     new_x = x * c
     new_x -= y * s
-    new_y = x * s
-    new_y += y * c
-    return new_x, new_y
+    y *= c
+    y += x * s
+    x[...] = new_x
 
 
 def rotate_points(points: np.ndarray, angle: float) -> np.ndarray:
@@ -163,9 +170,16 @@ def transform(sample: Sample, flip: bool, columns: int) -> Sample:
     return Sample(out, _new_meta(sample, offset, width, full_width, step))
 
 
+def _reversed(value: np.ndarray) -> np.ndarray:
+    """``value[..., ::-1]``; for 1-byte types a contiguous copy made 8 bytes at a time (reverse words, swap bytes)."""
+    if value.itemsize == 1 and value.shape[-1] % 8 == 0 and value.flags.c_contiguous and value.size:
+        return value.view(np.uint64)[..., ::-1].byteswap().view(value.dtype)
+    return value[..., ::-1]
+
+
 def _permute_columns(value: np.ndarray, flip: bool, roll: int) -> np.ndarray:
     """A copy of ``value`` with its last axis reversed (``flip``) and then rolled by ``roll``, in block copies."""
-    source = value[..., ::-1] if flip else value
+    source = _reversed(value) if flip else value
     out = np.empty_like(value)
     if roll == 0:
         np.copyto(out, source)
@@ -206,17 +220,27 @@ def _wrap_into(angle: np.ndarray) -> None:
 
 def _move_channels(image: np.ndarray, flip: bool, angle: float, mask: np.ndarray) -> None:
     """Mirror and / or rotate the y, x and azimuth channels of a (..., 8, H, W) image in place."""
-    x, y, azimuth = image[..., _X, :, :], image[..., _Y, :, :], image[..., _AZ, :, :]
-    if flip:
-        _negate_into(y)
-        _negate_into(azimuth)
-    if angle:
-        x[...], y[...] = rotate_xy(x, y, angle)
+    for slab, slab_mask in zip(image.reshape(-1, *image.shape[-3:]), mask.reshape(-1, *mask.shape[-2:])):
+        x, y, azimuth = slab[_X], slab[_Y], slab[_AZ]
+        if flip:
+            _negate_into(y)
+            _negate_into(azimuth)
+        if not angle:
+            continue
         # Assembled images hold 0 at empty pixels, Waymo's the column's angle everywhere: keep either.
-        held = mask | (azimuth != 0)
-        azimuth += np.float32(angle)
-        _wrap_into(azimuth)
-        azimuth[~held] = 0.0
+        held = slab_mask | (azimuth != 0)
+        if np.count_nonzero(held) < held.size // 2:  # sparse (extra layers): the held pixels only
+            idx = np.flatnonzero(held)
+            flat_x, flat_y, flat_azimuth = x.reshape(-1), y.reshape(-1), azimuth.reshape(-1)
+            flat_x[idx], flat_y[idx] = rotate_xy(flat_x[idx], flat_y[idx], angle)
+            turned = flat_azimuth[idx] + np.float32(angle)
+            _wrap_into(turned)
+            flat_azimuth[idx] = turned
+        else:
+            _rotate_into(x, y, angle)
+            azimuth += np.float32(angle)
+            _wrap_into(azimuth)
+            azimuth[~held] = 0.0
 
 
 def _move_boxes(params: np.ndarray, flip: bool, angle: float) -> np.ndarray:
