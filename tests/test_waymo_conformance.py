@@ -152,3 +152,21 @@ def test_frame_points_concatenate_all_images(decoded):
     expected = frame.range_images[("TOP", 2)].unproject()
     assert np.array_equal(top2[:, :3], expected[:, [CHANNELS.index(c) for c in "xyz"]])
     assert np.array_equal(top2[:, 3], expected[:, CHANNELS.index("intensity")])
+
+
+def test_per_pixel_pose_path_equals_per_column_path(decoded, waymo_dir, monkeypatch):
+    """Pose images that vary down a column take the per-pixel path; on WOD's (column-constant) ones both agree."""
+    from rangekit.io.waymo import images
+
+    _, frames, _ = decoded
+    original = images.PixelPoses.__init__
+
+    def per_pixel(self, image):
+        original(self, image)
+        assert self.per_column  # WOD pose images are constant down each column
+        self.per_column = False
+
+    monkeypatch.setattr(images.PixelPoses, "__init__", per_pixel)
+    again = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=1)[0]
+    for ret in (1, 2):
+        assert np.array_equal(again.range_images[("TOP", ret)].tensor, frames[0].range_images[("TOP", ret)].tensor)

@@ -118,23 +118,30 @@ def build_range_image(
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
     if 2 * count > height * width:  # dense: compute the whole grid, then clear the empty pixels
-        xyz = geometry.laser_frame_points(ranges, sin_inc[:, None], cos_inc[:, None], sin_az[None, :], cos_az[None, :])
-        out = (tensor[5], tensor[6], tensor[7])
         if pixel_pose is None:
-            geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=out)
+            xyz = geometry.laser_frame_points(ranges, sin_inc[:, None], cos_inc[:, None], sin_az[None, :], cos_az[None, :])
+            geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=(tensor[5], tensor[6], tensor[7]))
         else:
-            vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
             rotation, translation = pixel_pose.grid()
-            geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle, out=out)
+            # a few rows at a time: the exact path makes many passes, which then stay in cache
+            for r0 in range(0, height, _EXACT_BLOCK_ROWS):
+                rows = slice(r0, r0 + _EXACT_BLOCK_ROWS)
+                xyz = geometry.laser_frame_points(ranges[rows], sin_inc[rows, None], cos_inc[rows, None], sin_az[None, :], cos_az[None, :])
+                vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
+                geometry.motion_compensate(
+                    vehicle,
+                    _rows(rotation, rows),
+                    _rows(translation, rows),
+                    world_to_vehicle,
+                    out=(tensor[5, rows], tensor[6, rows], tensor[7, rows]),
+                )
         invalid = np.logical_not(valid, out=geometry.scratch("invalid", valid.shape, bool))
         np.copyto(tensor[5:8], 0.0, where=invalid)
         np.fmax(ranges, 0.0, out=tensor[0])  # empty pixels have range <= 0 (or NaN)
         for c in (1, 2):
             np.copyto(tensor[c], image[..., c], where=valid)
-        point_index = np.empty((height, width), dtype=np.int32)
-        np.cumsum(valid, dtype=np.int32, out=point_index.reshape(-1))
-        point_index -= 1
-        np.copyto(point_index, -1, where=invalid)
+        point_index = np.full((height, width), -1, dtype=np.int32)
+        point_index.reshape(-1)[np.flatnonzero(valid)] = np.arange(count, dtype=np.int32)
     else:  # sparse: valid pixels only
         index = np.flatnonzero(valid)
         rows, cols = np.divmod(index, width)
@@ -160,6 +167,16 @@ def build_range_image(
         fields={"no_label_zone": image[..., 3] != 0},
         stats={"valid": count},
     )
+
+
+_EXACT_BLOCK_ROWS = 8
+
+
+def _rows(entries, rows: slice):
+    """Rows ``rows`` of per-pixel (H, W) pose entries; per-column (W,) entries as they are."""
+    if isinstance(entries, (list, tuple)):
+        return type(entries)(_rows(entry, rows) for entry in entries)
+    return entries[rows] if entries.ndim == 2 else entries
 
 
 class PixelPoses:
