@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import json
 import struct
+import zlib
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from mcap.reader import NonSeekingReader, make_reader
 from safetensors.numpy import load
 
 from rangekit.errors import InputError
@@ -80,7 +81,10 @@ def test_plain_mcap_reader_sees_one_zstd_message_per_frame(tmp_path, samples):
     write_shard(tmp_path / "s.mcap", samples, first=10)
     reader = ShardReader(tmp_path / "s.mcap")
     with open(tmp_path / "s.mcap", "rb") as f:
-        mcap = make_reader(f)
+        streamed = [m.data for _, _, m in NonSeekingReader(f, validate_crcs=True).iter_messages()]
+    assert streamed == [reader.read_blob(k) for k in range(5)]
+    with open(tmp_path / "s.mcap", "rb") as f:
+        mcap = make_reader(f, validate_crcs=True)
         summary = mcap.get_summary()
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
         assert len(summary.chunk_indexes) == 5
@@ -95,6 +99,16 @@ def test_plain_mcap_reader_sees_one_zstd_message_per_frame(tmp_path, samples):
     for k, (_, _, message) in enumerate(messages):
         assert message.data == reader.read_blob(k)
         np.testing.assert_array_equal(load(message.data)["range_image"], samples[k]["range_image"])
+
+
+def test_summary_crc_covers_summary_and_footer_fields(tmp_path, samples):
+    write_shard(tmp_path / "s.mcap", samples)
+    data = (tmp_path / "s.mcap").read_bytes()
+    assert data[:8] == data[-8:] == b"\x89MCAP0\r\n"
+    footer = data[-8 - 29 : -8]  # opcode, length, summary start, summary offset start, summary crc
+    opcode, length, summary_start, offsets_start, crc = struct.unpack("<BQQQI", footer)
+    assert (opcode, length) == (0x02, 20) and summary_start < offsets_start < len(data)
+    assert zlib.crc32(data[summary_start : len(data) - 8 - 4]) == crc
 
 
 def test_same_samples_same_bytes(tmp_path, samples):
@@ -137,6 +151,19 @@ def test_truncated_shard_is_a_clear_error(tmp_path, samples):
         ShardReader(tmp_path / "t.mcap")
     with pytest.raises(InputError, match="not found"):
         ShardReader(tmp_path / "missing.mcap")
+
+
+def test_corrupt_chunk_is_a_clear_error(tmp_path, samples):
+    write_shard(tmp_path / "s.mcap", samples)
+    reader = ShardReader(tmp_path / "s.mcap")
+    offset, length = reader._chunks[3]
+    data = bytearray((tmp_path / "s.mcap").read_bytes())
+    data[offset + length - 100] ^= 0x10  # inside frame 3's compressed data
+    (tmp_path / "bad.mcap").write_bytes(bytes(data))
+    bad = ShardReader(tmp_path / "bad.mcap")
+    assert_same(bad[2], samples[2])
+    with pytest.raises(InputError, match=r"bad.mcap \[000003\]: corrupt chunk of frame 3"):
+        bad[3]
 
 
 def make_folder(root, samples, per_shard=2) -> Manifest:

@@ -88,8 +88,11 @@ class ShardReader:
         if compression == "zstd":
             # Decompress straight into one numpy buffer: the arrays of the frame become views of it.
             data = np.empty(uncompressed_size, dtype=np.uint8)
-            with self._zstd.stream_reader(compressed) as stream:
-                got = stream.readinto(data)
+            try:
+                with self._zstd.stream_reader(compressed) as stream:
+                    got = stream.readinto(data)
+            except zstandard.ZstdError as exc:
+                raise InputError(f"corrupt chunk of frame {k}: {exc}", self.path, self.frame_ids[k]) from None
             if got != uncompressed_size:
                 raise InputError(f"chunk of frame {k} inflates to {got} bytes, expected {uncompressed_size}",
                                  self.path, self.frame_ids[k])

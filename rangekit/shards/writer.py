@@ -1,7 +1,8 @@
 """Write one shard: an MCAP file, one zstd-compressed chunk per frame, atomically.
 
 Each frame is one message on the ``/rangekit/frame`` channel whose payload is
-a safetensors blob (:mod:`rangekit.shards.codec`). A message's log and
+a safetensors blob (:mod:`rangekit.shards.codec`), in its own zstd chunk
+(:mod:`rangekit.shards.mcapio`). A message's log and
 publish time are the frame's index in the whole dataset, so nothing in a
 shard depends on the wall clock. The file is written under a ``.partial``
 name, flushed to disk and renamed only when complete.
@@ -14,11 +15,11 @@ import os
 from pathlib import Path
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
 
 from .. import __version__
 from ..sample import Sample
 from .codec import cast_for_storage, encode_tensors, image_shape_of, is_per_pixel
+from .mcapio import McapChunkWriter
 
 TOPIC = "/rangekit/frame"
 SCHEMA_NAME = "rangekit.Frame"
@@ -105,14 +106,14 @@ class ShardWriter:
         self.sha256: str | None = None
         self.size: int | None = None
         self._file = None
-        self._writer: Writer | None = None
+        self._writer: McapChunkWriter | None = None
         self._channel_id = 0
 
     def __enter__(self) -> "ShardWriter":
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.partial, "wb")
-        self._writer = Writer(self._file, chunk_size=1, compression=CompressionType.ZSTD)
-        self._writer.start(profile="rangekit", library=f"rangekit/{__version__}")
+        self._writer = McapChunkWriter(self._file, profile="rangekit", library=f"rangekit/{__version__}")
+        self._writer.start()
         return self
 
     def _register(self, spec: dict[str, dict]) -> None:
@@ -129,8 +130,7 @@ class ShardWriter:
         if not self._channel_id:
             self._register(spec)
         self.spec = merge_specs(self.spec, spec) if self.spec else spec
-        self._writer.add_message(self._channel_id, log_time=frame_index, publish_time=frame_index, data=blob,
-                                 sequence=len(self.frame_ids))
+        self._writer.add_message(self._channel_id, log_time=frame_index, data=blob, sequence=len(self.frame_ids))
         self.frame_ids.append(str(sample.meta.get("frame_id", frame_index)))
         self.frame_indices.append(int(frame_index))
 

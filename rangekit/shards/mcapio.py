@@ -1,0 +1,151 @@
+"""A minimal MCAP writer for shards: one schema, one channel, one zstd chunk per message.
+
+The record layouts are those of the MCAP specification (https://mcap.dev/spec);
+small records are serialised by the ``mcap`` package's record classes. What
+this adds over ``mcap.writer.Writer`` is control of the zstd level and no
+copies of the (tens of MB) payload: the message header and payload are fed
+to the compressor and the CRC as separate pieces. Summary: schema, channel,
+statistics, chunk indexes and metadata indexes, each group with a summary
+offset, and the footer's summary CRC; each chunk's integrity is the zstd
+frame checksum; no timestamps beyond the caller's log times.
+"""
+from __future__ import annotations
+
+import struct
+import zlib
+from typing import BinaryIO
+
+import zstandard
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import (
+    Channel,
+    ChunkIndex,
+    DataEnd,
+    Footer,
+    Header,
+    McapRecord,
+    MessageIndex,
+    Metadata,
+    MetadataIndex,
+    Schema,
+    Statistics,
+    SummaryOffset,
+)
+
+MAGIC = b"\x89MCAP0\r\n"
+ZSTD_LEVEL = 1
+"""zstd level of every chunk: fast to write and to read, within ~10% of level 3's size."""
+
+
+def _serialise(record: McapRecord) -> bytes:
+    builder = RecordBuilder()
+    record.write(builder)
+    return builder.end()
+
+
+class McapChunkWriter:
+    """Write an MCAP file to ``stream``: ``start`` once, ``add_message`` per frame, ``finish`` once."""
+
+    def __init__(self, stream: BinaryIO, profile: str, library: str):
+        self.stream = stream
+        self.profile = profile
+        self.library = library
+        self.schemas: list[Schema] = []
+        self.channels: list[Channel] = []
+        self.chunk_indexes: list[ChunkIndex] = []
+        self.metadata_indexes: list[MetadataIndex] = []
+        self.message_count = 0
+        self.start_time: int | None = None
+        self.end_time = 0
+        self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_content_size=True, write_checksum=True)
+
+    def _write(self, data: bytes) -> int:
+        offset = self.stream.tell()
+        self.stream.write(data)
+        return offset
+
+    def start(self) -> None:
+        self.stream.write(MAGIC)
+        self._write(_serialise(Header(self.profile, self.library)))
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int:
+        schema = Schema(id=len(self.schemas) + 1, name=name, encoding=encoding, data=data)
+        self.schemas.append(schema)
+        self._write(_serialise(schema))
+        return schema.id
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int, metadata: dict[str, str]) -> int:
+        channel = Channel(id=len(self.channels) + 1, topic=topic, message_encoding=message_encoding,
+                          schema_id=schema_id, metadata=dict(metadata))
+        self.channels.append(channel)
+        self._write(_serialise(channel))
+        return channel.id
+
+    def add_message(self, channel_id: int, log_time: int, data: bytes | memoryview, sequence: int = 0) -> None:
+        """One message in its own zstd chunk, followed by the chunk's message index.
+
+        The chunk's CRC field is 0 ("not available" in the MCAP spec): the zstd
+        frame carries its own content checksum (XXH64), which every zstd
+        decompressor verifies, at a fraction of the cost of a CRC32 pass.
+        """
+        head = struct.pack("<BQHIQQ", Opcode.MESSAGE, 2 + 4 + 8 + 8 + len(data), channel_id, sequence, log_time, log_time)
+        size = len(head) + len(data)
+        crc = 0
+        compressor = self._zstd.compressobj(size=size)
+        compressed = compressor.compress(head) + compressor.compress(data) + compressor.flush()
+        body = struct.pack("<QQQI", log_time, log_time, size, crc) + struct.pack("<I", 4) + b"zstd"
+        body += struct.pack("<Q", len(compressed))
+        chunk_start = self._write(struct.pack("<BQ", Opcode.CHUNK, len(body) + len(compressed)) + body)
+        self.stream.write(compressed)
+        chunk_length = self.stream.tell() - chunk_start
+        index_offset = self._write(_serialise(MessageIndex(channel_id, [(log_time, 0)])))
+        self.chunk_indexes.append(ChunkIndex(
+            message_start_time=log_time, message_end_time=log_time, chunk_start_offset=chunk_start,
+            chunk_length=chunk_length, message_index_offsets={channel_id: index_offset},
+            message_index_length=self.stream.tell() - index_offset, compression="zstd",
+            compressed_size=len(compressed), uncompressed_size=size,
+        ))
+        self.message_count += 1
+        self.start_time = log_time if self.start_time is None else min(self.start_time, log_time)
+        self.end_time = max(self.end_time, log_time)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        record = _serialise(Metadata(name=name, metadata=dict(data)))
+        offset = self._write(record)
+        self.metadata_indexes.append(MetadataIndex(offset=offset, length=len(record), name=name))
+
+    def finish(self) -> None:
+        """Data end, the summary section with its offsets, the footer and the closing magic."""
+        self._write(_serialise(DataEnd(0)))
+        summary_start = self.stream.tell()
+        summary = bytearray()
+        offsets = []
+        channel_counts = {c.id: 0 for c in self.channels}
+        for index in self.chunk_indexes:
+            for channel_id in index.message_index_offsets:
+                channel_counts[channel_id] += 1
+        statistics = Statistics(
+            message_count=self.message_count, schema_count=len(self.schemas), channel_count=len(self.channels),
+            attachment_count=0, metadata_count=len(self.metadata_indexes), chunk_count=len(self.chunk_indexes),
+            message_start_time=self.start_time or 0, message_end_time=self.end_time,
+            channel_message_counts=channel_counts,
+        )
+        groups = ((Opcode.SCHEMA, self.schemas), (Opcode.CHANNEL, self.channels), (Opcode.STATISTICS, [statistics]),
+                  (Opcode.CHUNK_INDEX, self.chunk_indexes), (Opcode.METADATA_INDEX, self.metadata_indexes))
+        for opcode, records in groups:
+            if not records:
+                continue
+            group_start = len(summary)
+            for record in records:
+                summary += _serialise(record)
+            offsets.append(SummaryOffset(group_opcode=opcode, group_start=summary_start + group_start,
+                                         group_length=len(summary) - group_start))
+        summary_offset_start = summary_start + len(summary)
+        for offset in offsets:
+            summary += _serialise(offset)
+        footer_prefix = struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start)
+        summary_crc = zlib.crc32(footer_prefix, zlib.crc32(summary))
+        self.stream.write(bytes(summary))
+        self.stream.write(_serialise(Footer(summary_start, summary_offset_start, summary_crc)))
+        self.stream.write(MAGIC)
