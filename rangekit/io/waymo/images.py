@@ -179,6 +179,12 @@ def _rows(entries, rows: slice):
     return entries[rows] if entries.ndim == 2 else entries
 
 
+def _rows_identical(image: np.ndarray) -> bool:
+    """Whether every row of an (H, W, C) array equals row 0, bit for bit."""
+    bits = image.view(np.uint32)
+    return bool((bits == bits[:1]).all())
+
+
 class PixelPoses:
     """The TOP lidar's per-pixel vehicle poses [H, W, 6] (roll, pitch, yaw, x, y, z).
 
@@ -189,11 +195,12 @@ class PixelPoses:
     """
 
     def __init__(self, image: np.ndarray):
-        largest = float(np.abs(image).max(initial=0.0))
+        self.image = image
+        self.per_column = _rows_identical(image)
+        checked = image[:1] if self.per_column else image
+        largest = max(abs(float(checked.max(initial=0.0))), abs(float(checked.min(initial=0.0))))
         if not largest < 1e7:  # also catches NaN; legit poses: angles within pi, positions within ~1e4 km
             raise FrameDecodeError(f"TOP range image pose holds a non-finite or absurd value ({largest})")
-        self.image = image
-        self.per_column = bool((image == image[:1]).all())
         self._column_rotations = None
 
     def _rotations(self, table: np.ndarray) -> tuple[list[list[np.ndarray]], tuple]:
