@@ -74,6 +74,10 @@ def peak_beyond_output(fn) -> tuple[float, float]:
     return peak / 1e6, held / 1e6
 
 
+def _mb(sample) -> float:
+    return sum(v.nbytes for v in sample.tensors.values()) / 1e6
+
+
 def frame_and_intrinsics(args) -> tuple[kitti.Frame, LaserIntrinsics, str]:
     if args.frame:
         path = Path(args.frame)
@@ -126,10 +130,10 @@ def main() -> None:
     print(f"memory: peak {peak:.1f} MB allocated, {held:.1f} MB of it the sample itself: {peak - held:.1f} MB of intermediates")
 
     sample = build_sample(image, boxes, meta={"frame_id": frame.frame_id})
+    single = build_sample(assemble(points, intrinsics, width=2048, layers=1), boxes)
     front = build_sample(assemble(points, intrinsics, width=2048, fov="front90"), boxes)
     policy = augment.AugmentPolicy(flip_probability=0.5, seed=0)
-    mb = sum(v.nbytes for v in sample.tensors.values()) / 1e6
-    print(f"\naugment, per sample ({mb:.1f} MB of tensors, {sample['layers/mask'].shape[0]} extra layers)")
+    print(f"\naugment, per sample ({_mb(sample):.1f} MB of tensors, {sample['layers/mask'].shape[0]} extra layers)")
     augment_rows = [
         ("flip, 64 x 2048", timed(args.repeat, lambda: augment.flip(sample))),
         ("shift 100 columns, 64 x 2048 (roll)", timed(args.repeat, lambda: augment.shift(sample, 100))),
@@ -137,6 +141,9 @@ def main() -> None:
         ("shift 100 columns, front90 (window)", timed(args.repeat, lambda: augment.shift(front, 100))),
         ("AugmentPolicy (flip p=0.5 + shift), 64 x 2048", timed(args.repeat, lambda: policy(sample))),
         ("baseline: copy of every tensor, 64 x 2048", timed(args.repeat, lambda: sample.copy())),
+        (f"flip, 64 x 2048, no extra layer ({_mb(single):.1f} MB)", timed(args.repeat, lambda: augment.flip(single))),
+        ("shift 100 columns, same", timed(args.repeat, lambda: augment.shift(single, 100))),
+        ("baseline: copy of every tensor, same", timed(args.repeat, lambda: single.copy())),
     ]
     for name, (best, median) in augment_rows:
         print(f"{name:46s} {best:9.2f} {median:10.2f}")
