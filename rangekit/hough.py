@@ -149,7 +149,7 @@ def hough_estimate(
     else:
         stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
         acc = accumulate(d[::stride], z[::stride], cfg)
-        fit = _KLines(d, z, cfg, reach=len(found) + 2)
+        fit = _KLines(d, z, cfg)
         lines = fit.run(np.vstack([f[0] for f in found]), first=False)
     lines = _choose(fit, lines, num_lasers, cfg)
     acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
@@ -345,8 +345,8 @@ class _KLines:
     (fast, for all points once the lines are right).
     """
 
-    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig, reach: int = 3, exhaustive: bool = False):
-        self.d, self.z, self.cfg, self.reach, self.exhaustive = d, z, cfg, reach, exhaustive
+    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig, exhaustive: bool = False):
+        self.d, self.z, self.cfg, self.exhaustive = d, z, cfg, exhaustive
         with np.errstate(divide="ignore"):
             self.inv_d = 1.0 / d
         self.q = z * self.inv_d
@@ -394,7 +394,10 @@ class _KLines:
             self.inlier = np.abs(e) <= gate
             self._update_sigma(e)
             fit = self.inlier & (self.second > gate) if self.exhaustive else self.inlier
-            lines = self._prune(self._merge(self._refit(lines, fit), self.reach))
+            lines = self._refit(lines, fit)
+            if self.exhaustive:
+                lines = self._trust_the_core(lines, fit)
+            lines = self._prune(self._merge(lines))
         self.assign(lines)
         self.inlier = np.abs(self.residual(lines)) <= self.gate()
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
@@ -424,8 +427,49 @@ class _KLines:
         self.support[(new[:, 0] < lo) | (new[:, 0] > hi)] = 0
         return new
 
-    def _merge(self, lines: np.ndarray, reach: int = 3) -> np.ndarray:
-        """Merge lines (up to ``reach`` apart in slope order) that one line explains within the noise.
+    def _trust_the_core(self, lines: np.ndarray, use: np.ndarray, window: float = 0.2) -> np.ndarray:
+        """Refit on its core the line whose core (most points within ``window`` m of distance) disagrees with the rest.
+
+        A laser that sees mostly a flat road has its points packed at one
+        distance, spread only along the beam; a few points of another laser
+        farther away can then tilt its least-squares line (and that laser's
+        line take this one's stray points: a swapped pair). The core alone
+        fixes the slope to within its own uncertainty; when the full fit
+        lies beyond five such sigmas, the core wins and the rest goes back
+        to the other lines at the next assignment.
+        """
+        idx = np.flatnonzero(use)
+        if len(idx) == 0:
+            return lines
+        rows, dd = self.row[idx], self.d[idx]
+        order = np.lexsort((dd, rows))
+        idx, rows, dd = idx[order], rows[order], dd[order]
+        key = rows * 1e4 + dd  # distances stay below 1e4 m, so rows never mix
+        inside = np.searchsorted(key, key + window, side="right") - np.arange(len(key))
+        starts = np.searchsorted(rows, np.arange(len(lines) + 1))
+        lines = lines.copy()
+        for j in range(len(lines)):
+            lo, hi = starts[j], starts[j + 1]
+            n = hi - lo
+            if n < 20:
+                continue
+            best = lo + int(np.argmax(inside[lo:hi]))
+            core = slice(best, best + int(inside[best]))
+            n_core = core.stop - core.start
+            if n_core < 0.5 * n or n - n_core < 5:
+                continue
+            dc, zc = self.d[idx[core]], self.z[idx[core]]
+            line = _line_fit(dc, zc)
+            if line is None:
+                continue
+            rms = float(np.sqrt(np.mean((zc - line[0] - dc * line[1]) ** 2)))
+            sigma_t = rms / (float(np.std(dc)) * math.sqrt(n_core)) + 1e-5
+            if abs(line[1] - lines[j, 1]) > 5.0 * sigma_t:
+                lines[j] = line
+        return lines
+
+    def _merge(self, lines: np.ndarray) -> np.ndarray:
+        """Merge pairs of lines that one line explains within the noise.
 
         Two candidates can share one laser: each half of its noise band, or
         one its points over a short distance span (a ground ring) and the
@@ -443,16 +487,13 @@ class _KLines:
         gate = self.gate()[idx]
         starts = np.searchsorted(rows, np.arange(n_l + 1))
         m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
-        # Cheap screen on moments: each set's RMS about the pooled line must be near the noise.
+        # Cheap screen on moments over every pair: each set's RMS about the pooled line must be near the noise.
         screen = 3.0 * float(np.median(gate))
-        candidates = []
-        for k in range(1, min(reach, n_l - 1) + 1):
-            i = np.arange(n_l - k)
-            line, _ = _pooled_fit(m[:, i] + m[:, i + k])
-            rms = np.maximum(_rms_about(m[:, i], line), _rms_about(m[:, i + k], line))
-            ok = (np.minimum(m[0, i], m[0, i + k]) > 0) & (rms <= screen)
-            candidates += [(float(rms[a]), int(i[a]), int(i[a]) + k) for a in np.flatnonzero(ok)]
-        candidates = [(a, b) for _, a, b in sorted(candidates)]
+        i, j = np.triu_indices(n_l, 1)
+        line, _ = _pooled_fit(m[:, i] + m[:, j])
+        rms = np.maximum(_rms_about(m[:, i], line), _rms_about(m[:, j], line))
+        ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen))
+        candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
         for a, b in candidates:

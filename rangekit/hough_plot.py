@@ -80,7 +80,7 @@ def _nice_step(span: float, ticks: int) -> float:
 
 def write_accumulator_png(path: str | Path, acc: HoughAccumulator, intrinsics: LaserIntrinsics, title: str = "") -> Path:
     """Render the accumulator with the lasers marked and write it (atomically) as a PNG."""
-    ok, data = cv2.imencode(".png", render_accumulator(acc, intrinsics, title))
+    ok, data = cv2.imencode(".png", render_accumulator(acc, intrinsics, title), [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
         raise RuntimeError("OpenCV could not encode the accumulator PNG")
     path = Path(path)
