@@ -105,71 +105,85 @@ def build_range_image(
     elsewhere. The inclination and azimuth channels hold every row's and
     column's angle (laser frame, radians) at all pixels. ``pixel_pose`` with
     ``world_to_vehicle`` (TOP only) applies the rolling-shutter correction.
-    Images with mostly valid pixels are computed on the whole grid, sparse
-    ones (second returns) on their valid pixels only.
+    Images with mostly valid pixels are computed on the whole grid, a block
+    of rows at a time so that the many passes stay in cache; sparse ones
+    (second returns) on their valid pixels only.
     """
     height, width = image.shape[:2]
-    inclinations, azimuths, sin_inc, cos_inc, sin_az, cos_az = angle_tables(calibration, height, width)
-    ranges = geometry.scratch("ranges", (height, width), np.float32)
-    np.copyto(ranges, image[..., 0])
-    valid = ranges > 0
+    tables = angle_tables(calibration, height, width)
+    inclinations, azimuths = tables[:2]
+    valid = np.greater(image[..., 0], 0.0)
     count = int(np.count_nonzero(valid))
     tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
-    if 2 * count > height * width:  # dense: compute the whole grid, then clear the empty pixels
-        if pixel_pose is None:
-            xyz = geometry.laser_frame_points(ranges, sin_inc[:, None], cos_inc[:, None], sin_az[None, :], cos_az[None, :])
-            geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=(tensor[5], tensor[6], tensor[7]))
-        else:
-            rotation, translation = pixel_pose.grid()
-            # a few rows at a time: the exact path makes many passes, which then stay in cache
-            for r0 in range(0, height, _EXACT_BLOCK_ROWS):
-                rows = slice(r0, r0 + _EXACT_BLOCK_ROWS)
-                xyz = geometry.laser_frame_points(ranges[rows], sin_inc[rows, None], cos_inc[rows, None], sin_az[None, :], cos_az[None, :])
-                vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
-                geometry.motion_compensate(
-                    vehicle,
-                    _rows(rotation, rows),
-                    _rows(translation, rows),
-                    world_to_vehicle,
-                    out=(tensor[5, rows], tensor[6, rows], tensor[7, rows]),
-                )
-        invalid = np.logical_not(valid, out=geometry.scratch("invalid", valid.shape, bool))
-        np.copyto(tensor[5:8], 0.0, where=invalid)
-        np.fmax(ranges, 0.0, out=tensor[0])  # empty pixels have range <= 0 (or NaN)
-        for c in (1, 2):
-            np.copyto(tensor[c], image[..., c], where=valid)
-        point_index = np.full((height, width), -1, dtype=np.int32)
-        point_index.reshape(-1)[np.flatnonzero(valid)] = np.arange(count, dtype=np.int32)
-    else:  # sparse: valid pixels only
-        index = np.flatnonzero(valid)
-        rows, cols = np.divmod(index, width)
-        xyz = geometry.laser_frame_points(ranges.reshape(-1)[index], sin_inc[rows], cos_inc[rows], sin_az[cols], cos_az[cols])
-        if pixel_pose is None:
-            points = geometry.to_vehicle_fast(xyz, calibration.extrinsic)
-        else:
-            vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
-            rotation, translation = pixel_pose.at(index, cols)
-            points = geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle)
-        flat = tensor.reshape(len(CHANNELS), -1)
-        pixels = image.reshape(-1, 4)[index]
-        for c in range(3):
-            flat[c, index] = pixels[:, c]
-            flat[5 + c, index] = points[c]
-        point_index = np.full(height * width, -1, dtype=np.int32)
-        point_index[index] = np.arange(count, dtype=np.int32)
-        point_index = point_index.reshape(height, width)
-    return RangeImage(
-        tensor,
-        valid,
-        point_index,
-        fields={"no_label_zone": image[..., 3] != 0},
-        stats={"valid": count},
-    )
+    no_label_zone = np.empty((height, width), dtype=bool)
+    if 2 * count > height * width:
+        point_index = np.empty((height, width), dtype=np.int32)
+        block = max(1, _BLOCK_PIXELS // width)
+        first = 0
+        for r0 in range(0, height, block):
+            rows = slice(r0, min(height, r0 + block))
+            first = _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, tables, calibration, pixel_pose, world_to_vehicle)
+    else:
+        point_index = _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle)
+        np.not_equal(image[..., 3], 0.0, out=no_label_zone)
+    return RangeImage(tensor, valid, point_index, fields={"no_label_zone": no_label_zone}, stats={"valid": count})
 
 
-_EXACT_BLOCK_ROWS = 8
+_BLOCK_PIXELS = 16384  # a block's ~20 float32 / float64 work arrays fit in a core's L2 cache
+
+
+def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, tables, calibration, pixel_pose, world_to_vehicle) -> int:
+    """Fill ``rows`` of the outputs, computing every pixel; returns the next point index."""
+    _, _, sin_inc, cos_inc, sin_az, cos_az = tables
+    pixels = image[rows]
+    shape = pixels.shape[:2]
+    ranges = geometry.scratch("ranges", shape, np.float32)
+    np.copyto(ranges, pixels[..., 0])
+    xyz = geometry.laser_frame_points(ranges, sin_inc[rows, None], cos_inc[rows, None], sin_az[None, :], cos_az[None, :])
+    out = (tensor[5, rows], tensor[6, rows], tensor[7, rows])
+    if pixel_pose is None:
+        geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=out)
+    else:
+        rotation, translation = pixel_pose.grid()
+        vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
+        geometry.motion_compensate(vehicle, _rows(rotation, rows), _rows(translation, rows), world_to_vehicle, out=out)
+    ok = valid[rows]
+    empty = np.logical_not(ok, out=geometry.scratch("empty", shape, bool))
+    np.copyto(tensor[5:8, rows], 0.0, where=empty)
+    np.fmax(ranges, 0.0, out=tensor[0, rows])  # empty pixels have range <= 0 (or NaN)
+    for c in (1, 2):
+        np.copyto(tensor[c, rows], pixels[..., c], where=ok)
+    np.not_equal(pixels[..., 3], 0.0, out=no_label_zone[rows])
+    index = point_index[rows].reshape(-1)
+    index.fill(-1)
+    where = np.flatnonzero(ok)
+    index[where] = np.arange(first, first + len(where), dtype=np.int32)
+    return first + len(where)
+
+
+def _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle) -> np.ndarray:
+    """Fill the tensor at the valid pixels only; returns the point index."""
+    _, _, sin_inc, cos_inc, sin_az, cos_az = tables
+    width = image.shape[1]
+    index = np.flatnonzero(valid)
+    rows, cols = np.divmod(index, width)
+    pixels = image.reshape(-1, 4)[index]
+    xyz = geometry.laser_frame_points(pixels[:, 0], sin_inc[rows], cos_inc[rows], sin_az[cols], cos_az[cols])
+    if pixel_pose is None:
+        points = geometry.to_vehicle_fast(xyz, calibration.extrinsic)
+    else:
+        vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
+        rotation, translation = pixel_pose.at(index, cols)
+        points = geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle)
+    flat = tensor.reshape(len(CHANNELS), -1)
+    for c in range(3):
+        flat[c, index] = pixels[:, c]
+        flat[5 + c, index] = points[c]
+    point_index = np.full(image.shape[:2], -1, dtype=np.int32)
+    point_index.reshape(-1)[index] = np.arange(count, dtype=np.int32)
+    return point_index
 
 
 def _rows(entries, rows: slice):
