@@ -308,3 +308,22 @@ def test_real_kitti_with_estimated_intrinsics(tmp_path, kitti_root):
         assert stats["input"] == len(frame.points) == os.path.getsize(ds_in.velodyne_path(i)) // 16
         assert stats["layer0"] + stats["extra_layers"] + stats["dropped"] + stats["outside_vertical_fov"] + \
             stats["nonfinite"] + stats["zero_range"] + stats["outside_crop"] == stats["input"]
+
+
+def test_dataset_applies_augment_policies_per_frame_and_epoch(reference):
+    from rangekit.augment import AugmentPolicy, transform
+
+    _, out, _ = reference
+    policy = AugmentPolicy(flip_probability=0.5, max_shift=64, seed=7)
+    ds, plain = ShardDataset(out, augment=policy), ShardDataset(out)
+    for epoch in (0, 1):
+        ds.set_epoch(epoch)
+        for i in (0, 3, 5):
+            flip, columns = policy.draw(2048, index=epoch * len(ds) + i)
+            want = transform(plain.sample(i), flip=flip, columns=columns)
+            item = ds[i]
+            for name in ("range_image", "mask", "target/class", "boxes"):
+                np.testing.assert_array_equal(item[name], want[name], err_msg=name)
+            assert item["meta"]["index"] == i
+    changed = [not np.array_equal(ds[i]["range_image"], plain[i]["range_image"]) for i in range(len(ds))]
+    assert any(changed)

@@ -217,9 +217,9 @@ def test_dataset_map_style(tmp_path, samples):
 def test_dataset_augment_hook_is_seeded(tmp_path, samples):
     make_folder(tmp_path, samples)
 
-    def jitter(sample, rng):
+    def jitter(sample, index):
         out = sample.copy()
-        out.tensors["range_image"] = out["range_image"] + np.float32(rng.normal())
+        out.tensors["range_image"] = out["range_image"] + np.float32(np.random.default_rng([3, index]).normal())
         return out
 
     ds = ShardDataset(tmp_path, augment=[jitter], seed=3)

@@ -19,7 +19,8 @@ from ..sample import Sample
 from .manifest import Manifest
 from .reader import ShardReader
 
-Augment = Callable[[Sample, np.random.Generator], Sample]
+Augment = Callable[..., Sample]
+"""An augmentation policy: ``policy(sample, index=k) -> Sample``, drawing from (its seed, k) alone."""
 
 
 def _as_item(sample: Sample, index: int) -> dict[str, Any]:
@@ -31,10 +32,13 @@ def _as_item(sample: Sample, index: int) -> dict[str, Any]:
 class ShardDataset:
     """The frames of a shard folder written by ``rangekit convert``.
 
-    ``augment`` is one augmentation policy or a sequence of them, each called
-    as ``policy(sample, rng)`` and returning a new sample; ``rng`` is seeded
-    from (``seed``, epoch, frame index), so runs repeat and epochs differ
-    (``set_epoch``). Items are ``{tensor name: np.ndarray, ..., "meta": dict}``.
+    ``augment`` is one augmentation policy or a sequence of them (e.g.
+    ``rangekit.augment.AugmentPolicy``), each called as ``policy(sample,
+    index=epoch * len(ds) + i)`` and returning a new sample: a policy that
+    draws from (its seed, index) alone gives each frame the same draw in any
+    worker and order, and a new draw each epoch (``set_epoch``). ``seed``
+    orders ``stream(shuffle=True)``. Items are ``{tensor name: np.ndarray,
+    ..., "meta": dict}``; the arrays are writable and not shared.
     """
 
     def __init__(self, root: str | Path, augment: Augment | Sequence[Augment] | None = None, seed: int = 0):
@@ -57,7 +61,7 @@ class ShardDataset:
         return [f.frame_id for f in self.manifest.frames]
 
     def set_epoch(self, epoch: int) -> None:
-        """Change the augmentation draws (call once per epoch, like a DistributedSampler)."""
+        """Change the augmentation draws and the shuffle order (call once per epoch, like a DistributedSampler)."""
         self.epoch = int(epoch)
 
     def sample(self, index: int) -> Sample:
@@ -68,10 +72,9 @@ class ShardDataset:
         return self.readers[shard][position]
 
     def _finish(self, sample: Sample, index: int) -> dict[str, Any]:
-        if self.augment:
-            rng = np.random.default_rng([self.seed, self.epoch, index])
-            for policy in self.augment:
-                sample = policy(sample, rng)
+        key = self.epoch * len(self) + index
+        for policy in self.augment:
+            sample = policy(sample, index=key)
         return _as_item(sample, index)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
