@@ -215,24 +215,22 @@ class PixelPoses:
         largest = max(abs(float(checked.max(initial=0.0))), abs(float(checked.min(initial=0.0))))
         if not largest < 1e7:  # also catches NaN; legit poses: angles within pi, positions within ~1e4 km
             raise FrameDecodeError(f"TOP range image pose holds a non-finite or absurd value ({largest})")
-        self._column_rotations = None
+        self._grid = None
 
     def _rotations(self, table: np.ndarray) -> tuple[list[list[np.ndarray]], tuple]:
         rotation = geometry.pose_rotations(table[..., 0], table[..., 1], table[..., 2])
         return rotation, (table[..., 3], table[..., 4], table[..., 5])
 
-    def _columns(self):
-        if self._column_rotations is None:
-            self._column_rotations = self._rotations(np.ascontiguousarray(self.image[0]))
-        return self._column_rotations
-
     def grid(self):
-        """Rotation entries and translations broadcasting over the (H, W) grid."""
-        return self._columns() if self.per_column else self._rotations(self.image)
+        """Rotation entries and translations broadcasting over the (H, W) grid (computed once)."""
+        if self._grid is None:
+            table = np.ascontiguousarray(self.image[0]) if self.per_column else self.image
+            self._grid = self._rotations(table)
+        return self._grid
 
     def at(self, index: np.ndarray, cols: np.ndarray):
         """Rotation entries and translations of the pixels with flat ``index`` (columns ``cols``)."""
         if self.per_column:
-            rotation, translation = self._columns()
+            rotation, translation = self.grid()
             return [[entry[cols] for entry in row] for row in rotation], tuple(t[cols] for t in translation)
         return self._rotations(self.image.reshape(-1, 6)[index])
