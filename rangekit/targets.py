@@ -180,7 +180,7 @@ def build_sample(
     for name, value in range_image.fields.items():
         tensors[FIELD_PREFIX + name] = value
     geometry = {"full_width": int(range_image.full_width), "column_offset": int(range_image.column_offset)}
-    tensors.update(compute_targets(tensors, **geometry))
+    tensors.update(compute_targets(tensors, geometry["full_width"]))
     tensors[BOX_DIFFICULTY] = _difficulty(boxes, tensors[BOX_POINTS], dataset)
     meta.setdefault("frame_id", None)
     meta.update(
@@ -227,20 +227,20 @@ def _difficulty(boxes: Boxes, box_points: np.ndarray, dataset: str) -> np.ndarra
     return np.where((boxes.difficulty == 2) | (points <= WAYMO_LEVEL_2_MAX_POINTS), 2, 1).astype(np.int8)
 
 
-def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int, column_offset: int = 0) -> dict[str, np.ndarray]:
+def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int) -> dict[str, np.ndarray]:
     """All :data:`TARGET_NAMES` tensors from a Sample's image, mask, layers and box list.
 
     ``tensors`` needs ``range_image``, ``mask``, ``boxes`` and ``box_class``
-    (``layers/*`` optional, counted in ``box_points``). ``full_width`` and
-    ``column_offset`` place the image in the full sweep (left neighbours wrap
-    around on a full 360 degree image).
+    (``layers/*`` optional, counted in ``box_points``). ``full_width`` is the
+    width of the full sweep: on a full 360 degree image (width ==
+    full_width) column 0's left neighbour is the last column.
     """
     image = tensors[RANGE_IMAGE]
     mask = tensors[MASK]
     params = np.asarray(tensors[BOXES], dtype=np.float32).reshape(-1, 7)
     box_class = np.asarray(tensors[BOX_CLASS], dtype=np.int8)
     height, width = mask.shape
-    owner = pixel_owners(image, mask, params, full_width, column_offset)
+    owner = pixel_owners(image, mask, params)
 
     out: dict[str, np.ndarray] = {}
     flat = np.flatnonzero(owner >= 0)
@@ -315,14 +315,14 @@ def _same_object(owner: np.ndarray, mask: np.ndarray, wraps: bool) -> tuple[np.n
     return top, left
 
 
-def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray, full_width: int, column_offset: int = 0) -> np.ndarray:
+def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray) -> np.ndarray:
     """(H, W) int32 index of the box containing each valid pixel's point, -1 for none.
 
-    Same test as :func:`rangekit.boxes.points_in_boxes` on the pixels' x, y,
-    z, but each box only visits the columns whose points' azimuths (atan2(y,
-    x) of the x, y channels, whatever frame they are in) can fall in the box's
-    azimuth span, so the work is O(pixels in those columns), not O(pixels x
-    boxes). ``full_width`` and ``column_offset`` are not needed for the result.
+    ``image`` (8, H, W) channels, ``mask`` (H, W), ``params`` (M, 7). Same
+    test as :func:`rangekit.boxes.points_in_boxes` on the pixels' x, y, z,
+    but each box only visits the columns whose points' azimuths (atan2(y, x)
+    of the x, y channels, whatever frame they are in) can fall in the box's
+    azimuth span: O(pixels in those columns), not O(pixels x boxes).
     """
     height, width = mask.shape
     owner = np.full((height, width), -1, dtype=np.int32)

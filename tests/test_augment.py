@@ -69,7 +69,7 @@ def rotated(boxes: Boxes, angle: float) -> Boxes:
 
 
 def assert_targets_recompute(sample: Sample) -> None:
-    again = compute_targets(sample.tensors, sample.meta["full_width"], sample.meta["column_offset"])
+    again = compute_targets(sample.tensors, sample.meta["full_width"])
     for name, value in again.items():
         if name == "target/box_relative":
             np.testing.assert_allclose(sample[name], value, rtol=0, atol=1e-5)

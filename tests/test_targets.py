@@ -80,7 +80,7 @@ def test_owners_need_only_the_xyz_channels(sim):
     params = scan.boxes.params.astype(np.float32) + np.float32([1.4, 0, 0, 0, 0, 0, 0])
     # On the ground 4.5 m from the sensor: azimuths 6 degrees (35 columns) apart in the two frames.
     params = np.vstack([params, [[5.4, 2.0, -1.73, 2.0, 1.0, 0.5, 0.0]]]).astype(np.float32)
-    owners = T.pixel_owners(image, mask, params, 2048)
+    owners = T.pixel_owners(image, mask, params)
     expected = np.full(mask.size, -1, dtype=np.int32)
     expected[np.flatnonzero(mask)] = points_in_boxes(xyz, params)
     assert np.array_equal(owners.reshape(-1), expected)
@@ -270,7 +270,7 @@ def test_recomputed_targets_equal_the_built_ones(sim):
     spec, scan = sim
     for fov in (None, "front90"):
         sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1500, fov=fov), scan.boxes)
-        again = compute_targets(sample.tensors, sample.meta["full_width"], sample.meta["column_offset"])
+        again = compute_targets(sample.tensors, sample.meta["full_width"])
         assert set(again) == set(T.TARGET_NAMES)
         for name, value in again.items():
             assert value.dtype == sample[name].dtype and np.array_equal(value, sample[name]), name
