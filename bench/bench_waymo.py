@@ -5,7 +5,9 @@ inflate the compressed payloads the reader inflates (10 range images and the
 TOP pose image) with isal and with plain zlib -- the floor for any reader --
 and the official utilities' figure for comparison (about 680 ms/frame for
 return 1 alone on this class of machine; TensorFlow is not installed here, so
-that one is quoted, not measured). Prints ms/frame and ratios; asserts nothing.
+that one is quoted, not measured, and also shown scaled by this run's zlib floor
+against the ~66 ms/frame measured with it). Prints wall ms/frame (best of
+``--repeat``), single-thread CPU ms/frame, and ratios; asserts nothing.
 
     python bench/bench_waymo.py [SEGMENT] [--repeat 5]
 """
@@ -24,6 +26,7 @@ from rangekit.io.waymo import WaymoSegment
 from rangekit.io.waymo.frame import parse_frame
 
 OFFICIAL_MS_RETURN1 = 680.0
+OFFICIAL_ZLIB_FLOOR_MS = 66.0  # the zlib floor measured alongside that figure (issue 5)
 DEFAULT_SEGMENT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "waymo" / "segment.tfrecord"
 
 
@@ -38,15 +41,12 @@ def payloads(segment: WaymoSegment, record: int) -> list:
     return blobs
 
 
-def per_frame_ms(repeat: int, frames: int, fn) -> float:
-    """Best of ``repeat`` passes over all frames, in ms per frame."""
-    best = float("inf")
-    for _ in range(repeat):
-        start = time.perf_counter()
-        for record in range(frames):
-            fn(record)
-        best = min(best, time.perf_counter() - start)
-    return best / frames * 1e3
+def per_frame_ms(frames: int, fn, clock=time.perf_counter) -> float:
+    """One pass over all frames, in ms per frame of ``clock``."""
+    start = clock()
+    for record in range(frames):
+        fn(record)
+    return (clock() - start) / frames * 1e3
 
 
 def main() -> None:
@@ -83,10 +83,13 @@ def main() -> None:
         "zlib": inflate_zlib,
         "isal_threads": inflate_isal_threads,
     }
-    results: dict[str, list[float]] = {name: [] for name in runs}
+    serial_cpu = ("rangekit_serial", "isal", "zlib")  # one thread: its CPU time is less disturbed by other load
+    results: dict[str, list[float]] = {name: [] for name in [*runs, *(f"{n}_cpu" for n in serial_cpu)]}
     for _ in range(args.repeat):
         for name, fn in runs.items():
-            results[name].append(per_frame_ms(1, frames, fn))
+            results[name].append(per_frame_ms(frames, fn))
+        for name in serial_cpu:
+            results[f"{name}_cpu"].append(per_frame_ms(frames, runs[name], clock=time.thread_time))
     ms = {name: min(values) for name, values in results.items()}
     pool.shutdown()
 
@@ -101,9 +104,18 @@ def main() -> None:
           f"{ms['rangekit_serial'] / ms['isal']:.2f}x; vs the threaded isal floor: {ms['rangekit'] / ms['isal_threads']:.2f}x")
     print(f"ratio to zlib floor: {ms['rangekit'] / ms['zlib']:.2f}x; workers=1: {ms['rangekit_serial'] / ms['zlib']:.2f}x")
     print(
-        f"speed-up vs official utilities (~{OFFICIAL_MS_RETURN1:.0f} ms/frame, return 1 only, quoted): "
-        f"{OFFICIAL_MS_RETURN1 / ms['rangekit']:.1f}x   (target >= 10x, both returns)"
+        f"CPU time, one thread: rangekit {ms['rangekit_serial_cpu']:.1f}, isal floor {ms['isal_cpu']:.1f}, "
+        f"zlib floor {ms['zlib_cpu']:.1f} ms/frame -> {ms['rangekit_serial_cpu'] / ms['isal_cpu']:.2f}x isal, "
+        f"{ms['rangekit_serial_cpu'] / ms['zlib_cpu']:.2f}x zlib"
     )
+    best = min(ms["rangekit"], ms["rangekit_serial"])
+    print(
+        f"speed-up vs official utilities (~{OFFICIAL_MS_RETURN1:.0f} ms/frame, return 1 only, quoted): "
+        f"{OFFICIAL_MS_RETURN1 / best:.1f}x   (target >= 10x, both returns)"
+    )
+    # The quoted figure came with a zlib floor of ~66 ms/frame; scale it to this run's load.
+    scaled = OFFICIAL_MS_RETURN1 * ms["zlib"] / OFFICIAL_ZLIB_FLOOR_MS
+    print(f"  same, official figure scaled by this run's zlib floor ({scaled:.0f} ms/frame): {scaled / best:.1f}x")
 
 
 if __name__ == "__main__":
