@@ -216,19 +216,23 @@ def _reusable(task: ShardTask, out: Path) -> dict | None:
 
 
 def _prepare_out(out: Path, config: ConvertConfig, overwrite: bool) -> None:
-    """Create ``out`` and its state folder; refuse a folder holding another conversion."""
+    """Create ``out`` and its state folder; refuse a folder holding work of another config.
+
+    A stored config without any shard or manifest (a run that failed before
+    converting anything) is simply replaced.
+    """
     state = out / STATE_DIR
     stored = state / "config.json"
-    if stored.is_file() or (out / MANIFEST_NAME).is_file():
-        same = stored.is_file() and json.loads(stored.read_text()) == config.to_dict()
-        if not same and not overwrite:
+    work = list(out.glob("shard-*.mcap")) + list(state.glob("shard-*.json")) + [p for p in [out / MANIFEST_NAME] if p.is_file()]
+    same = stored.is_file() and json.loads(stored.read_text()) == config.to_dict()
+    if work and not same:
+        if not overwrite:
             raise ConfigError(f"{out} holds a conversion with a different config; "
                               "choose a new --out folder or pass --overwrite")
-        if not same:
-            for path in list(out.glob("shard-*.mcap")) + [out / MANIFEST_NAME]:
-                path.unlink(missing_ok=True)
-            for path in state.glob("*"):
-                path.unlink()
+        for path in work:
+            path.unlink()
+    if not same:
+        (state / "sensor.json").unlink(missing_ok=True)
     state.mkdir(parents=True, exist_ok=True)
     for leftover in list(out.glob(f"*{PARTIAL_SUFFIX}")) + list(state.glob(f"*{PARTIAL_SUFFIX}")):
         leftover.unlink()

@@ -149,6 +149,14 @@ def test_another_config_in_the_same_folder_is_refused(tmp_path, fixture_root):
     assert sorted(p.name for p in out.glob("shard-*")) == ["shard-00000.mcap"]
 
 
+def test_a_run_that_failed_before_converting_does_not_pin_its_config(tmp_path, fixture_root):
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="intrinsics file not found"):
+        convert(config(fixture_root, intrinsics=str(tmp_path / "missing.json")), out, RunOptions(workers=1))
+    result = convert(config(fixture_root), out, RunOptions(workers=1))
+    assert result.manifest.num_frames == 2
+
+
 def _run_cli_until_shards(root: Path, out: Path, min_shards: int, sig: int) -> subprocess.CompletedProcess | int:
     cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
            str(INTRINSICS), "--frames-per-shard", "1", "--workers", "1"]

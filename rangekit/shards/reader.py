@@ -24,6 +24,17 @@ from .writer import SHARD_METADATA, TOPIC
 
 _MESSAGE_OPCODE = 0x05
 _CHUNK_FIXED = 8 + 8 + 8 + 4  # start, end, uncompressed size, crc
+_PAYLOAD_IN_CHUNK = 1 + 8 + 2 + 4 + 8 + 8  # message opcode, length, channel, sequence, log and publish time
+_ALIGN = 64
+
+
+def _aligned_copy(data: memoryview) -> np.ndarray:
+    """A copy of ``data`` in a fresh 64-byte aligned buffer."""
+    buffer = np.empty(len(data) + _ALIGN, dtype=np.uint8)
+    start = -buffer.ctypes.data % _ALIGN
+    out = buffer[start : start + len(data)]
+    out[:] = np.frombuffer(data, np.uint8)
+    return out
 
 
 class ShardReader:
@@ -86,8 +97,11 @@ class ShardReader:
         pos += 8
         compressed = memoryview(record)[pos : pos + data_len]
         if compression == "zstd":
-            # Decompress straight into one numpy buffer: the arrays of the frame become views of it.
-            data = np.empty(uncompressed_size, dtype=np.uint8)
+            # Decompress straight into one numpy buffer placed so that the payload of a chunk that
+            # holds just the message starts 64-byte aligned: the arrays become aligned views of it.
+            buffer = np.empty(uncompressed_size + _ALIGN, dtype=np.uint8)
+            start = -(buffer.ctypes.data + _PAYLOAD_IN_CHUNK) % _ALIGN
+            data = buffer[start : start + uncompressed_size]
             try:
                 with self._zstd.stream_reader(compressed) as stream:
                     got = stream.readinto(data)
@@ -108,7 +122,10 @@ class ShardReader:
             body = pos + 9
             if opcode == _MESSAGE_OPCODE:
                 # channel id u16, sequence u32, log time u64, publish time u64, then the payload
-                return data[body + 22 : body + rec_len]
+                payload = data[body + 22 : body + rec_len]
+                if np.frombuffer(payload, np.uint8).ctypes.data % _ALIGN:
+                    payload = memoryview(_aligned_copy(payload))
+                return payload
             pos = body + rec_len
         raise InputError(f"chunk of frame {k} holds no message", self.path, self.frame_ids[k])
 
