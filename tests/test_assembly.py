@@ -5,6 +5,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import rangekit
 from rangekit import ConfigError, Frame, InputError, LaserIntrinsics
@@ -279,3 +281,34 @@ def test_kitti_native_width_puts_almost_every_point_in_layer0(kitti_frames):
         assert ri.full_width == intr.azimuth_steps
         check_accounting(ri, len(frame.points))
         assert ri.stats["layer0"] / len(frame.points) >= 0.999, (frame.frame_id, ri.stats)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), width=st.sampled_from([16, 64, 101, 512]), cap=st.sampled_from([None, 1, 2, 3]))
+def test_layers_match_a_brute_force_reference(seed, width, cap):
+    """Random clouds with exact duplicates (range ties), NaNs and zeros against a per-pixel sort in Python."""
+    rng = np.random.default_rng(seed)
+    intr = LaserIntrinsics(np.radians(np.linspace(4.0, -24.0, 8)), np.zeros(8))
+    n = 300
+    inc, az, r = np.radians(rng.uniform(-24.0, 4.0, n)), rng.uniform(-math.pi, math.pi, n), rng.uniform(1.0, 40.0, n)
+    xyz = np.stack([r * np.cos(inc) * np.cos(az), r * np.cos(inc) * np.sin(az), r * np.sin(inc)], axis=1)
+    points = np.column_stack([xyz, rng.uniform(0, 1, n)]).astype(np.float32)
+    points = np.concatenate([points, points[rng.integers(0, n, 60)]])  # exact duplicates: ties broken by index
+    points[rng.integers(0, len(points), 5), 2] = np.nan
+    points[rng.integers(0, len(points), 3), :3] = 0.0
+    ri = assemble(points, intr, width=width, layers=cap)
+    check_accounting(ri, len(points))
+
+    valid = np.isfinite(points).all(axis=1) & (np.abs(points[:, :3]).sum(axis=1) > 0)
+    row, col = intr.assign(np.nan_to_num(points), width)
+    distance = np.linalg.norm(points[:, :3].astype(np.float64), axis=1).astype(np.float32)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i in np.flatnonzero(valid):
+        groups.setdefault((int(row[i]), int(col[i])), []).append(int(i))
+    expected = np.full(len(points), -1)
+    for members in groups.values():
+        for layer, i in enumerate(sorted(members, key=lambda i: (distance[i], i))):
+            expected[i] = layer if cap is None or layer < cap else -1
+    np.testing.assert_array_equal(ri.point_layer, expected)
+    assert ri.stats["dropped"] == sum(max(0, len(m) - cap) for m in groups.values()) if cap else ri.stats["dropped"] == 0
+    assert ri.stats["nonfinite"] + ri.stats["zero_range"] == int((~valid).sum())
