@@ -56,7 +56,7 @@ class HoughConfig:
     min_points: int = 1000
     min_laser_points: int = 20
     support_fraction: float = 0.1
-    iterations: int = 6
+    iterations: int = 5
     estimate_azimuth: bool = True
 
     def __post_init__(self) -> None:
@@ -368,9 +368,11 @@ class _KLines:
     def _assign_all(self, lines: np.ndarray) -> None:
         """Nearest line by z residual over all lines, keeping the second-nearest residual too."""
         chunk = max(1, 4_000_000 // len(lines))
+        h, t = lines[:, 0].astype(np.float32), lines[:, 1].astype(np.float32)
+        d32, z32 = self.d.astype(np.float32), self.z.astype(np.float32)
         for start in range(0, len(self.d), chunk):
             part = slice(start, start + chunk)
-            err = np.abs(self.z[part, None] - lines[None, :, 0] - self.d[part, None] * lines[None, :, 1])
+            err = np.abs((z32[part, None] - h[None, :]) - d32[part, None] * t[None, :])
             best = np.argmin(err, axis=1)
             self.row[part] = best
             err[np.arange(len(best)), best] = np.inf

@@ -28,7 +28,7 @@ _MAX_GAP_SHOTS = 8
 _OFFSET_LIMIT = 0.1
 """Largest horizontal offset searched, metres."""
 _OFFSET_STEP = 0.002
-_POINTS_PER_LASER = 128
+_POINTS_PER_LASER = 64
 _OFFSET_SIGMA_MAX = 0.002
 """A laser whose offset is less certain than this (m) takes the median of the others."""
 
