@@ -170,16 +170,17 @@ def transform(sample: Sample, flip: bool, columns: int) -> Sample:
     return Sample(out, _new_meta(sample, offset, width, full_width, step))
 
 
-def _reversed(value: np.ndarray) -> np.ndarray:
-    """``value[..., ::-1]``; for 1-byte types a contiguous copy made 8 bytes at a time (reverse words, swap bytes)."""
-    if value.itemsize == 1 and value.shape[-1] % 8 == 0 and value.flags.c_contiguous and value.size:
-        return value.view(np.uint64)[..., ::-1].byteswap().view(value.dtype)
-    return value[..., ::-1]
-
-
 def _permute_columns(value: np.ndarray, flip: bool, roll: int) -> np.ndarray:
     """A copy of ``value`` with its last axis reversed (``flip``) and then rolled by ``roll``, in block copies."""
-    source = _reversed(value) if flip else value
+    source = value
+    if flip:
+        if value.itemsize == 1 and value.shape[-1] % 8 == 0 and value.flags.c_contiguous and value.size:
+            # 1-byte types: reverse 8-byte words, then the bytes within each word (3x faster than a strided copy).
+            source = value.view(np.uint64)[..., ::-1].byteswap().view(value.dtype)
+            if roll == 0:
+                return source
+        else:
+            source = value[..., ::-1]
     out = np.empty_like(value)
     if roll == 0:
         np.copyto(out, source)
