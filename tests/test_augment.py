@@ -77,7 +77,7 @@ def assert_targets_recompute(sample: Sample) -> None:
             assert np.array_equal(sample[name], value), name
 
 
-@pytest.mark.parametrize("fov", [None, "front90"])
+@pytest.mark.parametrize("fov", [None, "front90", "front30"])  # front30: 171 columns, an odd width off-centre
 def test_flip_equals_assembling_the_mirrored_scan(scene, fov):
     spec, scan, boxes = scene
     sample = make_sample(spec, scan.points, boxes, fov)
