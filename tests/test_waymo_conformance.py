@@ -170,3 +170,15 @@ def test_per_pixel_pose_path_equals_per_column_path(decoded, waymo_dir, monkeypa
     again = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=1)[0]
     for ret in (1, 2):
         assert np.array_equal(again.range_images[("TOP", ret)].tensor, frames[0].range_images[("TOP", ret)].tensor)
+
+
+def test_exact_path_without_blas_matches_too(decoded, waymo_dir, monkeypatch):
+    """Where np.matmul does not round like TensorFlow, the explicit FMA chains give the same TOP points."""
+    from rangekit.io.waymo import f32math
+
+    _, frames, _ = decoded
+    assert f32math.matmul_is_fma_chain() in (True, False)
+    monkeypatch.setattr(f32math, "matmul_is_fma_chain", lambda: False)
+    again = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=1)[0]
+    for ret in (1, 2):
+        assert np.array_equal(again.range_images[("TOP", ret)].tensor, frames[0].range_images[("TOP", ret)].tensor)

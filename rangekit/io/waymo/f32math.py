@@ -21,6 +21,8 @@ rounding, which differs from a true FMA only at exact float32 ties.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 F32 = np.float32
@@ -127,6 +129,26 @@ def dot3_f64(a0, a1, a2, b0, b1, b2, out: np.ndarray | None = None, work: np.nda
         work += out
         np.copyto(out, work, casting="same_kind")
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def matmul_is_fma_chain() -> bool:
+    """Whether ``np.matmul`` of a float32 3 x 3 by a 3 x n matrix rounds like ``dot3_f64``.
+
+    OpenBLAS's sgemm kernels on FMA hardware accumulate the three products
+    in one FMA chain, exactly as TensorFlow's kernels do; then the exact
+    path can use it (much faster). Checked once, bit for bit, on data with the
+    magnitudes of range images and of global coordinates, at several widths.
+    """
+    rng = np.random.default_rng(20191)
+    for n, scale in ((16384, 80.0), (16384, 4e4), (2650 * 6 + 7, 4e4), (3, 80.0), (1001, 5.0)):
+        a = rng.standard_normal((3, 3)).astype(F32)
+        b = (rng.standard_normal((3, n)) * scale).astype(F32)
+        wide = b.astype(F64)
+        expected = np.stack([dot3_f64(a[k, 0], a[k, 1], a[k, 2], b[0], wide[1], wide[2]) for k in range(3)])
+        if not np.array_equal(np.matmul(a, b), expected):
+            return False
+    return True
 
 
 def inverse(matrix: np.ndarray) -> np.ndarray:

@@ -14,11 +14,11 @@ because the detour through global coordinates makes the official output
 differ from exact arithmetic by millimetres. The other lasers need no such
 care: plain float32 arithmetic lands within ~1e-5 m of the official output.
 
-Every function works elementwise on arrays that broadcast: (H, W) grids with
-(1, W) column and (H, 1) row factors, or (N,) gathered pixels. Results go to
-the float32 ``out`` arrays when given (e.g. channels of the output tensor).
+Points travel as stacked float32 (3, n) arrays (x, y, z rows), so that a
+fixed 3 x 3 transform is one ``np.matmul``; on the exact path only when
+``f32math.matmul_is_fma_chain()`` has checked that it rounds like TensorFlow.
 Intermediate arrays come from a per-thread scratch pool: fresh memory costs
-a page fault per 4 KiB, which at these sizes is as dear as the arithmetic.
+page faults, which at these sizes are as dear as the arithmetic.
 """
 from __future__ import annotations
 
@@ -28,8 +28,6 @@ import numpy as np
 
 from . import f32math
 from .f32math import F32, F64, dot3_f64, fma
-
-Triple = tuple[np.ndarray, np.ndarray, np.ndarray]
 
 _local = threading.local()
 
@@ -48,60 +46,41 @@ def scratch(name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
 
 def laser_frame_points(
     ranges: np.ndarray, sin_inc: np.ndarray, cos_inc: np.ndarray, sin_az: np.ndarray, cos_az: np.ndarray
-) -> Triple:
-    """Laser-frame x, y, z (float32 metres, scratch arrays) from ranges and the angles' sines and cosines.
+) -> np.ndarray:
+    """Laser-frame float32 x, y, z (metres, a (3, ...) scratch array) of pixels.
 
-    Rounded as the official code rounds: ``(cos_az * cos_inc) * range``.
+    ``ranges`` and the angles' sines and cosines broadcast to the pixels'
+    shape, e.g. (h, W) with (h, 1) rows and (1, W) columns. Rounded as the
+    official code rounds: ``(cos_az * cos_inc) * range``.
     """
     shape = np.broadcast_shapes(np.shape(ranges), np.shape(cos_inc), np.shape(cos_az))
-    x = np.multiply(cos_az, cos_inc, out=scratch("laser_x", shape, F32))
+    xyz = scratch("laser_xyz", (3, *shape), F32)
+    x, y, z = xyz
+    np.multiply(cos_az, cos_inc, out=x)
     x *= ranges
-    y = np.multiply(sin_az, cos_inc, out=scratch("laser_y", shape, F32))
+    np.multiply(sin_az, cos_inc, out=y)
     y *= ranges
-    z = np.multiply(sin_inc, ranges, out=scratch("laser_z", shape, F32))
-    return x, y, z
+    np.multiply(sin_inc, ranges, out=z)
+    return xyz
 
 
-def _outputs(out: Triple | None, shape: tuple[int, ...], name: str) -> Triple:
-    if out is not None:
-        return out
-    return tuple(scratch(f"{name}_{k}", shape, F32) for k in range(3))  # type: ignore[return-value]
+def transform(points: np.ndarray, matrix: np.ndarray, out: np.ndarray, exact: bool) -> np.ndarray:
+    """``out`` = ``matrix[:3, :3] @ points + matrix[:3, 3]`` for (3, ...) float32 points.
 
-
-def _widened(values: Triple, name: str) -> list[np.ndarray]:
-    """The first array as is, the others as exact float64 copies (scratch): ``dot3_f64``'s ``b``."""
-    wide = [values[0]]
-    for k, v in enumerate(values[1:], start=1):
-        w = scratch(f"{name}_{k}", v.shape, F64)
-        np.copyto(w, v)
-        wide.append(w)
-    return wide
-
-
-def to_vehicle_fast(xyz: Triple, extrinsic: np.ndarray, out: Triple | None = None) -> Triple:
-    """Vehicle-frame x, y, z from laser-frame ones in plain float32 arithmetic."""
-    e = extrinsic.astype(F32)
-    shape = xyz[0].shape
-    out = _outputs(out, shape, "fast")
-    term = scratch("fast_term", shape, F32)
+    ``exact``: each row rounded as TensorFlow rounds it (FMA chain, then the
+    translation), by ``np.matmul`` where it is verified to do so, else
+    ``f32math.dot3_f64``.
+    """
+    m = np.asarray(matrix, dtype=F32)
+    if not exact or f32math.matmul_is_fma_chain():
+        np.matmul(m[:3, :3], points.reshape(3, -1), out=out.reshape(3, -1))
+    else:
+        wide = [points[0], points[1].astype(F64), points[2].astype(F64)]
+        work = scratch("transform_work", points.shape[1:], F64)
+        for k in range(3):
+            dot3_f64(m[k, 0], m[k, 1], m[k, 2], *wide, out=out[k], work=work)
     for k in range(3):
-        v = np.multiply(xyz[0], e[k, 0], out=out[k])
-        v += np.multiply(xyz[1], e[k, 1], out=term)
-        v += np.multiply(xyz[2], e[k, 2], out=term)
-        v += e[k, 3]
-    return out
-
-
-def to_vehicle_exact(xyz: Triple, extrinsic: np.ndarray, out: Triple | None = None) -> Triple:
-    """Vehicle-frame x, y, z from laser-frame ones, rounded as the official utilities round them."""
-    e = extrinsic.astype(F32)
-    shape = xyz[0].shape
-    wide = _widened(xyz, "exact_in")
-    out = _outputs(out, shape, "vehicle")
-    work = scratch("work", shape, F64)
-    for k in range(3):
-        v = dot3_f64(e[k, 0], e[k, 1], e[k, 2], *wide, out=out[k], work=work)
-        v += e[k, 3]
+        out[k] += m[k, 3]
     return out
 
 
@@ -126,31 +105,26 @@ def pose_rotations(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> list
 
 
 def motion_compensate(
-    vehicle_xyz: Triple,
+    vehicle: np.ndarray,
     rotation: list[list[np.ndarray]],
-    translation: Triple,
+    translation: tuple[np.ndarray, np.ndarray, np.ndarray],
     world_to_vehicle: np.ndarray,
-    out: Triple | None = None,
-) -> Triple:
-    """Points in the frame's vehicle frame from each pixel's own vehicle frame.
+    out: np.ndarray,
+) -> np.ndarray:
+    """``out``: points in the frame's vehicle frame from (3, ...) points in each pixel's own.
 
-    ``rotation`` / ``translation``: each pixel's vehicle-to-global pose
-    (broadcasting like the points); ``world_to_vehicle`` (4, 4) float32, the
-    inverse frame pose as ``f32math.inverse`` computes it.
+    ``rotation`` entries and ``translation`` rows: each pixel's
+    vehicle-to-global pose, broadcasting like one row of the points;
+    ``world_to_vehicle`` (4, 4) float32, the inverse frame pose as
+    ``f32math.inverse`` computes it. Exact: rounded as the official
+    utilities round.
     """
-    shape = vehicle_xyz[0].shape
-    wide = _widened(vehicle_xyz, "motion_in")
+    shape = vehicle.shape[1:]
+    wide = [vehicle[0], vehicle[1].astype(F64), vehicle[2].astype(F64)]
     rotation64 = [[row[0], *(np.asarray(entry, dtype=F64) for entry in row[1:])] for row in rotation]
-    work = scratch("work", shape, F64)
-    world = []
+    work = scratch("motion_work", shape, F64)
+    world = scratch("world", (3, *shape), F32)
     for k in range(3):
-        w = dot3_f64(*rotation64[k], *wide, out=scratch(f"world_{k}", shape, F32), work=work)
-        w += translation[k]
-        world.append(w)
-    world = _widened(tuple(world), "world")
-    m = world_to_vehicle
-    out = _outputs(out, shape, "compensated")
-    for k in range(3):
-        v = dot3_f64(m[k, 0], m[k, 1], m[k, 2], *world, out=out[k], work=work)
-        v += m[k, 3]
-    return out
+        dot3_f64(*rotation64[k], *wide, out=world[k], work=work)
+        world[k] += translation[k]
+    return transform(world, world_to_vehicle, out, exact=True)

@@ -142,13 +142,13 @@ def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, t
     ranges = geometry.scratch("ranges", shape, np.float32)
     np.copyto(ranges, pixels[..., 0])
     xyz = geometry.laser_frame_points(ranges, sin_inc[rows, None], cos_inc[rows, None], sin_az[None, :], cos_az[None, :])
-    out = (tensor[5, rows], tensor[6, rows], tensor[7, rows])
+    out = tensor[5:8, rows]
     if pixel_pose is None:
-        geometry.to_vehicle_fast(xyz, calibration.extrinsic, out=out)
+        geometry.transform(xyz, calibration.extrinsic, out, exact=False)
     else:
         rotation, translation = pixel_pose.grid()
-        vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
-        geometry.motion_compensate(vehicle, _rows(rotation, rows), _rows(translation, rows), world_to_vehicle, out=out)
+        vehicle = geometry.transform(xyz, calibration.extrinsic, geometry.scratch("vehicle", xyz.shape, np.float32), exact=True)
+        geometry.motion_compensate(vehicle, _rows(rotation, rows), _rows(translation, rows), world_to_vehicle, out)
     ok = valid[rows]
     empty = np.logical_not(ok, out=geometry.scratch("empty", shape, bool))
     np.copyto(tensor[5:8, rows], 0.0, where=empty)
@@ -171,12 +171,13 @@ def _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_
     rows, cols = np.divmod(index, width)
     pixels = image.reshape(-1, 4)[index]
     xyz = geometry.laser_frame_points(pixels[:, 0], sin_inc[rows], cos_inc[rows], sin_az[cols], cos_az[cols])
+    points = np.empty_like(xyz)
     if pixel_pose is None:
-        points = geometry.to_vehicle_fast(xyz, calibration.extrinsic)
+        geometry.transform(xyz, calibration.extrinsic, points, exact=False)
     else:
-        vehicle = geometry.to_vehicle_exact(xyz, calibration.extrinsic)
+        vehicle = geometry.transform(xyz, calibration.extrinsic, np.empty_like(xyz), exact=True)
         rotation, translation = pixel_pose.at(index, cols)
-        points = geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle)
+        geometry.motion_compensate(vehicle, rotation, translation, world_to_vehicle, points)
     flat = tensor.reshape(len(CHANNELS), -1)
     for c in range(3):
         flat[c, index] = pixels[:, c]
