@@ -48,10 +48,16 @@ def kitti_copy(source: Path, root: Path, n: int) -> Path:
     return root
 
 
+CPU = {"last": 0.0}
+
+
 def timed(fn) -> float:
-    start = time.perf_counter()
+    """Wall seconds of ``fn()``; its CPU seconds (this process and reaped workers) go to ``CPU["last"]``."""
+    before, start = os.times(), time.perf_counter()
     fn()
-    return time.perf_counter() - start
+    wall, after = time.perf_counter() - start, os.times()
+    CPU["last"] = sum(getattr(after, k) - getattr(before, k) for k in ("user", "system", "children_user", "children_system"))
+    return wall
 
 
 def main() -> None:
@@ -70,6 +76,7 @@ def main() -> None:
         intrinsics = estimate_intrinsics([ds_in[i].points for i in range(min(3, len(ds_in)))])
         intrinsics_file = work / "intrinsics.json"
         intrinsics.to_json(intrinsics_file)
+        print(f"load average before the run: {os.getloadavg()[0]:.2f} (other work on this machine skews wall-clock figures)")
         print(f"input: {source} cycled to {args.frames} frames, ~{points:,.0f} points per scan, "
               f"{intrinsics.num_lasers} lasers, width 2048; {os.cpu_count()} cores")
 
@@ -86,12 +93,21 @@ def main() -> None:
         src = open_source(cfg)
         sensor = {"intrinsics": intrinsics.to_dict()}
         src.sample(0, sensor)  # warm caches
-        pipeline = timed(lambda: [src.sample(i, sensor) for i in range(n)])
+        def pipeline_alone():
+            for i in range(n):
+                src.sample(i, sensor)  # dropped at once, as the conversion drops each written frame
+
+        pipeline = timed(pipeline_alone)
+        pipeline_cpu = CPU["last"]
         whole = run(n, 1, "one_core", frames_per_shard=n)
-        print("\n1. conversion on one core")
-        print(f"   read + assemble + targets alone : {n / pipeline:6.2f} frames/s ({pipeline / n * 1e3:.0f} ms/frame)")
-        print(f"   whole conversion (writes shards): {n / whole:6.2f} frames/s ({whole / n * 1e3:.0f} ms/frame)")
-        print(f"   shard-writing overhead          : {100 * (whole - pipeline) / pipeline:+.1f} %  (target <= 30 %)")
+        whole_cpu = CPU["last"]
+        print(f"\n1. conversion on one core ({n} frames; wall clock, CPU seconds in brackets)")
+        print(f"   read + assemble + targets alone : {n / pipeline:6.2f} frames/s ({pipeline / n * 1e3:.0f} ms/frame; "
+              f"CPU {pipeline_cpu / n * 1e3:.0f} ms/frame)")
+        print(f"   whole conversion (writes shards): {n / whole:6.2f} frames/s ({whole / n * 1e3:.0f} ms/frame; "
+              f"CPU {whole_cpu / n * 1e3:.0f} ms/frame)")
+        print(f"   shard-writing overhead          : {100 * (whole - pipeline) / pipeline:+.1f} % wall, "
+              f"{100 * (whole_cpu - pipeline_cpu) / pipeline_cpu:+.1f} % CPU  (target <= 30 %)")
 
         # 2. scaling: 2 workers vs 1 on the same frames (8 shards)
         per_shard = max(1, n // 8)

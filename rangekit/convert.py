@@ -170,20 +170,22 @@ def run_task(task: ShardTask) -> dict:
     frames, skipped = [], []
     writer = ShardWriter(out / task.file, dtype=config.dtype,
                          channel_metadata={"dataset": config.dataset, "channels": _canonical(list(CHANNELS))})
-    with writer:
-        for index in range(task.start, task.stop):
-            try:
-                sample, stats = read_sample(source, index, task.sensor)
-            except InputError as exc:
-                if not config.skip_bad:
-                    return {"error": {"message": exc.reason, "path": exc.path, "record": exc.record}, "shard": task.shard}
-                skipped.append({"frame_id": source.frame_id(index), "source": source.source_path(index), "reason": exc.reason})
-                continue
-            writer.add(sample, index)
-            frame_id = str(sample.meta.get("frame_id") or source.frame_id(index))
-            frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats})
-    if not frames:
-        (out / task.file).unlink(missing_ok=True)
+    try:
+        with writer:  # an exception leaving the block discards the partial shard
+            for index in range(task.start, task.stop):
+                try:
+                    sample, stats = read_sample(source, index, task.sensor)
+                except InputError as exc:
+                    if not config.skip_bad:
+                        raise
+                    skipped.append({"frame_id": source.frame_id(index), "source": source.source_path(index),
+                                    "reason": exc.reason})
+                    continue
+                writer.add(sample, index)
+                frame_id = str(sample.meta.get("frame_id") or source.frame_id(index))
+                frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats})
+    except InputError as exc:
+        return {"error": {"message": exc.reason, "path": exc.path, "record": exc.record}, "shard": task.shard}
     record = {
         "fingerprint": task.fingerprint,
         "shard": task.shard,

@@ -199,8 +199,9 @@ def test_bad_frame_fails_naming_file_and_frame_or_is_skipped(tmp_path):
     bad.unlink()
     bad.write_bytes(data[: len(data) - 6])  # truncated mid-point
     with pytest.raises(InputError) as info:
-        convert(config(root), tmp_path / "out", RunOptions(workers=2))
+        convert(config(root, frames_per_shard=4), tmp_path / "out", RunOptions(workers=2))
     assert info.value.path == str(bad) and info.value.record == "000002"
+    assert not list((tmp_path / "out").glob("shard-*"))  # frames 0 and 1 went with their shard
     assert "multiple of 16" in str(info.value) and "--skip-bad" in str(info.value)
     cli = CliRunner().invoke(app, ["convert", "kitti", str(root), "--out", str(tmp_path / "cli"),
                                    "--intrinsics", str(INTRINSICS)])

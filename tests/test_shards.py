@@ -141,6 +141,9 @@ def test_failed_write_leaves_nothing(tmp_path, samples):
             writer.add(samples[0], 0)
             raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
+    with ShardWriter(tmp_path / "empty.mcap") as writer:
+        pass
+    assert list(tmp_path.iterdir()) == [] and writer.sha256 is None
 
 
 def test_truncated_shard_is_a_clear_error(tmp_path, samples):

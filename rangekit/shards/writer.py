@@ -90,7 +90,8 @@ class ShardWriter:
 
     ``add(sample, frame_index)`` appends a frame; leaving the ``with`` block
     normally finishes the file and renames it into place (``sha256`` and
-    ``size`` are then set); an exception removes the partial file.
+    ``size`` are then set); an exception, or no frame at all, removes the
+    partial file and writes nothing.
     ``dtype`` is the storage dtype of per-pixel float tensors (``codec``).
     ``channel_metadata`` is extra key/value text stored on the channel.
     """
@@ -150,7 +151,7 @@ class ShardWriter:
             self._file.close()
             self.partial.unlink(missing_ok=True)
             raise
-        if exc_type is not None:
+        if exc_type is not None or not self.frame_ids:
             self.partial.unlink(missing_ok=True)
             return
         self.sha256 = sha256_file(self.partial)
