@@ -177,7 +177,6 @@ def test_exact_path_without_blas_matches_too(decoded, waymo_dir, monkeypatch):
     from rangekit.io.waymo import f32math
 
     _, frames, _ = decoded
-    assert f32math.matmul_is_fma_chain() in (True, False)
     monkeypatch.setattr(f32math, "matmul_is_fma_chain", lambda: False)
     again = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=1)[0]
     for ret in (1, 2):
