@@ -126,8 +126,12 @@ def main() -> None:
     total = rows[4][1][0]
     print(f"ratio (assemble + targets) / naive projection, best times: {total / naive:.2f}")
 
-    peak, held = peak_beyond_output(lambda: build_sample(assemble(points, intrinsics, width=2048), boxes))
-    print(f"memory: peak {peak:.1f} MB allocated, {held:.1f} MB of it the sample itself: {peak - held:.1f} MB of intermediates")
+    for name, fn in (
+        ("assemble", lambda: assemble(points, intrinsics, width=2048)),
+        ("build_sample", lambda: build_sample(image, boxes)),
+    ):
+        peak, held = peak_beyond_output(fn)
+        print(f"memory, {name}: peak {peak:.1f} MB allocated, {held:.1f} MB of it the result: {peak - held:.1f} MB of intermediates")
 
     sample = build_sample(image, boxes, meta={"frame_id": frame.frame_id})
     single = build_sample(assemble(points, intrinsics, width=2048, layers=1), boxes)
