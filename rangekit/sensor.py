@@ -87,7 +87,7 @@ class LaserIntrinsics:
         return TWO_PI / self.azimuth_steps
 
     def column_shift(self) -> np.ndarray:
-        """Per-laser azimuth (rad, |.| <= half a shot) subtracted before binning columns.
+        """Per-laser azimuth (rad, in (-half a shot, half a shot]) added before binning columns.
 
         It moves each laser's shots onto the centres of the columns of a
         ``azimuth_steps``-wide image, so at that native width every shot has a
@@ -95,7 +95,8 @@ class LaserIntrinsics:
         """
         step = self.azimuth_step
         centre = math.pi - 0.5 * step  # a column centre of the native grid
-        return np.mod(self.azimuth_offset - centre + 0.5 * step, step) - 0.5 * step
+        # In (-step/2, step/2]: a shot at azimuth 0 (zero offsets) lands in column W/2, one at +pi in column 0.
+        return 0.5 * step - np.mod(0.5 * step - (self.azimuth_offset - centre), step)
 
     # ----------------------------------------------------------------- assign
     def assign(self, points: np.ndarray, width: int = 2048) -> tuple[np.ndarray, np.ndarray]:

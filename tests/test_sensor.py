@@ -171,3 +171,12 @@ def test_repr_and_report_are_readable():
     assert len(report) == 4  # repr, header, one line per laser
     assert report[2].endswith("ok") and report[3].endswith("weak-peak")
     assert intr.low_confidence_rows() == [1]
+
+
+def test_zero_offsets_put_straight_ahead_in_the_centre_column():
+    intr = LaserIntrinsics([0.0], [0.0], azimuth_steps=2048)  # shots at azimuth k * 2 pi / 2048
+    step = 2 * math.pi / 2048
+    azimuth = np.array([0.0, 0.49 * step, -0.49 * step, math.pi - 0.49 * step, 0.51 * step])
+    points = np.column_stack([10 * np.cos(azimuth), 10 * np.sin(azimuth), np.zeros(5)])
+    _, col = intr.assign(points, width=2048)
+    np.testing.assert_array_equal(col, [1024, 1024, 1024, 0, 1023])
