@@ -187,3 +187,42 @@ def test_one_pass_transform_equals_flip_then_shift(scene, fov):
     assert_samples_equal(once, twice, exact_floats=True)
     assert once.meta["augment"] == [{"flip": True, "shift": 123}]
     assert_targets_recompute(once)
+
+
+def test_float16_samples_keep_their_dtypes(scene):
+    """Shards may store per-pixel floats as float16; augmenting such a sample keeps float16 and agrees."""
+    spec, scan, boxes = scene
+    sample = make_sample(spec, scan.points, boxes, width=512)
+    half = Sample(
+        {k: v.astype(np.float16) if v.dtype == np.float32 and v.ndim >= 3 else v for k, v in sample.tensors.items()},
+        sample.meta,
+    )
+    for augmented, reference in ((A.flip(half), A.flip(sample)), (A.shift(half, 37), A.shift(sample, 37))):
+        for name, value in reference.tensors.items():
+            assert augmented[name].dtype == half[name].dtype, name
+            if value.dtype == np.float32 and value.ndim >= 3:
+                np.testing.assert_allclose(augmented[name], value, rtol=2e-3, atol=2e-2, err_msg=name)
+            else:
+                assert np.array_equal(augmented[name], value), name
+
+
+def test_kitti_augmented_targets_recompute(kitti_root):
+    """On a real scan (a sensor with per-laser azimuth offsets) the moved targets still equal recomputed ones."""
+    from rangekit.io import kitti
+
+    from test_assembly import storage_order_intrinsics
+
+    frame = kitti.KittiDataset(kitti_root)[1]
+    intr, _ = storage_order_intrinsics(frame.points)
+    for fov in (None, "front90"):
+        sample = make_sample_from(frame, intr, fov)
+        assert (sample["target/instance"] >= 0).sum() > 50
+        for augmented in (A.flip(sample), A.shift(sample, 411), A.transform(sample, flip=True, columns=-90)):
+            assert_targets_recompute(augmented)
+        back = A.shift(A.shift(A.flip(A.flip(sample)), 5), -5)
+        for name in ("mask", "point_index", "target/instance", "target/left_same", "layers/point_index"):
+            assert np.array_equal(back[name], sample[name]), name
+
+
+def make_sample_from(frame, intr, fov) -> Sample:
+    return build_sample(assemble(frame.points, intr, width=2048, fov=fov), frame.boxes, meta={"frame_id": frame.frame_id})
