@@ -31,13 +31,15 @@ class RangeImage:
     ``point_row`` / ``point_col`` (N,) int32, the pixel of the point in this
     image (-1 when it has none: invalid or outside the crop), ``point_layer``
     (N,) int32, the layer holding it (0 = this image, k = ``layers[k - 1]``,
-    -1 when not stored) and ``point_status`` (N,) int8, why (codes in
-    ``rangekit.assembly.POINT_STATUS``).
+    -1 when not stored, e.g. beyond a layer cap) and ``point_status`` (N,)
+    int8, why (codes in ``rangekit.assembly.POINT_STATUS``).
 
     Channels ``inclination`` and ``azimuth`` of an assembled image are the
     point's measured angles seen from the sensor origin,
     atan2(z, hypot(x, y)) and atan2(y, x), not the pixel centre's; x, y, z
     are the input coordinates themselves, so they round-trip bit-exactly.
+    (Waymo's stored range images carry each row's and column's angles in
+    the laser frame instead; see ``rangekit.io.waymo``.)
     """
 
     tensor: np.ndarray
