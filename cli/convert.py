@@ -118,6 +118,7 @@ def convert_kitti(
 def convert_waymo(
     segments: list[Path] = typer.Argument(..., help="Waymo Open Dataset segment .tfrecord files."),
     out: Path = OUT,
+    split: str = typer.Option("", help="Split name for the manifest (default: the segments' folder name)."),
     width: str = typer.Option("native", help="Columns of the full sweep, or 'native' (the TOP lidar's own 2650)."),
     fov: str = FOV,
     frames_per_shard: int = FRAMES_PER_SHARD,
@@ -131,7 +132,8 @@ def convert_waymo(
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Convert Waymo segments: the TOP lidar's range images with box targets, into shards."""
-    config = ConvertConfig("waymo", [str(s) for s in segments], split="segments", width=width, fov=fov,
+    split = split or segments[0].resolve().parent.name
+    config = ConvertConfig("waymo", [str(s) for s in segments], split=split, width=width, fov=fov,
                            frames_per_shard=frames_per_shard, dtype=dtype, layers=layers or None,
                            skip_bad=skip_bad, limit=limit)
     _run(config, out, _options(workers, engine, address, overwrite))
