@@ -104,6 +104,11 @@ def pose_rotations(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> list
     ]
 
 
+def widen_rotation(rotation: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+    """Rotation entries as ``dot3_f64`` takes them: column 0 float32, columns 1 and 2 float64 (exact)."""
+    return [[row[0], row[1].astype(F64), row[2].astype(F64)] for row in rotation]
+
+
 def motion_compensate(
     vehicle: np.ndarray,
     rotation: list[list[np.ndarray]],
@@ -113,18 +118,18 @@ def motion_compensate(
 ) -> np.ndarray:
     """``out``: points in the frame's vehicle frame from (3, ...) points in each pixel's own.
 
-    ``rotation`` entries and ``translation`` rows: each pixel's
-    vehicle-to-global pose, broadcasting like one row of the points;
+    ``rotation`` entries (as ``widen_rotation`` gives them) and
+    ``translation`` rows: each pixel's vehicle-to-global pose, broadcasting
+    like one row of the points;
     ``world_to_vehicle`` (4, 4) float32, the inverse frame pose as
     ``f32math.inverse`` computes it. Exact: rounded as the official
     utilities round.
     """
     shape = vehicle.shape[1:]
     wide = [vehicle[0], vehicle[1].astype(F64), vehicle[2].astype(F64)]
-    rotation64 = [[row[0], *(np.asarray(entry, dtype=F64) for entry in row[1:])] for row in rotation]
     work = scratch("motion_work", shape, F64)
     world = scratch("world", (3, *shape), F32)
     for k in range(3):
-        dot3_f64(*rotation64[k], *wide, out=world[k], work=work)
+        dot3_f64(*rotation[k], *wide, out=world[k], work=work)
         world[k] += translation[k]
     return transform(world, world_to_vehicle, out, exact=True)

@@ -220,10 +220,10 @@ class PixelPoses:
 
     def _rotations(self, table: np.ndarray) -> tuple[list[list[np.ndarray]], tuple]:
         rotation = geometry.pose_rotations(table[..., 0], table[..., 1], table[..., 2])
-        return rotation, (table[..., 3], table[..., 4], table[..., 5])
+        return geometry.widen_rotation(rotation), (table[..., 3], table[..., 4], table[..., 5])
 
     def grid(self):
-        """Rotation entries and translations broadcasting over the (H, W) grid (computed once)."""
+        """Rotation entries (``widen_rotation``) and translations broadcasting over the (H, W) grid (computed once)."""
         if self._grid is None:
             table = np.ascontiguousarray(self.image[0]) if self.per_column else self.image
             self._grid = self._rotations(table)
