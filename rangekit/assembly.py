@@ -287,7 +287,9 @@ def _assign_input(points: np.ndarray, fields: tuple[str, ...], ids: np.ndarray, 
 def _channels(points: np.ndarray, fields: tuple[str, ...], ids: np.ndarray, xyzr) -> dict[str, np.ndarray]:
     """Per-point float32 channel values by ``CHANNELS`` name (absent ones stay 0 in the image)."""
     x, y, z, rng = xyzr
-    channels = {"range": rng, "inclination": np.arctan2(z, np.sqrt(x * x + y * y)), "azimuth": np.arctan2(y, x), "x": x, "y": y, "z": z}
+    with np.errstate(over="ignore"):  # |x| > 1e19 m squares to inf: atan2(z, inf) is still right
+        inclination = np.arctan2(z, np.sqrt(x * x + y * y))
+    channels = {"range": rng, "inclination": inclination, "azimuth": np.arctan2(y, x), "x": x, "y": y, "z": z}
     for name in ("intensity", "elongation"):
         if name in fields:
             column = points[:, fields.index(name)]
