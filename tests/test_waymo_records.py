@@ -353,3 +353,8 @@ def test_segment_survives_fork_and_pickle(waymo_dir):
     assert child.exitcode == 0 and got == expected
     clone = pickle.loads(pickle.dumps(segment))
     assert float(clone[1].range_images[("TOP", 1)].tensor.sum(dtype=np.float64)) == expected
+
+
+def test_a_folder_is_not_a_segment(tmp_path):
+    with pytest.raises(InputError, match="is a folder; expected a .tfrecord segment"):
+        WaymoSegment(tmp_path)

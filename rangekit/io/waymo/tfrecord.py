@@ -44,7 +44,13 @@ class TFRecordFile:
         self._pid: int | None = None
         self.path = Path(path)
         if not self.path.is_file():
-            raise InputError("file not found" if not self.path.exists() else "not a regular file", self.path)
+            if not self.path.exists():
+                reason = "file not found"
+            elif self.path.is_dir():
+                reason = "is a folder; expected a .tfrecord segment file (WaymoDataset reads a folder of them)"
+            else:
+                reason = "not a regular file; expected a .tfrecord segment file"
+            raise InputError(reason, self.path)
         self.stop_at_bad_framing = stop_at_bad_framing
         self.framing_error: InputError | None = None
         self._offsets: list[tuple[int, int]] | None = None
