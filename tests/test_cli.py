@@ -31,7 +31,7 @@ COMMANDS = all_commands()
 def test_top_level_help_lists_the_commands():
     result = runner.invoke(app, ["--help"])
     assert result.exit_code == 0
-    for name in ("inspect", "convert", "info", "view"):
+    for name in ("inspect", "calibrate", "convert", "info", "view"):
         assert name in result.output
     # No arguments: the help, not a traceback.
     bare = runner.invoke(app, [])
@@ -55,6 +55,7 @@ PATH_COMMANDS = {
     "inspect": lambda p, tmp: ["inspect", "kitti", str(p)],
     "convert": lambda p, tmp: ["convert", "kitti", str(p), "--out", str(tmp / "shards")],
     "info": lambda p, tmp: ["info", str(p)],
+    "calibrate": lambda p, tmp: ["calibrate", "kitti", str(p), "--out", str(tmp / "intrinsics.json")],
 }
 
 
@@ -74,6 +75,7 @@ def test_wrong_path(command, tmp_path):
     result = runner.invoke(app, PATH_COMMANDS[command](missing, tmp_path))
     assert_clear_error(result, missing, "no such")
     assert not (tmp_path / "out.rrd").exists() and not (tmp_path / "shards" / "manifest.json").exists()
+    assert not (tmp_path / "intrinsics.json").exists()
 
 
 @pytest.mark.parametrize("command", sorted(PATH_COMMANDS))
@@ -84,18 +86,19 @@ def test_empty_folder(command, tmp_path):
         "view": ("empty", "manifest.json", "training/velodyne"),
         "inspect": ("velodyne",),
         "convert": ("velodyne",),
+        "calibrate": ("velodyne",),
         "info": ("manifest.json", "rangekit convert"),
     }[command]
     assert_clear_error(runner.invoke(app, PATH_COMMANDS[command](empty, tmp_path)), empty, *hints)
 
 
-@pytest.mark.parametrize("command", ["view", "inspect", "convert"])
+@pytest.mark.parametrize("command", ["view", "inspect", "convert", "calibrate"])
 def test_non_kitti_folder(command, tmp_path):
     other = tmp_path / "photos"
     other.mkdir()
     (other / "cat.png").write_bytes(b"\x89PNG")
     (other / "notes.txt").write_text("hello")
-    hints = {"view": ("cat.png", "KITTI object root"), "inspect": ("not a KITTI object root",), "convert": ("not a KITTI object root",)}
+    hints = {"view": ("cat.png", "KITTI object root"), **{c: ("not a KITTI object root",) for c in ("inspect", "convert", "calibrate")}}
     assert_clear_error(runner.invoke(app, PATH_COMMANDS[command](other, tmp_path)), other, *hints[command])
 
 
