@@ -181,3 +181,25 @@ def test_exact_path_without_blas_matches_too(decoded, waymo_dir, monkeypatch):
     again = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=1)[0]
     for ret in (1, 2):
         assert np.array_equal(again.range_images[("TOP", ret)].tensor, frames[0].range_images[("TOP", ret)].tensor)
+
+
+@pytest.mark.parametrize("laser", ["TOP", "FRONT"])
+def test_dense_and_sparse_paths_agree(decoded, laser):
+    """Whole-grid and valid-pixels-only construction give identical images (either is an optimisation)."""
+    from rangekit.io.waymo import f32math, images
+
+    segment, frames, _ = decoded
+    record = segment.read_record(0)
+    raw, pixel_pose = images.inflate_laser(record, laser, (1, 2))
+    calibration = record.calibrations[laser]
+    world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
+    for ret, image in raw.items():
+        dense = images.build_range_image(image, calibration, pixel_pose, world_to_vehicle, dense=True)
+        sparse = images.build_range_image(image, calibration, pixel_pose, world_to_vehicle, dense=False)
+        reference = frames[0].range_images[(laser, ret)]
+        for built in (dense, sparse):
+            assert np.array_equal(built.tensor, reference.tensor)
+            assert np.array_equal(built.mask, reference.mask)
+            assert np.array_equal(built.point_index, reference.point_index)
+            assert np.array_equal(built.fields["no_label_zone"], reference.fields["no_label_zone"])
+            assert built.stats == reference.stats

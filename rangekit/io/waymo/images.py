@@ -97,6 +97,7 @@ def build_range_image(
     calibration: LaserCalibration,
     pixel_pose: "PixelPoses | None" = None,
     world_to_vehicle: np.ndarray | None = None,
+    dense: bool | None = None,
 ) -> RangeImage:
     """``RangeImage`` from an inflated [H, W, 4] WOD range image.
 
@@ -107,25 +108,30 @@ def build_range_image(
     ``world_to_vehicle`` (TOP only) applies the rolling-shutter correction.
     Images with mostly valid pixels are computed on the whole grid, a block
     of rows at a time so that the many passes stay in cache; sparse ones
-    (second returns) on their valid pixels only.
+    (second returns) on their valid pixels only. ``dense`` forces one way;
+    both give the same result.
     """
     height, width = image.shape[:2]
     tables = angle_tables(calibration, height, width)
     inclinations, azimuths = tables[:2]
-    valid = np.greater(image[..., 0], 0.0)
-    count = int(np.count_nonzero(valid))
     tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
+    valid = np.empty((height, width), dtype=bool)
     no_label_zone = np.empty((height, width), dtype=bool)
-    if 2 * count > height * width:
+    if dense is None:  # judged on every 8th row; either way the output is the same
+        sample = image[::8, :, 0]
+        dense = 2 * int(np.count_nonzero(sample > 0)) > sample.size
+    if dense:
         point_index = np.empty((height, width), dtype=np.int32)
         block = max(1, _BLOCK_PIXELS // width)
-        first = 0
+        count = 0
         for r0 in range(0, height, block):
             rows = slice(r0, min(height, r0 + block))
-            first = _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, tables, calibration, pixel_pose, world_to_vehicle)
+            count = _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, count, tables, calibration, pixel_pose, world_to_vehicle)
     else:
+        np.greater(image[..., 0], 0.0, out=valid)
+        count = int(np.count_nonzero(valid))
         point_index = _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle)
         np.not_equal(image[..., 3], 0.0, out=no_label_zone)
     return RangeImage(tensor, valid, point_index, fields={"no_label_zone": no_label_zone}, stats={"valid": count})
@@ -135,7 +141,7 @@ _BLOCK_PIXELS = 16384  # a block's ~20 float32 / float64 work arrays fit in a co
 
 
 def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, tables, calibration, pixel_pose, world_to_vehicle) -> int:
-    """Fill ``rows`` of the outputs, computing every pixel; returns the next point index."""
+    """Fill ``rows`` of the outputs (``valid`` included), computing every pixel; returns the next point index."""
     _, _, sin_inc, cos_inc, sin_az, cos_az = tables
     pixels = image[rows]
     shape = pixels.shape[:2]
@@ -149,7 +155,7 @@ def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, t
         rotation, translation = pixel_pose.grid()
         vehicle = geometry.transform(xyz, calibration.extrinsic, geometry.scratch("vehicle", xyz.shape, np.float32), exact=True)
         geometry.motion_compensate(vehicle, _rows(rotation, rows), _rows(translation, rows), world_to_vehicle, out)
-    ok = valid[rows]
+    ok = np.greater(ranges, 0.0, out=valid[rows])
     empty = np.logical_not(ok, out=geometry.scratch("empty", shape, bool))
     np.copyto(tensor[5:8, rows], 0.0, where=empty)
     np.fmax(ranges, 0.0, out=tensor[0, rows])  # empty pixels have range <= 0 (or NaN)
