@@ -145,6 +145,15 @@ def check_kitti_recording(rrd: Path, split: Path, index: int, overlay_pixels: in
         chord = np.linalg.norm(patches[k, 8] - patches[k, 0])
         assert chord == pytest.approx(2 * r * math.sin(math.atan(1.0 / r) / 2), rel=1e-4)
 
+    # Class names colour the class image and the boxes only; masks say empty / return.
+    def context_labels(entity):
+        (context,) = data[entity]["AnnotationContext:context"]
+        return [c["class_description"]["info"]["label"] for c in context]
+
+    assert "Car" in context_labels("/labels/class") and "Car" in context_labels("/world/boxes")
+    assert context_labels("/range/mask") == ["empty", "return"]
+    assert "/" not in data or "AnnotationContext:context" not in data["/"]
+
     views = read_views(rrd)
     assert ("3D", "world") in views
     assert ("2D", "range") in views

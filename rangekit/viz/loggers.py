@@ -79,7 +79,7 @@ def log_channels(rec: rr.RecordingStream, tensor: np.ndarray, mask: np.ndarray, 
     rec.log(f"{path}/range", rr.DepthImage(rng, meter=1.0, colormap="turbo"), static=True)
     for name in PAINTED_CHANNELS:
         rec.log(f"{path}/{name}", rr.Image(tensor[CHANNEL_INDEX[name]].astype(np.float32)), static=True)
-    rec.log(f"{path}/mask", rr.SegmentationImage(mask.astype(np.uint8)), static=True)
+    log_mask(rec, f"{path}/mask", mask)
 
 
 def log_layers(rec: rr.RecordingStream, layers: list[tuple[np.ndarray, np.ndarray]], path: str = "layers") -> None:
@@ -87,7 +87,7 @@ def log_layers(rec: rr.RecordingStream, layers: list[tuple[np.ndarray, np.ndarra
     for k, (tensor, mask) in enumerate(layers):
         rng = np.where(mask, tensor[CHANNEL_INDEX["range"]], 0.0).astype(np.float32)
         rec.log(f"{path}/{k}/range", rr.DepthImage(rng, meter=1.0, colormap="turbo"), static=True)
-        rec.log(f"{path}/{k}/mask", rr.SegmentationImage(mask.astype(np.uint8)), static=True)
+        log_mask(rec, f"{path}/{k}/mask", mask)
 
 
 IGNORE_DISPLAY_ID = 255
@@ -228,8 +228,9 @@ def log_rcd(
     ranges = tensor[CHANNEL_INDEX["range"]][pixels[:, 0], pixels[:, 1]].astype(np.float64)
     taps = rcd.receptive_field(pixels, ranges, resolution, overlay.nominal_width, overlay.kernel_size)
     du, dv = rcd.dilation_pixels(ranges, resolution, overlay.nominal_width)
-    ids = np.repeat(np.arange(len(pixels), dtype=np.uint16), taps.shape[1])
-    rec.log("range/rcd/taps", rr.Points2D(taps.reshape(-1, 2), class_ids=ids, radii=0.6), static=True)
+    colours = turbo(np.arange(len(pixels)), 0, max(len(pixels) - 1, 1))  # one colour per field, in 2D and 3D
+    tap_colours = np.repeat(colours, taps.shape[1], axis=0)
+    rec.log("range/rcd/taps", rr.Points2D(taps.reshape(-1, 2), colors=tap_colours, radii=0.6), static=True)
     labels = [
         f"r={r:.1f} m, sigma={np.degrees(s):.2f} deg, dilation {a:.1f} x {b:.1f} px"
         for r, s, a, b in zip(ranges, rcd.dilation_angle(ranges, overlay.nominal_width), du, dv)
@@ -237,7 +238,7 @@ def log_rcd(
     centres = pixels[:, ::-1] + 0.5
     rec.log(
         "range/rcd/centres",
-        rr.Points2D(centres, class_ids=np.arange(len(pixels), dtype=np.uint16), labels=labels, radii=1.5),
+        rr.Points2D(centres, colors=colours, labels=labels, radii=1.5),
         static=True,
     )
     at = (slice(None), pixels[:, 0], pixels[:, 1])
@@ -245,16 +246,29 @@ def log_rcd(
     azimuth = tensor[CHANNEL_INDEX["azimuth"]][pixels[:, 0], pixels[:, 1]].astype(np.float64)
     inclination = tensor[CHANNEL_INDEX["inclination"]][pixels[:, 0], pixels[:, 1]].astype(np.float64)
     patch = rcd.footprint(xyz, centres, azimuth, inclination, ranges, taps, resolution)
-    rec.log("world/rcd", rr.Points3D(patch.reshape(-1, 3), class_ids=ids, radii=0.05), static=True)
+    rec.log("world/rcd", rr.Points3D(patch.reshape(-1, 3), colors=tap_colours, radii=0.05), static=True)
     return taps
 
 
-def log_annotations(rec: rr.RecordingStream, class_names: dict[int, str]) -> None:
-    """One annotation context at the root: class id -> name and colour, used by boxes and class images."""
+CLASS_ENTITIES = ("labels/class", "world/boxes")
+"""Where the class annotation context applies (and below): the class image and the boxes."""
+MASK_CLASSES = {0: "empty", 1: "return"}
+
+
+def log_annotations(rec: rr.RecordingStream, class_names: dict[int, str], paths: tuple[str, ...] = CLASS_ENTITIES) -> None:
+    """Class id -> name and colour for the entities ``paths`` (and their children), so a box and its pixels match."""
     ids = sorted(class_names)
     colours = turbo(np.arange(len(ids)), 0, max(len(ids) - 1, 1))
     infos = [rr.AnnotationInfo(id=int(i), label=class_names[i], color=tuple(int(v) for v in c)) for i, c in zip(ids, colours)]
-    rec.log("/", rr.AnnotationContext(infos), static=True)
+    for path in paths:
+        rec.log(path, rr.AnnotationContext(infos), static=True)
+
+
+def log_mask(rec: rr.RecordingStream, path: str, mask: np.ndarray) -> None:
+    """A validity mask as a segmentation image labelled empty (0, black) / return (1, white)."""
+    infos = [rr.AnnotationInfo(id=0, label=MASK_CLASSES[0], color=(0, 0, 0)), rr.AnnotationInfo(id=1, label=MASK_CLASSES[1], color=(255, 255, 255))]
+    rec.log(path, rr.AnnotationContext(infos), static=True)
+    rec.log(path, rr.SegmentationImage(mask.astype(np.uint8)), static=True)
 
 
 def summary_markdown(content: ViewContent) -> str:
