@@ -56,10 +56,19 @@ def inflate_laser(
 def laser_range_images(
     record: FrameRecord, name: str, returns: Sequence[int], world_to_vehicle: np.ndarray | None
 ) -> dict[tuple[str, int], RangeImage]:
-    """Decode one laser of ``record``: {(name, return): RangeImage}."""
+    """Decode one laser of ``record``: {(name, return): RangeImage}.
+
+    The returns' tensors are views of one (returns, 8, H, W) block: one large
+    allocation gets huge pages, many fewer page faults than one per return.
+    """
     images, pixel_pose = inflate_laser(record, name, returns)
     calibration = record.calibrations[name]
-    return {(name, ret): build_range_image(image, calibration, pixel_pose, world_to_vehicle) for ret, image in images.items()}
+    shape = next(iter(images.values())).shape[:2]
+    block = np.zeros((len(images), len(CHANNELS), *shape), dtype=np.float32)
+    return {
+        (name, ret): build_range_image(image, calibration, pixel_pose, world_to_vehicle, tensor=tensor)
+        for (ret, image), tensor in zip(images.items(), block)
+    }
 
 
 def angle_tables(calibration: LaserCalibration, height: int, width: int) -> tuple[np.ndarray, ...]:
@@ -98,6 +107,7 @@ def build_range_image(
     pixel_pose: "PixelPoses | None" = None,
     world_to_vehicle: np.ndarray | None = None,
     dense: bool | None = None,
+    tensor: np.ndarray | None = None,
 ) -> RangeImage:
     """``RangeImage`` from an inflated [H, W, 4] WOD range image.
 
@@ -109,12 +119,14 @@ def build_range_image(
     Images with mostly valid pixels are computed on the whole grid, a block
     of rows at a time so that the many passes stay in cache; sparse ones
     (second returns) on their valid pixels only. ``dense`` forces one way;
-    both give the same result.
+    both give the same result. ``tensor``: a zero-filled (8, H, W) float32
+    array to fill (default: a new one).
     """
     height, width = image.shape[:2]
     tables = angle_tables(calibration, height, width)
     inclinations, azimuths = tables[:2]
-    tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
+    if tensor is None:
+        tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
     valid = np.empty((height, width), dtype=bool)

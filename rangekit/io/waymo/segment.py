@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -219,7 +219,8 @@ class WaymoSegment:
     def decode(self, record: int, payload: bytes | memoryview | None = None) -> WaymoFrame:
         """Fully decode record ``record`` (file order) into a ``WaymoFrame``."""
         try:
-            parsed = parse_frame(self.records.read(record) if payload is None else payload)
+            # the payload is done with when this returns: read it into the thread's reused buffer
+            parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
             world_to_vehicle = f32math.inverse(parsed.pose) if "TOP" in self.lasers else None
             pool = self._executor()
             if pool is None:
@@ -229,7 +230,10 @@ class WaymoSegment:
                 futures = [
                     pool.submit(laser_range_images, parsed, name, self.returns, world_to_vehicle) for name in self.lasers
                 ]
-                boxes = frame_boxes(parsed.labels)  # meanwhile, in this thread
+                try:
+                    boxes = frame_boxes(parsed.labels)  # meanwhile, in this thread
+                finally:
+                    wait(futures)  # no job may still read the payload once this returns
                 parts = [future.result() for future in futures]
         except (FrameDecodeError, np.linalg.LinAlgError) as exc:
             raise self._error(record, exc) from None
@@ -249,7 +253,7 @@ class WaymoSegment:
     def check(self, record: int, payload: bytes | memoryview | None = None) -> None:
         """Raise ``InputError`` if record ``record`` would not decode (inflates, no geometry)."""
         try:
-            parsed = parse_frame(self.records.read(record) if payload is None else payload)
+            parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
             for name in self.lasers:
                 inflate_laser(parsed, name, self.returns)
         except FrameDecodeError as exc:

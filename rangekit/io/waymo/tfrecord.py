@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -42,6 +43,7 @@ class TFRecordFile:
     def __init__(self, path: str | Path, stop_at_bad_framing: bool = False):
         self._fd: int | None = None
         self._pid: int | None = None
+        self._buffers = threading.local()
         self.path = Path(path)
         if not self.path.is_file():
             if not self.path.exists():
@@ -77,10 +79,22 @@ class TFRecordFile:
         state = self.__dict__.copy()
         state["_fd"] = None
         state["_pid"] = None
+        del state["_buffers"]
         return state
 
-    def _pread(self, size: int, offset: int) -> bytes:
-        return os.pread(self._descriptor(), size, offset)
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._buffers = threading.local()
+
+    def _pread(self, size: int, offset: int, reuse: bool = False) -> bytes | memoryview:
+        """``size`` bytes from ``offset``; with ``reuse``, into this thread's buffer (valid until its next reuse)."""
+        if not reuse:
+            return os.pread(self._descriptor(), size, offset)
+        buffer = getattr(self._buffers, "data", None)
+        if buffer is None or len(buffer) < size:
+            buffer = self._buffers.data = bytearray(size)  # views of an old one keep it alive
+        view = memoryview(buffer)[:size]
+        return view[: os.preadv(self._descriptor(), [view], offset)]
 
     def _header(self, index: int, offset: int, file_size: int) -> int:
         """Length of the record whose header starts at ``offset``; raises on broken framing."""
@@ -129,18 +143,23 @@ class TFRecordFile:
     def __len__(self) -> int:
         return len(self.offsets())
 
-    def read(self, index: int) -> memoryview:
-        """Payload of record ``index`` after checking its CRC."""
+    def read(self, index: int, reuse: bool = False) -> memoryview:
+        """Payload of record ``index`` after checking its CRC.
+
+        ``reuse`` reads into a buffer of the calling thread that the next
+        ``reuse`` read overwrites (no fresh memory per record): only for a
+        payload that is done with before then.
+        """
         offsets = self.offsets()
         if not -len(offsets) <= index < len(offsets):
             raise IndexError(f"record {index} out of range ({len(offsets)} records in {self.path})")
         offset, length = offsets[index]
-        blob = self._pread(length + _FOOTER.size, offset)
+        blob = self._pread(length + _FOOTER.size, offset, reuse=reuse)
         if len(blob) != length + _FOOTER.size:
             raise InputError("truncated record: the file changed while reading it", self.path, f"record {index}")
         return self._check_payload(index % len(offsets), blob, length)
 
-    def _check_payload(self, index: int, blob: bytes, length: int) -> memoryview:
+    def _check_payload(self, index: int, blob: bytes | memoryview, length: int) -> memoryview:
         data = memoryview(blob)[:length]
         (expected,) = _FOOTER.unpack_from(blob, length)
         if masked_crc32c(data) != expected:
