@@ -25,6 +25,8 @@ import numpy as np
 from .conventions import TWO_PI
 
 _MAX_GAP_SHOTS = 8
+_MAX_GAP = 0.25
+"""Longest azimuth gap (rad) between neighbours that the shot count is read from."""
 _OFFSET_LIMIT = 0.1
 """Largest horizontal offset searched, metres."""
 _OFFSET_STEP = 0.002
@@ -110,16 +112,17 @@ def _phasor(a: np.ndarray, s: np.ndarray, horizontal: float, steps: int) -> comp
 def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, float, int]:
     """Shots per revolution from the azimuth gaps of same-laser neighbours at nearly equal distance."""
     gap = np.diff(a)
-    same = (r[1:] == r[:-1]) & (gap > 1e-6) & (gap < 0.05)
+    same = (r[1:] == r[:-1]) & (gap > 1e-6) & (gap < _MAX_GAP)
     # Nearly equal 1/d keeps the horizontal-offset shift out of the gap (< 2e-5 rad for 10 cm).
     same &= (np.abs(np.diff(s)) < 2e-4) & (s[1:] < 0.25)
     gap = gap[same]
     if len(gap) < 50:
         return None, 0.0, len(gap)
     step = float(np.quantile(gap, 0.02))
-    for _ in range(3):
+    # Least squares on gaps of whole shots, letting in longer gaps (more shots, finer spacing) as it firms up.
+    for max_shots in (_MAX_GAP_SHOTS, 4 * _MAX_GAP_SHOTS, 16 * _MAX_GAP_SHOTS):
         k = np.rint(gap / step)
-        fit = (k >= 1) & (k <= _MAX_GAP_SHOTS) & (np.abs(gap / step - k) < 0.25)
+        fit = (k >= 1) & (k <= max_shots) & (np.abs(gap / step - k) < 0.25)
         if fit.sum() < 20:
             return None, 0.0, len(gap)
         step = float(np.sum(gap[fit] * k[fit]) / np.sum(k[fit] ** 2))
@@ -151,7 +154,7 @@ def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:
     offset = float(grid[int(np.argmax(strength))])
     sigma = math.inf
     # Least squares on the wrapped phase residuals, letting in nearer points as the offset firms up.
-    for s_max in (s_coarse, 2 * s_coarse, 4 * s_coarse, np.inf):
+    for s_max in (s_coarse, 4 * s_coarse, np.inf):
         use = s <= s_max
         if use.sum() < 16:
             continue

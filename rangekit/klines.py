@@ -1,0 +1,257 @@
+"""k-lines: refine a set of lines z = h + d t (laser height h, slope t = tan inclination) on points (d, z).
+
+Alternately give every point to its nearest line and refit each line by
+least squares on the points within the noise gate; drop lines that explain
+too few points and merge lines that one line explains within the noise.
+Distances d (horizontal, from the spin axis) and heights z in metres,
+sensor frame. Used by :mod:`rangekit.hough` once the accumulator has
+proposed the lines.
+"""
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .errors import EstimationError
+from .sensor import LaserIntrinsics, _RowTable
+
+if TYPE_CHECKING:
+    from .hough import HoughConfig
+
+
+class KLines:
+    """Alternating assignment / gated least-squares refit of lines z = h + d t to points (d, z).
+
+    ``exhaustive`` compares every point with every line, so that points
+    within the gate of two lines can be left out of both fits: such a point
+    cannot tell the lines apart, and a ghost line through a laser's compact
+    ground ring and a few points of another laser would otherwise hold on
+    to both. Without it, a lookup table finds each point's nearest line
+    (fast, for all points once the lines are right).
+    """
+
+    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig, exhaustive: bool = False):
+        self.d, self.z, self.cfg, self.exhaustive = d, z, cfg, exhaustive
+        with np.errstate(divide="ignore"):
+            self.inv_d = 1.0 / d
+        self.q = z * self.inv_d
+        self.row = np.zeros(len(d), dtype=np.int64)
+        self.inlier = np.zeros(len(d), dtype=bool)
+        self.second = np.full(len(d), np.inf)
+        self.support = np.zeros(0, dtype=np.int64)
+        self.sigma = (cfg.height_step, cfg.tan_step)
+
+    def assign(self, lines: np.ndarray) -> None:
+        """Give each point to its nearest line (least inclination error); lines sorted by slope, descending."""
+        if self.exhaustive:
+            self._assign_all(lines)
+            return
+        intr = LaserIntrinsics(np.arctan(lines[:, 1]), lines[:, 0])
+        table = _RowTable.build(intr, s_bins=128, q_step=5e-4)
+        self.row = table.rows(self.inv_d, self.q, self.z, intr).astype(np.int64)
+
+    def _assign_all(self, lines: np.ndarray) -> None:
+        """Nearest line by z residual over all lines, keeping the second-nearest residual too."""
+        chunk = max(1, 4_000_000 // len(lines))
+        h, t = lines[:, 0].astype(np.float32), lines[:, 1].astype(np.float32)
+        d32, z32 = self.d.astype(np.float32), self.z.astype(np.float32)
+        for start in range(0, len(self.d), chunk):
+            part = slice(start, start + chunk)
+            err = np.abs((z32[part, None] - h[None, :]) - d32[part, None] * t[None, :])
+            best = np.argmin(err, axis=1)
+            self.row[part] = best
+            err[np.arange(len(best)), best] = np.inf
+            self.second[part] = err.min(axis=1) if len(lines) > 1 else np.inf
+
+    def residual(self, lines: np.ndarray) -> np.ndarray:
+        return self.z - lines[self.row, 0] - self.d * lines[self.row, 1]
+
+    def gate(self) -> np.ndarray:
+        """Per-point inlier bound on |residual| (m): 4 robust sigmas, growing with distance."""
+        sz, sa = self.sigma
+        return 4.0 * (sz + sa * self.d) + 5e-4
+
+    def run(self, lines: np.ndarray, first: bool = True) -> np.ndarray:
+        """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending."""
+        lines = sort_by_slope(lines)
+        for it in range(self.cfg.iterations):
+            self.assign(lines)
+            e = self.residual(lines)
+            gate = self.cfg.height_step + self.cfg.tan_step * self.d if first and it == 0 else self.gate()
+            self.inlier = np.abs(e) <= gate
+            self._update_sigma(e)
+            fit = self.inlier & (self.second > gate) if self.exhaustive else self.inlier
+            lines = self._refit(lines, fit)
+            if it < 2:  # the check moves a tilted line at once; later iterations only polish
+                lines = self._trust_the_core(lines, self.inlier)
+            lines = self._prune(self._merge(lines))
+        self.assign(lines)
+        self.inlier = np.abs(self.residual(lines)) <= self.gate()
+        self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
+        return lines
+
+    def _update_sigma(self, e: np.ndarray) -> None:
+        """Robust noise scales: a constant part (m) from near points and a part growing with distance (rad)."""
+        a = np.abs(e[self.inlier])
+        dd = self.d[self.inlier]
+        near, far = dd < 10.0, dd >= 10.0
+        sz = 1.4826 * float(np.median(a[near])) if near.sum() > 50 else self.sigma[0]
+        sa = 1.4826 * float(np.median(a[far] / dd[far])) if far.sum() > 50 else self.sigma[1]
+        self.sigma = (max(sz, 1e-5), max(sa, 1e-7))
+
+    def _refit(self, lines: np.ndarray, use: np.ndarray) -> np.ndarray:
+        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values."""
+        n, sd, sdd, sz, sdz = moments(self.row[use], self.d[use], self.z[use], len(lines))
+        det = n * sdd - sd * sd
+        ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
+        new = lines.copy()
+        new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
+        new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+        self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
+        # A line that drifts out of the height range searched is no laser (e.g. the ground plane itself,
+        # z = ground height for every d, which a set of ground rings fits); its support goes.
+        lo, hi = self.cfg.height_range
+        self.support[(new[:, 0] < lo) | (new[:, 0] > hi)] = 0
+        return new
+
+    def _trust_the_core(self, lines: np.ndarray, use: np.ndarray, window: float = 0.2) -> np.ndarray:
+        """Refit on its core the line whose core (most points within ``window`` m of distance) disagrees with the rest.
+
+        A laser that sees mostly a flat road has its points packed at one
+        distance, spread only along the beam; a few points of another laser
+        farther away can then tilt its least-squares line (and that laser's
+        line take this one's stray points: a swapped pair). The core alone
+        fixes the slope to within its own uncertainty; when the full fit
+        lies beyond five such sigmas, the core wins and the rest goes back
+        to the other lines at the next assignment.
+        """
+        idx = np.flatnonzero(use)
+        if len(idx) == 0:
+            return lines
+        rows, dd = self.row[idx], self.d[idx]
+        order = np.lexsort((dd, rows))
+        idx, rows, dd = idx[order], rows[order], dd[order]
+        key = rows * 1e4 + dd  # distances stay below 1e4 m, so rows never mix
+        inside = np.searchsorted(key, key + window, side="right") - np.arange(len(key))
+        starts = np.searchsorted(rows, np.arange(len(lines) + 1))
+        lines = lines.copy()
+        for j in range(len(lines)):
+            lo, hi = starts[j], starts[j + 1]
+            n = hi - lo
+            if n < 20:
+                continue
+            best = lo + int(np.argmax(inside[lo:hi]))
+            core = slice(best, best + int(inside[best]))
+            n_core = core.stop - core.start
+            if n_core < 0.5 * n or n - n_core < 5:
+                continue
+            dc, zc = self.d[idx[core]], self.z[idx[core]]
+            line = fit_line(dc, zc)
+            if line is None:
+                continue
+            rms = float(np.sqrt(np.mean((zc - line[0] - dc * line[1]) ** 2)))
+            sigma_t = rms / (float(np.std(dc)) * math.sqrt(n_core)) + 1e-5
+            if abs(line[1] - lines[j, 1]) > 5.0 * sigma_t:
+                lines[j] = line
+        return lines
+
+    def _merge(self, lines: np.ndarray) -> np.ndarray:
+        """Merge pairs of lines that one line explains within the noise.
+
+        Two candidates can share one laser: each half of its noise band, or
+        one its points over a short distance span (a ground ring) and the
+        other the rest. Their pooled line (least squares on both point sets,
+        refitted once on the pooled points within the gate) then keeps 90%
+        of each set within the gate; the pair becomes that line. Two
+        distinct lasers fail: the pooled line misses one of them.
+        """
+        n_l = len(lines)
+        if n_l < 2:
+            return lines
+        idx = np.flatnonzero(self.inlier)
+        idx = idx[np.argsort(self.row[idx], kind="stable")]
+        rows, dd, zz = self.row[idx], self.d[idx], self.z[idx]
+        gate = self.gate()[idx]
+        starts = np.searchsorted(rows, np.arange(n_l + 1))
+        m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
+        # Cheap screen on moments over every pair: each set's RMS about the pooled line must be near the noise.
+        screen = 3.0 * float(np.median(gate))
+        i, j = np.triu_indices(n_l, 1)
+        line, _ = pooled_fit(m[:, i] + m[:, j])
+        rms = np.maximum(rms_about(m[:, i], line), rms_about(m[:, j], line))
+        ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen))
+        candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
+        lines = lines.copy()
+        gone = np.zeros(n_l, dtype=bool)
+        for a, b in candidates:
+            if gone[a] or gone[b]:
+                continue
+            sa, sb = slice(starts[a], starts[a + 1]), slice(starts[b], starts[b + 1])
+            d2, z2, g2 = (np.concatenate([v[sa], v[sb]]) for v in (dd, zz, gate))
+            line = fit_line(d2, z2)
+            if line is None:
+                continue
+            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
+            line = fit_line(d2[near], z2[near]) if near.sum() >= 3 else None
+            if line is None:
+                continue
+            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
+            n_a = starts[a + 1] - starts[a]
+            if near[:n_a].mean() < 0.9 or near[n_a:].mean() < 0.9:
+                continue
+            keep, drop = (a, b) if n_a >= len(near) - n_a else (b, a)
+            lines[keep] = line
+            gone[drop] = True
+            self.support[keep] += self.support[drop]
+        self.support = self.support[~gone]
+        return lines[~gone]
+
+    def _prune(self, lines: np.ndarray) -> np.ndarray:
+        """Drop lines with too little support; the rest sorted by slope, descending."""
+        lines = lines[self.support >= self.cfg.min_laser_points]
+        if len(lines) == 0:
+            raise EstimationError("no laser explains the points: the Hough peaks found no consistent lines")
+        return sort_by_slope(lines)
+
+
+def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tuple[np.ndarray, ...]:
+    """Per-line sums of 1, d, d^2, z and d z over the points of each line."""
+    return tuple(np.bincount(row, weights=w, minlength=n_lines) for w in (None, d, d * d, z, d * z))
+
+
+def fit_line(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary."""
+    if len(d) < 3:
+        return None
+    dm = d.mean()
+    var = float(np.mean((d - dm) ** 2))
+    if var <= 1e-10:
+        return None
+    slope = float(np.mean((d - dm) * (z - z.mean())) / var)
+    return np.array([float(z.mean()) - slope * dm, slope])
+
+
+def pooled_fit(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares lines (2, K) of (height, slope) and their RMS residual from moments (6, K): 1, d, d^2, z, dz, z^2."""
+    n, sd, sdd, sz, sdz, szz = m
+    n_safe = np.maximum(n, 1)
+    var_d = sdd - sd * sd / n_safe
+    cov = sdz - sd * sz / n_safe
+    slope = np.where(var_d > 1e-9 * n_safe, cov / np.where(var_d > 0, var_d, 1.0), 0.0)
+    height = (sz - slope * sd) / n_safe
+    sse = szz - sz * sz / n_safe - slope * cov
+    return np.stack([height, slope]), np.sqrt(np.maximum(sse, 0.0) / n_safe)
+
+
+def rms_about(m: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """RMS residual about lines (2, K) of the point sets with moments (6, K): 1, d, d^2, z, dz, z^2."""
+    n, sd, sdd, sz, sdz, szz = m
+    h, t = line
+    sse = szz - 2 * h * sz - 2 * t * sdz + h * h * n + 2 * h * t * sd + t * t * sdd
+    return np.sqrt(np.maximum(sse, 0.0) / np.maximum(n, 1))
+
+
+def sort_by_slope(lines: np.ndarray) -> np.ndarray:
+    return lines[np.argsort(-lines[:, 1], kind="stable")]
