@@ -164,7 +164,18 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
     lines, _ = _extract(d[::stride], z[::stride], acc, cfg)
     lines = KLines(d[::stride], z[::stride], cfg, exhaustive=True).run(lines)
     fit = KLines(d, z, cfg)
-    return fit.run(lines, first=False), acc, fit
+    lines = fit.run(lines, first=False)
+    # A second look at the points no line explains: two lasers too close for one accumulator peak.
+    missed = ~fit.inlier
+    if missed.sum() >= max(cfg.min_laser_points, 0.25 * float(np.median(fit.support)), 100):
+        second = accumulate(d[missed], z[missed], cfg)
+        try:
+            extra, _ = _extract(d[missed], z[missed], second, cfg)
+        except EstimationError:
+            extra = np.zeros((0, 2))
+        if len(extra):
+            lines = fit.run(np.vstack([lines, extra]), first=False)
+    return lines, acc, fit
 
 
 def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -380,7 +391,9 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
     # distance span leaves a ridge, not a point, and the refined line need not sit on its top).
     smooth = cv2.dilate(_smoothed(acc.votes), np.ones((7, 7), np.uint8))
     peak = smooth[hi, ti]
-    flags = _flags(count, rms, peak, d_max - d_min, hi, ti)
+    nearest = np.bincount(row, minlength=n_l)
+    unexplained = 1.0 - count / np.maximum(nearest, 1)  # nearest to this laser, yet outside its noise gate
+    flags = _flags(count, rms, peak, d_max - d_min, hi, ti, unexplained)
     inclination = np.arctan(lines[:, 1])
     diagnostics: dict = {
         "method": "hough",
@@ -391,6 +404,7 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         "accumulator_shape": list(acc.votes.shape),
         "per_laser": {
             "points": [int(v) for v in count],
+            "unexplained_fraction": [float(v) for v in unexplained],
             "residual_rms_mm": [float(v * 1000) for v in rms],
             "peak_strength": [float(v) for v in peak],
             "distance_span_m": [[float(a), float(b)] for a, b in zip(d_min, d_max)],
@@ -424,8 +438,13 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
     )
 
 
-def _flags(count, rms, peak, span, hi, ti) -> list[list[str]]:
-    """Per-laser low-confidence notes: weak peak, few points, merged peaks, short distance span."""
+def _flags(count, rms, peak, span, hi, ti, unexplained) -> list[list[str]]:
+    """Per-laser low-confidence notes: weak peak, few points, merged peaks, short distance span.
+
+    "merged" marks a laser that shares an accumulator cell with another, fits its points 3x worse than
+    the median laser, or leaves over 20% of the points nearest to it outside its gate (a second laser
+    too close to resolve).
+    """
     med_count, med_rms, med_peak = np.median(count), np.median(rms), np.median(peak)
     flags: list[list[str]] = []
     for i in range(len(count)):
@@ -435,7 +454,7 @@ def _flags(count, rms, peak, span, hi, ti) -> list[list[str]]:
         if count[i] < 0.25 * med_count:
             f.append("few-points")
         shared = np.count_nonzero((np.abs(hi - hi[i]) <= 1) & (np.abs(ti - ti[i]) <= 1)) > 1
-        if shared or rms[i] > 3.0 * med_rms + 1e-4:
+        if shared or rms[i] > 3.0 * med_rms + 1e-4 or unexplained[i] > 0.2:
             f.append("merged")
         if span[i] < 1.0:
             f.append("short-span")

@@ -155,7 +155,7 @@ def test_simulated_sensors_give_the_right_laser_count(lasers):
 @pytest.fixture(scope="module")
 def hdl64e_drive():
     """An HDL-64E-like sensor over three streets whose road lies at different heights (a hilly drive)."""
-    spec = SensorSpec.hdl64e()
+    spec = SensorSpec.hdl64e(azimuth_steps=2000)
     scans = [simulate(spec, Scene.random(k, ground_z=gz), seed=k) for k, gz in enumerate((-1.73, -1.45, -2.05))]
     return spec, scans
 
@@ -187,6 +187,23 @@ def test_single_simulated_scan_flags_the_lasers_it_cannot_pin(hdl64e_drive):
     assert set(off_target.tolist()) <= flagged
     assert all("short-span" in intr.diagnostics["per_laser"]["flags"][r] for r in off_target)
     assert "low-confidence" in repr(intr)
+
+
+@pytest.mark.parametrize("gap", [1e-4, 3e-4])
+def test_lasers_too_close_to_resolve_are_flagged_merged(gap):
+    base = SensorSpec.uniform(16)
+    inclination = base.inclination.copy()
+    inclination[5] = inclination[4] - gap  # 0.1 / 0.3 mrad apart, a fraction of one accumulator bin
+    spec = SensorSpec(inclination, base.height, base.azimuth_offset, azimuth_steps=2048)
+    scan = simulate(spec, Scene.random(0), seed=0)
+    intr = estimate_intrinsics(scan.points)
+    row = intr.rows(scan.points)
+    flags = intr.diagnostics["per_laser"]["flags"]
+    for laser in (4, 5):
+        home = np.bincount(row[scan.laser == laser]).argmax()
+        assert "merged" in flags[home]
+    for laser in (0, 1, 2, 3, 7, 8):
+        assert "merged" not in flags[np.bincount(row[scan.laser == laser]).argmax()]
 
 
 def test_requested_laser_count(kitti):
