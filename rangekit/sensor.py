@@ -109,34 +109,19 @@ class LaserIntrinsics:
         point's firing azimuth (its azimuth less the horizontal-offset shift
         and the laser's ``column_shift``) into ``width`` columns as
         :mod:`rangekit.conventions` lays them out. Returns (row, col) int32.
+        Points with non-finite coordinates get arbitrary in-range pixels:
+        drop them first (``read_velodyne`` refuses them).
         """
         width = int(width)
         if width < 1:
             raise ConfigError(f"assign: width must be a positive number of columns, got {width}")
-        xyz = np.asarray(points)
-        if xyz.ndim != 2 or xyz.shape[1] < 3:
-            raise InputError(f"assign: points must be an (N, >=3) array, got shape {xyz.shape}")
-        dtype = np.float32 if xyz.dtype == np.float32 else np.float64
-        x = np.ascontiguousarray(xyz[:, 0], dtype=dtype)
-        y = np.ascontiguousarray(xyz[:, 1], dtype=dtype)
-        z = np.ascontiguousarray(xyz[:, 2], dtype=dtype)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_d = 1.0 / np.sqrt(x * x + y * y)
-            q = z * inv_d
+        x, y, z, inv_d, q = _coordinates(points, "assign")
         row = self._table().rows(inv_d, q, z, self)
-        col = self._columns(x, y, inv_d, row, width)
-        return row, col
+        return row, self._columns(x, y, inv_d, row, width)
 
     def rows(self, points: np.ndarray) -> np.ndarray:
         """Laser row (int32) of each point of (N, >=3) ``points``: the row half of :meth:`assign`."""
-        xyz = np.asarray(points)
-        if xyz.ndim != 2 or xyz.shape[1] < 3:
-            raise InputError(f"rows: points must be an (N, >=3) array, got shape {xyz.shape}")
-        dtype = np.float32 if xyz.dtype == np.float32 else np.float64
-        x, y, z = (np.ascontiguousarray(xyz[:, k], dtype=dtype) for k in range(3))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_d = 1.0 / np.sqrt(x * x + y * y)
-            q = z * inv_d
+        _, _, z, inv_d, q = _coordinates(points, "rows")
         return self._table().rows(inv_d, q, z, self)
 
     def _table(self) -> "_RowTable":
@@ -153,7 +138,8 @@ class LaserIntrinsics:
             rs = np.take(self.horizontal_offset.astype(azimuth.dtype), row) * np.nan_to_num(inv_d, posinf=0.0)
             azimuth = azimuth - rs * (1.0 + rs * rs * (1.0 / 6.0))
         u = (math.pi - azimuth + np.take(shift, row)) * (width / TWO_PI)
-        col = np.floor(u).astype(np.int32)
+        with np.errstate(invalid="ignore"):
+            col = np.floor(u).astype(np.int32)
         col %= width
         return col
 
@@ -295,6 +281,19 @@ class LaserIntrinsics:
             and np.array_equal(self.azimuth_offset, other.azimuth_offset)
             and np.array_equal(self.horizontal_offset, other.horizontal_offset)
         )
+
+
+def _coordinates(points: np.ndarray, caller: str) -> tuple[np.ndarray, ...]:
+    """x, y, z, 1 / hypot(x, y) and z / hypot(x, y) of (N, >=3) points (float32 stays float32)."""
+    xyz = np.asarray(points)
+    if xyz.ndim != 2 or xyz.shape[1] < 3:
+        raise InputError(f"{caller}: points must be an (N, >=3) array, got shape {xyz.shape}")
+    dtype = np.float32 if xyz.dtype == np.float32 else np.float64
+    x, y, z = (np.ascontiguousarray(xyz[:, k], dtype=dtype) for k in range(3))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_d = 1.0 / np.sqrt(x * x + y * y)
+        q = z * inv_d
+    return x, y, z, inv_d, q
 
 
 def _fmt(value) -> str:

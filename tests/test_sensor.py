@@ -39,6 +39,8 @@ def test_rows_match_brute_force_on_simulated_and_random_points(sim64):
         row = intr.rows(points)
         assert row.dtype == np.int32
         np.testing.assert_array_equal(row, brute_rows(intr, points))
+        others = np.stack([intr.reconstruction_error(points, np.full(len(points), k)) for k in range(64)])
+        np.testing.assert_allclose(intr.reconstruction_error(points, row), others.min(axis=0), rtol=0, atol=1e-12)
 
 
 def test_true_intrinsics_give_every_simulated_point_its_laser(sim64):
