@@ -8,7 +8,9 @@ import zlib
 import numpy as np
 import pytest
 from mcap.reader import NonSeekingReader, make_reader
-from safetensors.numpy import load
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from safetensors.numpy import load, save
 
 from rangekit.errors import InputError
 from rangekit.sample import Sample
@@ -22,6 +24,7 @@ from rangekit.shards import (
     collate,
     sha256_file,
 )
+from rangekit.shards.codec import decode_sample, encode_tensors
 from rangekit.shards.writer import TOPIC
 
 H, W = 16, 128
@@ -119,6 +122,29 @@ def test_same_samples_same_bytes(tmp_path, samples):
     other = samples[:2] + [samples[3], samples[2]] + samples[4:]
     write_shard(tmp_path / "c.mcap", other)
     assert sha256_file(tmp_path / "c.mcap") != a.sha256
+
+
+DTYPES = ["bool", "uint8", "int8", "int16", "uint16", "float16", "int32", "uint32", "float32", "float64", "int64", "uint64"]
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.dictionaries(
+    st.text(alphabet="abXY/_é0", min_size=1, max_size=6),
+    st.tuples(st.sampled_from(DTYPES), st.lists(st.integers(0, 4), max_size=3), st.integers(0, 2**31)),
+    min_size=1, max_size=7,
+))
+def test_encoder_writes_exactly_what_safetensors_writes(spec):
+    tensors = {}
+    for name, (dtype, shape, seed) in spec.items():
+        tensors[name] = np.asarray(np.random.default_rng(seed).random(shape) * 200 - 100).astype(dtype)
+    meta = {"frame_id": "é\n\"x\\", "n": [1, 2.5]}
+    text = json.dumps(meta, sort_keys=True, separators=(",", ":"))
+    assert encode_tensors(tensors, meta) == save(tensors, metadata={"meta": text})
+    back = decode_sample(encode_tensors(tensors, meta))
+    assert back.meta == meta
+    for name, array in tensors.items():
+        assert back[name].dtype == array.dtype and back[name].shape == array.shape
+        np.testing.assert_array_equal(back[name], array)
 
 
 def test_float16_casts_per_pixel_floats_only(tmp_path, samples):

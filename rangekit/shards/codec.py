@@ -10,12 +10,16 @@ import json
 import struct
 
 import numpy as np
-from safetensors.numpy import save
 
 from ..errors import InputError
 from ..sample import Sample
 
 STORE_DTYPES = ("float32", "float16")
+
+
+def _contiguous(array: np.ndarray) -> np.ndarray:
+    """C-contiguous ``array`` (a copy only when needed; 0-d stays 0-d)."""
+    return array if array.flags.c_contiguous else np.array(array, order="C")
 
 
 def is_per_pixel(array: np.ndarray, image_shape: tuple[int, int] | None) -> bool:
@@ -46,14 +50,51 @@ def cast_for_storage(sample: Sample, dtype: str) -> dict[str, np.ndarray]:
         array = np.asarray(array)
         if dtype == "float16" and array.dtype == np.float32 and is_per_pixel(array, shape):
             array = array.astype(np.float16)
-        out[name] = np.ascontiguousarray(array)
+        out[name] = _contiguous(array)
     return out
+
+
+_CODES = {"bool": "BOOL", "uint8": "U8", "int8": "I8", "int16": "I16", "uint16": "U16", "float16": "F16",
+          "int32": "I32", "uint32": "U32", "float32": "F32", "float64": "F64", "int64": "I64", "uint64": "U64"}
+_ORDER = ("U64", "I64", "F64", "F32", "U32", "I32", "F16", "U16", "I16", "I8", "U8", "BOOL")
+"""The safetensors writer's data order: dtypes in this order, names ascending within one."""
+
+
+def encode_pieces(tensors: dict[str, np.ndarray], meta: dict) -> list[memoryview]:
+    """A safetensors blob of ``tensors`` (``meta`` as canonical JSON) as pieces to write one after another.
+
+    The first piece is the length-prefixed JSON header, the others are the
+    arrays' own memory (no copy). Joined, the pieces are byte for byte what
+    ``safetensors.numpy.save(tensors, metadata={"meta": ...})`` returns.
+    """
+    rank = {code: i for i, code in enumerate(_ORDER)}
+    arrays = {}
+    for name, array in tensors.items():
+        array = _contiguous(array)
+        if array.dtype.byteorder == ">":
+            array = array.astype(array.dtype.newbyteorder("<"))
+        if array.dtype.name not in _CODES:
+            raise ValueError(f"tensor {name!r}: dtype {array.dtype} cannot be stored in safetensors")
+        arrays[name] = array
+    names = sorted(arrays, key=lambda n: (rank[_CODES[arrays[n].dtype.name]], n))
+    text = json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    header: dict = {"__metadata__": {"meta": text}}
+    offset = 0
+    for name in names:
+        array = arrays[name]
+        header[name] = {"dtype": _CODES[array.dtype.name], "shape": list(array.shape),
+                        "data_offsets": [offset, offset + array.nbytes]}
+        offset += array.nbytes
+    raw = json.dumps(header, separators=(",", ":"), ensure_ascii=False).encode()
+    raw += b" " * (-(8 + len(raw)) % 8)
+    pieces = [memoryview(struct.pack("<Q", len(raw)) + raw)]
+    pieces += [memoryview(arrays[n].reshape(-1).view(np.uint8)) for n in names if arrays[n].nbytes]
+    return pieces
 
 
 def encode_tensors(tensors: dict[str, np.ndarray], meta: dict) -> bytes:
     """Safetensors bytes of ``tensors`` with ``meta`` as canonical JSON (same input, same bytes)."""
-    text = json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False)
-    return save(tensors, metadata={"meta": text})
+    return b"".join(encode_pieces(tensors, meta))
 
 
 def encode_sample(sample: Sample, dtype: str = "float32") -> bytes:

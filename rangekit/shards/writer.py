@@ -18,7 +18,7 @@ import numpy as np
 
 from .. import __version__
 from ..sample import Sample
-from .codec import cast_for_storage, encode_tensors, image_shape_of, is_per_pixel
+from .codec import cast_for_storage, encode_pieces, image_shape_of, is_per_pixel
 from .mcapio import McapChunkWriter
 
 TOPIC = "/rangekit/frame"
@@ -85,6 +85,21 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
+class _HashingFile:
+    """A binary file that hashes (sha256) everything written to it."""
+
+    def __init__(self, path: Path):
+        self.file = open(path, "wb")
+        self.digest = hashlib.sha256()
+
+    def write(self, data) -> int:
+        self.digest.update(data)
+        return self.file.write(data)
+
+    def tell(self) -> int:
+        return self.file.tell()
+
+
 class ShardWriter:
     """Context manager writing frames to ``path`` (an ``.mcap`` file), atomically.
 
@@ -112,7 +127,7 @@ class ShardWriter:
 
     def __enter__(self) -> "ShardWriter":
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.partial, "wb")
+        self._file = _HashingFile(self.partial)
         self._writer = McapChunkWriter(self._file, profile="rangekit", library=f"rangekit/{__version__}")
         self._writer.start()
         return self
@@ -126,12 +141,12 @@ class ShardWriter:
     def add(self, sample: Sample, frame_index: int) -> None:
         """Append one frame; ``frame_index`` is its position in the whole dataset."""
         stored = cast_for_storage(sample, self.dtype)
-        blob = encode_tensors(stored, sample.meta)
+        pieces = encode_pieces(stored, sample.meta)
         spec = tensor_spec(stored, image_shape_of(sample))
         if not self._channel_id:
             self._register(spec)
         self.spec = merge_specs(self.spec, spec) if self.spec else spec
-        self._writer.add_message(self._channel_id, log_time=frame_index, data=blob, sequence=len(self.frame_ids))
+        self._writer.add_message(self._channel_id, log_time=frame_index, pieces=pieces, sequence=len(self.frame_ids))
         self.frame_ids.append(str(sample.meta.get("frame_id", frame_index)))
         self.frame_indices.append(int(frame_index))
 
@@ -144,17 +159,17 @@ class ShardWriter:
                     "tensors": _canonical(self.spec),
                 })
                 self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-            self._file.close()
+                self._file.file.flush()
+                os.fsync(self._file.file.fileno())
+            self._file.file.close()
         except BaseException:
-            self._file.close()
+            self._file.file.close()
             self.partial.unlink(missing_ok=True)
             raise
         if exc_type is not None or not self.frame_ids:
             self.partial.unlink(missing_ok=True)
             return
-        self.sha256 = sha256_file(self.partial)
+        self.sha256 = self._file.digest.hexdigest()
         self.size = self.partial.stat().st_size
         os.replace(self.partial, self.path)
         _fsync_dir(self.path.parent)
