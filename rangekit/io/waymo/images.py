@@ -169,10 +169,12 @@ def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, t
         geometry.motion_compensate(vehicle, _rows(rotation, rows), _rows(translation, rows), world_to_vehicle, out)
     ok = np.greater(ranges, 0.0, out=valid[rows])
     empty = np.logical_not(ok, out=geometry.scratch("empty", shape, bool))
-    np.copyto(tensor[5:8, rows], 0.0, where=empty)
     np.fmax(ranges, 0.0, out=tensor[0, rows])  # empty pixels have range <= 0 (or NaN)
     for c in (1, 2):
-        np.copyto(tensor[c, rows], pixels[..., c], where=ok)
+        tensor[c, rows] = pixels[..., c]
+    # clear the empty pixels (putmask is several times faster than a masked copyto)
+    np.putmask(tensor[1:3, rows], np.broadcast_to(empty, (2, *shape)), 0.0)
+    np.putmask(tensor[5:8, rows], np.broadcast_to(empty, (3, *shape)), 0.0)
     np.not_equal(pixels[..., 3], 0.0, out=no_label_zone[rows])
     index = point_index[rows].reshape(-1)
     index.fill(-1)
