@@ -99,6 +99,11 @@ def main() -> None:
             f"{t_asg / t_naive:9.2f} | {naive_ok * 100:9.2f}% / {np.mean(row == truth) * 100:7.3f}% | "
             f"{own_pixel_share(n_row, n_col, 2048) * 100:13.1f}% / {own_pixel_share(row_n, col_n, native) * 100:7.3f}%"
         )
+    clouds = [read_velodyne(VELODYNE / f"{frame}.bin") for frame in args.frames]
+    t_joint, joint = best_of(lambda: estimate_intrinsics(clouds), 1)
+    ok = [np.mean(joint.rows(c) == true_rows(c)) * 100 for c in clouds]
+    print(f"all {len(clouds)} frames voting together: {t_joint * 1e3:.0f} ms, {joint.num_lasers} lasers, true rows "
+          + " / ".join(f"{v:.3f}%" for v in ok))
     print(f"targets: estimate <= 1000 ms per scan on one core, assign <= 5 ms; "
           f"ALICE-LRI's ~{ALICE_LRI_S:.0f} s per scan (reported, not run here) is {ALICE_LRI_S / t_est:.0f}x our estimate")
 
