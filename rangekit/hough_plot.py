@@ -44,7 +44,7 @@ def render_accumulator(acc: HoughAccumulator, intrinsics: LaserIntrinsics, title
     for row, (h, inc) in enumerate(zip(intrinsics.height, intrinsics.inclination)):
         x, y = to_pixel(h, math.tan(inc))
         colour = (60, 60, 255) if flags[row] else (255, 255, 0)
-        cv2.circle(canvas, (x, y), 5, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, (x, y), 5, colour, 1, cv2.LINE_8)
         if row % 8 == 0 or flags[row]:
             cv2.putText(canvas, str(row), (x - 6, y - 9), _FONT, 0.4, colour, 1, cv2.LINE_AA)
     cv2.putText(canvas, title, (_MARGIN_LEFT, 25), _FONT, 0.55, (0, 0, 0), 1, cv2.LINE_AA)

@@ -284,3 +284,20 @@ def test_cli_calibrate_writes_json_png_and_a_table(kitti_root, tmp_path):
 
     bad = CliRunner().invoke(app, ["calibrate", "kitti", str(tmp_path / "nowhere"), "--out", str(out)])
     assert bad.exit_code == 2 and "no such folder" in " ".join(bad.output.split())
+
+
+def test_accumulator_picture_marks_every_laser(kitti):
+    from rangekit.hough_plot import render_accumulator
+
+    points, _ = kitti["000002"]
+    result = hough_estimate(points)
+    acc, intr = result.accumulator, result.intrinsics
+    picture = render_accumulator(acc, intr, "test")
+    n_h, n_t = acc.votes.shape
+    sx, sy = (2 if n_t < 800 else 1), max(2, 600 // n_h)
+    assert picture.shape == (n_h * sy + 100, n_t * sx + 110, 3)
+    ring = np.all(picture == (255, 255, 0), axis=2) | np.all(picture == (60, 60, 255), axis=2)
+    for h, inc in zip(intr.height, intr.inclination):
+        x = int(round(90 + ((math.tan(inc) - acc.tans[0]) / (acc.tans[1] - acc.tans[0]) + 0.5) * sx))
+        y = int(round(40 + n_h * sy - ((h - acc.heights[0]) / (acc.heights[1] - acc.heights[0]) + 0.5) * sy))
+        assert ring[y - 7 : y + 8, x - 7 : x + 8].any(), (h, inc)
