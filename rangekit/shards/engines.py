@@ -8,6 +8,7 @@ KeyboardInterrupt) stops the remaining work.
 from __future__ import annotations
 
 import multiprocessing
+import signal
 import sys
 from typing import Any, Callable, Iterator, Sequence
 
@@ -15,6 +16,11 @@ from ..errors import ConfigError
 
 Task = Any
 TaskFn = Callable[[Task], dict]
+
+
+def _ignore_sigint() -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops them (their partial shards stay ``.partial``)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def run_local(fn: TaskFn, tasks: Sequence[Task], workers: int) -> Iterator[dict]:
@@ -25,7 +31,7 @@ def run_local(fn: TaskFn, tasks: Sequence[Task], workers: int) -> Iterator[dict]
         return
     # fork on Linux: workers start in milliseconds with everything imported; elsewhere spawn.
     context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-    pool = context.Pool(min(workers, len(tasks)))
+    pool = context.Pool(min(workers, len(tasks)), initializer=_ignore_sigint)
     try:
         yield from pool.imap_unordered(fn, tasks)
         pool.close()
