@@ -64,13 +64,14 @@ class KittiSource:
         if choice != "auto":
             return {"intrinsics": LaserIntrinsics.from_json(Path(choice)).to_dict(), "origin": str(choice)}
         from ..hough import estimate_intrinsics
+        from ..io.kitti import read_velodyne
 
         clouds = []
         for i in range(len(self)):
             if len(clouds) == self.config.intrinsics_frames:
                 break
             try:
-                clouds.append(self.ds[i].points)
+                clouds.append(read_velodyne(self.ds.velodyne_path(i)))
             except InputError:
                 if not self.config.skip_bad:
                     raise
