@@ -345,3 +345,15 @@ def test_view_of_a_bin_file_in_and_out_of_its_kitti_layout(tmp_path):
     data = read_rrd(tmp_path / "alone.rrd")
     assert len(data["/world/points"]["Points3D:positions"]) == len(raw)
     assert data["/world/boxes"]["Boxes3D:labels"] == []
+
+
+def test_same_frame_same_recording_content(tmp_path):
+    """Rerun stamps chunk and row ids, so the bytes differ, but every logged value is the same."""
+    content = open_view(FIXTURE_KITTI, 1, ViewOptions(intrinsics=FIXTURE_INTRINSICS))
+    a = read_rrd(save_recording(content, tmp_path / "a.rrd", RcdOverlay()))
+    b = read_rrd(save_recording(open_view(FIXTURE_KITTI, 1, ViewOptions(intrinsics=FIXTURE_INTRINSICS)), tmp_path / "b.rrd", RcdOverlay()))
+    for recording in (a, b):
+        recording.pop("/__properties", None)  # the recording's start time
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+    ids = [store.recording_id for store in RrdReader(tmp_path / "a.rrd").recordings()]
+    assert ids == [store.recording_id for store in RrdReader(tmp_path / "b.rrd").recordings()]  # same source, same id
