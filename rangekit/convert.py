@@ -165,7 +165,7 @@ def run_task(task: ShardTask) -> dict:
     ``skip_bad`` is off.
     """
     config = ConvertConfig.from_dict(task.config)
-    source = open_source(config)
+    source = open_source(config, task.sensor)
     out = Path(task.out)
     frames, skipped = [], []
     writer = ShardWriter(out / task.file, dtype=config.dtype,

@@ -336,3 +336,18 @@ def test_dataset_applies_augment_policies_per_frame_and_epoch(reference):
             assert item["meta"]["index"] == i
     changed = [not np.array_equal(ds[i]["range_image"], plain[i]["range_image"]) for i in range(len(ds))]
     assert any(changed)
+
+
+def test_waymo_frames_run_through_the_segments_in_order(tmp_path, waymo_dir):
+    first, second = tmp_path / "a.tfrecord", tmp_path / "b.tfrecord"
+    shutil.copyfile(waymo_dir / "segment.tfrecord", first)
+    shutil.copyfile(waymo_dir / "segment.tfrecord", second)
+    result = convert(ConvertConfig("waymo", [str(first), str(second)], width="native", frames_per_shard=3),
+                     tmp_path / "out", RunOptions(workers=2))
+    m = result.manifest
+    assert [f.source for f in m.frames] == [str(first), str(first), str(second), str(second)]
+    assert [s.frames for s in m.shards] == [3, 1]
+    assert [seg["frames"] for seg in m.sensor["segments"]] == [2, 2]
+    ds = ShardDataset(tmp_path / "out")
+    np.testing.assert_array_equal(ds[2]["range_image"], ds[0]["range_image"])  # the same record of each copy
+    assert ds[2]["meta"]["record"] == 0 and ds[3]["meta"]["record"] == 1

@@ -35,7 +35,7 @@ class KittiSource:
 
     dataset = "kitti"
 
-    def __init__(self, config: "ConvertConfig"):
+    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None):
         from ..io.kitti import KittiDataset
 
         if len(config.inputs) != 1:
@@ -135,15 +135,25 @@ class WaymoSource:
     dataset = "waymo"
     laser = "TOP"
 
-    def __init__(self, config: "ConvertConfig"):
-        from ..io.waymo import WaymoSegment
-
+    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None):
         self.config = config
         self.split = config.split
-        self.segments = [WaymoSegment(path, skip_bad=config.skip_bad, lasers=(self.laser,)) for path in config.inputs]
-        self.frames = [(s, r) for s, seg in enumerate(self.segments) for r in range(len(seg.records))]
+        self._segments: dict[int, Any] = {}
+        if sensor is None:  # the driver: scan every segment's record headers once
+            counts = [len(self.segment(s).records) for s in range(len(config.inputs))]
+        else:  # a task: the counts the driver stored, and only the segments it reads get opened
+            counts = [entry["frames"] for entry in sensor["segments"]]
+        self.frames = [(s, r) for s, n in enumerate(counts) for r in range(n)]
         if config.limit > 0:
             self.frames = self.frames[: config.limit]
+
+    def segment(self, s: int):
+        """The ``WaymoSegment`` of input ``s``, opened on first use."""
+        if s not in self._segments:
+            from ..io.waymo import WaymoSegment
+
+            self._segments[s] = WaymoSegment(self.config.inputs[s], skip_bad=self.config.skip_bad, lasers=(self.laser,))
+        return self._segments[s]
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -158,8 +168,8 @@ class WaymoSource:
     def skipped(self) -> list[dict[str, str]]:
         """Unreadable tails of segments whose record framing breaks (``skip_bad`` only)."""
         out = []
-        for path, seg in zip(self.config.inputs, self.segments):
-            error = seg.records.framing_error
+        for s, path in enumerate(self.config.inputs):
+            error = self.segment(s).records.framing_error
             if error is not None:
                 out.append({"frame_id": f"{Path(path).name}:{error.record}..", "source": path,
                             "reason": error.reason + " (the rest of the segment is unreadable)"})
@@ -168,7 +178,8 @@ class WaymoSource:
     def sensor(self) -> dict[str, Any]:
         """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first frame."""
         out = []
-        for path, seg in zip(self.config.inputs, self.segments):
+        for s, path in enumerate(self.config.inputs):
+            seg = self.segment(s)
             entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
             if len(seg.records):
                 record = seg.read_record(0)
@@ -183,7 +194,7 @@ class WaymoSource:
         from ..targets import build_sample
 
         s, r = self.frames[index]
-        frame = self.segments[s].decode(r)
+        frame = self.segment(s).decode(r)
         first = frame.range_images[(self.laser, 1)]
         second = frame.range_images.get((self.laser, 2))
         if self.config.width not in ("native", first.width):
@@ -208,13 +219,13 @@ class WaymoSource:
 SOURCES = {"kitti": KittiSource, "waymo": WaymoSource}
 
 
-def open_source(config: "ConvertConfig"):
-    """The frame source the config names."""
+def open_source(config: "ConvertConfig", sensor: dict[str, Any] | None = None):
+    """The frame source the config names; in a task, ``sensor`` (from the driver) spares rescanning inputs."""
     try:
         kind = SOURCES[config.dataset]
     except KeyError:
         raise ConfigError(f"unknown dataset {config.dataset!r} (known: {', '.join(sorted(SOURCES))})") from None
-    return kind(config)
+    return kind(config, sensor)
 
 
 def read_sample(source, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
