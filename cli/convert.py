@@ -36,22 +36,21 @@ def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
     )
     with Progress(*columns, console=err_console, transient=False) as progress:
         bar = progress.add_task("convert", total=None, rate="")
-        state = {"written": 0, "started": time.perf_counter()}
+        state = {"converted": 0, "started": time.perf_counter()}
 
-        def on_shard(record: dict, reused: bool) -> None:
-            n = len(record["frames"]) + len(record["skipped"])
-            if not reused:
-                state["written"] += n
-                elapsed = time.perf_counter() - state["started"]
-                progress.update(bar, rate=f"{state['written'] / max(elapsed, 1e-9):.1f} frames/s")
-            progress.advance(bar, n)
-
-        def total(n: int) -> None:
-            progress.update(bar, total=n)
+        def on_plan(frames: int) -> None:
+            progress.update(bar, total=frames)
             state["started"] = time.perf_counter()
 
+        def on_progress(frames: int, converted: bool) -> None:
+            if converted:
+                state["converted"] += frames
+                elapsed = time.perf_counter() - state["started"]
+                progress.update(bar, rate=f"{state['converted'] / max(elapsed, 1e-9):.1f} frames/s")
+            progress.advance(bar, frames)
+
         try:
-            result = convert(config, out, options, on_shard=on_shard, on_plan=total)
+            result = convert(config, out, options, on_plan=on_plan, on_progress=on_progress)
         except KeyboardInterrupt:
             progress.stop()
             err_console.print("[yellow]interrupted[/]: finished shards are kept; run the same command again to resume.")

@@ -21,7 +21,7 @@ from . import __version__
 from .conventions import CHANNELS
 from .errors import ConfigError, InputError
 from .shards.codec import STORE_DTYPES
-from .shards.engines import run_local, run_ray
+from .shards.engines import frame_done, run_local, run_ray
 from .shards.manifest import MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
 from .shards.sources import class_map, open_source, read_sample
 from .shards.writer import PARTIAL_SUFFIX, ShardWriter, merge_specs, sha256_file
@@ -180,10 +180,12 @@ def run_task(task: ShardTask) -> dict:
                         raise
                     skipped.append({"frame_id": source.frame_id(index), "source": source.source_path(index),
                                     "reason": exc.reason})
+                    frame_done()
                     continue
                 writer.add(sample, index)
                 frame_id = str(sample.meta.get("frame_id") or source.frame_id(index))
                 frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats})
+                frame_done()
     except InputError as exc:
         return {"error": {"message": exc.reason, "path": exc.path, "record": exc.record}, "shard": task.shard}
     record = {
@@ -286,14 +288,16 @@ def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], record
 
 
 def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None = None,
-            on_shard: Callable[[dict, bool], None] | None = None,
-            on_plan: Callable[[int], None] | None = None) -> ConvertResult:
+            on_plan: Callable[[int], None] | None = None,
+            on_progress: Callable[[int, bool], None] | None = None) -> ConvertResult:
     """Convert ``config``'s dataset into shards under ``out``, resuming whatever is already done.
 
-    ``on_plan(frames)`` is called with the number of frames to convert, then
-    ``on_shard(record, reused)`` once per shard (reused ones first), for
-    progress reporting. A bad frame raises ``InputError`` naming its file
-    and frame unless ``config.skip_bad``.
+    For progress displays: ``on_plan(frames)`` gets the number of frames to
+    convert, then ``on_progress(n, converted)`` reports ``n`` more frames
+    done: ``converted=False`` for frames of shards kept from an earlier run
+    (reported first), True for frames converted now (one by one on the
+    local engine, per shard on Ray). A bad frame raises ``InputError``
+    naming its file and frame unless ``config.skip_bad``.
     """
     options = options or RunOptions()
     began = time.perf_counter()
@@ -313,13 +317,14 @@ def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None =
             pending.append(task)
         else:
             records.append(record)
-            if on_shard:
-                on_shard(record, True)
+            if on_progress:
+                on_progress(len(record["frames"]) + len(record["skipped"]), False)
     reused = len(records)
     if options.engine == "ray":
         results = run_ray(run_task, pending, options.workers, options.address)
     else:
-        results = run_local(run_task, pending, options.workers)
+        on_frame = (lambda: on_progress(1, True)) if on_progress else None
+        results = run_local(run_task, pending, options.workers, on_frame=on_frame)
     written_frames = 0
     try:
         for record in results:
@@ -328,8 +333,8 @@ def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None =
                 raise InputError(error["message"] + " (pass --skip-bad to skip bad frames)", error["path"], error["record"])
             records.append(record)
             written_frames += len(record["frames"])
-            if on_shard:
-                on_shard(record, False)
+            if on_progress and options.engine == "ray":
+                on_progress(len(record["frames"]) + len(record["skipped"]), True)
     finally:
         results.close()
     records.sort(key=lambda r: r["shard"])

@@ -351,3 +351,16 @@ def test_waymo_frames_run_through_the_segments_in_order(tmp_path, waymo_dir):
     ds = ShardDataset(tmp_path / "out")
     np.testing.assert_array_equal(ds[2]["range_image"], ds[0]["range_image"])  # the same record of each copy
     assert ds[2]["meta"]["record"] == 0 and ds[3]["meta"]["record"] == 1
+
+
+def test_progress_reports_every_frame_once(tmp_path, reference):
+    root, _, _ = reference
+    events = []
+    convert(config(root, frames_per_shard=3), tmp_path / "out", RunOptions(workers=2), on_plan=lambda n: events.append(("plan", n)),
+            on_progress=lambda n, converted: events.append((n, converted)))
+    assert events[0] == ("plan", 6) and events[1:] == [(1, True)] * 6  # frame by frame from the pool workers
+    (tmp_path / "out" / "shard-00001.mcap").unlink()
+    events.clear()
+    convert(config(root, frames_per_shard=3), tmp_path / "out", RunOptions(workers=1),
+            on_progress=lambda n, converted: events.append((n, converted)))
+    assert events == [(3, False)] + [(1, True)] * 3

@@ -10,34 +10,90 @@ from __future__ import annotations
 import multiprocessing
 import signal
 import sys
+import threading
 from typing import Any, Callable, Iterator, Sequence
 
 from ..errors import ConfigError
 
 Task = Any
 TaskFn = Callable[[Task], dict]
+_fn: TaskFn | None = None
 
 
-def _ignore_sigint() -> None:
+_tick: Callable[[], None] | None = None
+_counts = None  # in pool workers: a shared array of frames done per task
+_slot = 0
+
+
+def frame_done() -> None:
+    """Tell the driver's progress display that a task finished one frame (no-op when nobody listens)."""
+    if _tick is not None:
+        _tick()
+
+
+def _count_frame() -> None:
+    _counts[_slot] += 1  # each task owns its slot: no lock, so a killed worker cannot block anyone
+
+
+def _init_worker(fn: TaskFn, counts) -> None:
     """Pool workers leave Ctrl-C to the parent, which stops them (their partial shards stay ``.partial``)."""
+    global _fn, _counts, _tick
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _fn, _counts = fn, counts
+    _tick = None if counts is None else _count_frame
 
 
-def run_local(fn: TaskFn, tasks: Sequence[Task], workers: int) -> Iterator[dict]:
-    """Run ``fn`` over ``tasks`` in this process (``workers <= 1``) or a pool of ``workers`` processes."""
+def _run_slot(item: tuple[int, Task]) -> dict:
+    global _slot
+    _slot, task = item
+    return _fn(task)
+
+
+def _relay(counts, on_frame: Callable[[], None], stop: threading.Event) -> None:
+    """Driver thread: turn the workers' frame counts into ``on_frame`` calls, ten times a second."""
+    seen = 0
+    while True:
+        stopping = stop.wait(0.1)
+        total = sum(counts)
+        for _ in range(total - seen):
+            on_frame()
+        seen = total
+        if stopping:
+            return
+
+
+def run_local(fn: TaskFn, tasks: Sequence[Task], workers: int,
+              on_frame: Callable[[], None] | None = None) -> Iterator[dict]:
+    """Run ``fn`` over ``tasks`` in this process (``workers <= 1``) or a pool of ``workers`` processes.
+
+    ``on_frame()`` is called (in the driver) once for every ``frame_done()`` a task reports.
+    """
+    global _tick
     if workers <= 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield fn(task)
+        _tick = on_frame
+        try:
+            for task in tasks:
+                yield fn(task)
+        finally:
+            _tick = None
         return
     # fork on Linux: workers start in milliseconds with everything imported; elsewhere spawn.
     context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-    pool = context.Pool(min(workers, len(tasks)), initializer=_ignore_sigint)
+    counts = context.RawArray("q", len(tasks)) if on_frame else None
+    pool = context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(fn, counts))
+    stop = threading.Event()
+    relay = threading.Thread(target=_relay, args=(counts, on_frame, stop), daemon=True) if on_frame else None
+    if relay:
+        relay.start()
     try:
-        yield from pool.imap_unordered(fn, tasks)
+        yield from pool.imap_unordered(_run_slot, list(enumerate(tasks)))
         pool.close()
     finally:
         pool.terminate()
         pool.join()
+        if relay:
+            stop.set()
+            relay.join()
 
 
 def run_ray(fn: TaskFn, tasks: Sequence[Task], workers: int, address: str | None = None) -> Iterator[dict]:
