@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 import struct
 import zlib
 
@@ -241,6 +242,15 @@ def test_dataset_map_style(tmp_path, samples):
         assert item["meta"]["index"] == i % 5
     with pytest.raises(IndexError):
         ds[5]
+
+
+def test_dataset_pickles_for_spawned_workers(tmp_path, samples):
+    make_folder(tmp_path, samples)
+    ds = ShardDataset(tmp_path)
+    ds[3]  # opens a descriptor, which must not travel
+    copy = pickle.loads(pickle.dumps(ds))
+    for i in (3, 0):
+        np.testing.assert_array_equal(copy[i]["range_image"], samples[i]["range_image"])
 
 
 def test_dataset_augment_hook_is_seeded(tmp_path, samples):
