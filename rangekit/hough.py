@@ -345,10 +345,20 @@ def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.nd
 
 
 def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughConfig) -> np.ndarray:
-    """The lines the data supports as lasers: all well-supported ones, or the ``num_lasers`` best."""
+    """The lines the data supports as lasers: all well-supported ones, or the ``num_lasers`` best.
+
+    Well supported: at least ``support_fraction`` of the median line's points and, below half the
+    median, fitted no worse than three times the median line's RMS (a line through scattered clutter
+    gathers points spread evenly across its gate, not a laser's tight band).
+    """
     support = fit.support
     typical = float(np.median(support))
-    strong = support >= max(cfg.min_laser_points, cfg.support_fraction * typical)
+    rr = fit.row[fit.inlier]
+    e = fit.residual(lines)[fit.inlier]
+    rms = np.sqrt(np.bincount(rr, weights=e * e, minlength=len(lines)) / np.maximum(support, 1))
+    # A loose fit is only suspect in a weak line: two unresolved lasers on one line fit loosely too.
+    plausible = (rms <= 3.0 * float(np.median(rms)) + 1e-4) | (support >= 0.5 * typical)
+    strong = (support >= max(cfg.min_laser_points, cfg.support_fraction * typical)) & plausible
     if num_lasers is None:
         chosen = lines[strong]
     else:
@@ -358,7 +368,7 @@ def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughCo
                 f"the data supports only {int(strong.sum())} lasers, not the {num_lasers} requested "
                 f"(the weakest line needed explains {int(weakest)} points against a typical {typical:.0f})"
             )
-        chosen = lines[np.sort(np.argsort(-support, kind="stable")[:num_lasers])]
+        chosen = lines[np.sort(np.argsort(-np.where(strong, support, -1), kind="stable")[:num_lasers])]
     if len(chosen) == len(lines):
         return lines
     chosen = fit.run(chosen, first=False)

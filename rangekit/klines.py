@@ -41,10 +41,12 @@ class KLines:
         self.inlier = np.zeros(len(d), dtype=bool)
         self.second = np.full(len(d), np.inf)
         self.support = np.zeros(0, dtype=np.int64)
+        self.n_lines = 0
         self.sigma = (cfg.height_step, cfg.tan_step)
 
     def assign(self, lines: np.ndarray) -> None:
         """Give each point to its nearest line (least inclination error); lines sorted by slope, descending."""
+        self.n_lines = len(lines)
         if self.exhaustive:
             self._assign_all(lines)
             return
@@ -76,6 +78,7 @@ class KLines:
     def run(self, lines: np.ndarray, first: bool = True) -> np.ndarray:
         """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending."""
         lines = sort_by_slope(lines)
+        self.support = np.zeros(0, dtype=np.int64)
         for it in range(self.cfg.iterations):
             self.assign(lines)
             e = self.residual(lines)
@@ -93,9 +96,16 @@ class KLines:
         return lines
 
     def _update_sigma(self, e: np.ndarray) -> None:
-        """Robust noise scales: a constant part (m) from near points and a part growing with distance (rad)."""
-        a = np.abs(e[self.inlier])
-        dd = self.d[self.inlier]
+        """Robust noise scales: a constant part (m) from near points and a part growing with distance (rad).
+
+        Measured on the better-supported half of the lines, so that lines through clutter, whose points
+        fill their whole gate, cannot widen everyone's gate.
+        """
+        use = self.inlier
+        if len(self.support) == self.n_lines and self.support.max() > 0:
+            use = use & (self.support[self.row] >= np.median(self.support))
+        a = np.abs(e[use])
+        dd = self.d[use]
         near, far = dd < 10.0, dd >= 10.0
         sz = 1.4826 * float(np.median(a[near])) if near.sum() > 50 else self.sigma[0]
         sa = 1.4826 * float(np.median(a[far] / dd[far])) if far.sum() > 50 else self.sigma[1]
@@ -210,10 +220,13 @@ class KLines:
 
     def _prune(self, lines: np.ndarray) -> np.ndarray:
         """Drop lines with too little support; the rest sorted by slope, descending."""
-        lines = lines[self.support >= self.cfg.min_laser_points]
-        if len(lines) == 0:
+        keep = self.support >= self.cfg.min_laser_points
+        if not keep.any():
             raise EstimationError("no laser explains the points: the Hough peaks found no consistent lines")
-        return sort_by_slope(lines)
+        lines, support = lines[keep], self.support[keep]
+        order = np.argsort(-lines[:, 1], kind="stable")
+        self.support = support[order]  # stays aligned with the lines until the next assignment
+        return lines[order]
 
 
 def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tuple[np.ndarray, ...]:

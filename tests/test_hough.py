@@ -139,6 +139,17 @@ def test_front_camera_crop_and_subsample_give_the_same_rows(kitti, kitti_single)
         assert np.median(d_incl) <= 0.05 and np.median(d_height) <= 1.0
 
 
+def test_scattered_clutter_does_not_become_lasers(kitti):
+    """2% more points, scattered anywhere within 40 m (dust, rain, spurious returns)."""
+    points, truth = kitti["000001"]
+    rng = np.random.default_rng(7)
+    n = len(points) // 50
+    clutter = np.column_stack([rng.uniform(-40, 40, (n, 2)), rng.uniform(-3, 2, n), np.zeros(n)]).astype(np.float32)
+    intr = estimate_intrinsics(shuffled(np.vstack([points, clutter])))
+    assert intr.num_lasers == 64
+    assert np.mean(intr.rows(points) == truth) >= 0.999
+
+
 @pytest.mark.parametrize("lasers", [16, 32, 64, 128])
 def test_simulated_sensors_give_the_right_laser_count(lasers):
     spec = SensorSpec.uniform(lasers)
