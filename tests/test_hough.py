@@ -106,6 +106,33 @@ def test_kitti_frames_agree_with_one_another(kitti_single):
             assert np.all(d_incl <= np.maximum(0.2, 4.0 * sigma))
 
 
+def least_squares_on_true_rows(points: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-laser (inclination, height) fitted on the storage-order rows: the best the data allow."""
+    d = np.hypot(points[:, 0], points[:, 1]).astype(np.float64)
+    z = points[:, 2].astype(np.float64)
+    incl, height = [], []
+    for laser in range(truth.max() + 1):
+        m = truth == laser
+        a = np.column_stack([np.ones(m.sum()), d[m]])
+        h, t = np.linalg.lstsq(a, z[m], rcond=None)[0]
+        keep = np.abs(z[m] - h - t * d[m]) < 2e-3  # drop the odd mixed return before the final fit
+        h, t = np.linalg.lstsq(a[keep], z[m][keep], rcond=None)[0]
+        incl.append(math.atan(t))
+        height.append(h)
+    return np.array(incl), np.array(height)
+
+
+def test_kitti_estimates_match_least_squares_on_the_true_rows(kitti, kitti_single):
+    truth_fit = {}
+    for frame, (points, truth) in kitti.items():
+        incl, height = least_squares_on_true_rows(points, truth)
+        truth_fit[frame] = incl
+        np.testing.assert_allclose(kitti_single[frame].inclination, incl, rtol=0, atol=0.01e-3)
+        np.testing.assert_allclose(kitti_single[frame].height, height, rtol=0, atol=0.1e-3)
+    # The true rows themselves put laser 60 of frames 000001 and 000002 0.25 mrad apart (the limit below).
+    assert abs(truth_fit["000001"][60] - truth_fit["000002"][60]) > 0.2e-3
+
+
 @pytest.mark.xfail(
     strict=True,
     reason="laser 60 (-23.3 deg) sees only the road 4.0-4.5 m away in frame 000001; its slope there is known to "
