@@ -13,7 +13,10 @@ set of points with their laser rows, never their storage order:
   whose grid explains them as well as any other.
 * per laser, the horizontal offset and the phase that line its points up
   on that grid best (the length of the mean phasor of steps * firing
-  azimuth), first on a coarse grid of offsets, then by least squares.
+  azimuth), first on a coarse grid of offsets, then by least squares. A
+  laser whose distances barely vary cannot tell its offset from its phase;
+  it takes whichever typical offset (zero, the others' median, or their
+  typical size on either side) fits its points best.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ _OFFSET_LIMIT = 0.1
 _OFFSET_STEP = 0.002
 _POINTS_PER_LASER = 64
 _OFFSET_SIGMA_MAX = 0.002
-"""A laser whose offset is less certain than this (m) takes the median of the others."""
+"""A laser whose offset is less certain than this (m) takes the typical value that fits it best."""
 
 
 @dataclass
@@ -140,7 +143,7 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
 def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:
     """Horizontal offset (m) that puts one laser's points on its shot grid; NaN if not identifiable."""
     # Offsets change the phase by steps * offset * (spread of 1/d). With little spread the offset trades
-    # off against the phase (a laser seeing only a ground ring); such lasers take the others' median.
+    # off against the phase (a laser seeing only a ground ring); such lasers take a typical value.
     if steps * _OFFSET_LIMIT * (np.percentile(s, 95) - np.percentile(s, 5)) < 10.0:
         return math.nan
     s_coarse = 1.0 / (steps * _OFFSET_STEP)
