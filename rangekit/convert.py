@@ -22,7 +22,7 @@ from .conventions import CHANNELS
 from .errors import ConfigError, InputError
 from .shards.codec import STORE_DTYPES
 from .shards.engines import frame_done, run_local, run_ray
-from .shards.manifest import MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
+from .shards.manifest import FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
 from .shards.sources import class_map, open_source, read_sample
 from .shards.writer import PARTIAL_SUFFIX, ShardWriter, merge_specs, sha256_file
 
@@ -123,7 +123,7 @@ class ShardTask:
     @property
     def fingerprint(self) -> str:
         return _digest({"config": self.config, "sensor": self.sensor, "shard": self.shard, "frames": [self.start, self.stop],
-                        "format_version": Manifest.__dataclass_fields__["format_version"].default,
+                        "format_version": FORMAT_VERSION,
                         "rangekit_version": __version__})
 
 
