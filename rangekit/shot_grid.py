@@ -113,31 +113,65 @@ def _phasor(a: np.ndarray, s: np.ndarray, horizontal: float, steps: int) -> comp
 
 
 def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, float, int]:
-    """Shots per revolution from the azimuth gaps of same-laser neighbours at nearly equal distance."""
+    """Shots per revolution from the azimuth gaps between neighbours of one laser.
+
+    Model: gap = k * step + offset_l * (change of 1/d), k whole shots and
+    offset_l the laser's horizontal offset (the asin shift, linearised),
+    fitted jointly by least squares. (Keeping only pairs at equal distance
+    instead would bias the step: on a slanted wall, the pairs further apart
+    also differ more in distance.)
+    """
     gap = np.diff(a)
-    same = (r[1:] == r[:-1]) & (gap > 1e-6) & (gap < _MAX_GAP)
-    # Nearly equal 1/d keeps the horizontal-offset shift out of the gap (< 2e-5 rad for 10 cm).
-    same &= (np.abs(np.diff(s)) < 2e-4) & (s[1:] < 0.25)
-    gap = gap[same]
+    ds = np.diff(s)
+    same = (r[1:] == r[:-1]) & (gap > 1e-6) & (gap < _MAX_GAP) & (np.abs(ds) < 4e-3) & (s[1:] < 0.5)
+    gap, ds, laser = gap[same], ds[same], r[1:][same]
     if len(gap) < 50:
         return None, 0.0, len(gap)
-    step = float(np.quantile(gap, 0.02))
+    laser = np.unique(laser, return_inverse=True)[1]
+    n_l = int(laser.max()) + 1
+    step = _smallest_cluster(gap)
+    shift = np.zeros(len(gap))
     # Least squares on gaps of whole shots, letting in longer gaps (more shots, finer spacing) as it firms up.
-    for max_shots in (_MAX_GAP_SHOTS, 4 * _MAX_GAP_SHOTS, 16 * _MAX_GAP_SHOTS):
-        k = np.rint(gap / step)
-        fit = (k >= 1) & (k <= max_shots) & (np.abs(gap / step - k) < 0.25)
+    for it, max_shots in enumerate((_MAX_GAP_SHOTS, _MAX_GAP_SHOTS, 4 * _MAX_GAP_SHOTS, 16 * _MAX_GAP_SHOTS)):
+        k = np.rint((gap - shift) / step)
+        fit = (k >= 1) & (k <= max_shots) & (np.abs((gap - shift) / step - k) < 0.25)
         if fit.sum() < 20:
             return None, 0.0, len(gap)
-        step = float(np.sum(gap[fit] * k[fit]) / np.sum(k[fit] ** 2))
+        g, kk, dd, ll = gap[fit], k[fit], ds[fit], laser[fit]
+        if it == 0:  # the first pass only brings the step within reach; offsets come after
+            step = float(np.sum(g * kk) / np.sum(kk * kk))
+            continue
+        # A small ridge keeps lasers whose distances barely change from taking wild offsets.
+        s_dd = np.bincount(ll, dd * dd, n_l) + 1e-4 * (step / _OFFSET_LIMIT) ** 2
+        s_kd = np.bincount(ll, kk * dd, n_l)
+        s_gd = np.bincount(ll, g * dd, n_l)
+        step = float((np.sum(g * kk) - np.sum(s_kd * s_gd / s_dd)) / (np.sum(kk * kk) - np.sum(s_kd**2 / s_dd)))
+        offset = np.clip((s_gd - step * s_kd) / s_dd, -_OFFSET_LIMIT, _OFFSET_LIMIT)
+        shift = offset[laser] * ds
     base = int(round(TWO_PI / step))
     candidates = sorted({base * m // n for m in (1, 2, 3, 4) for n in (1, 2, 3, 4) if base * m % n == 0 and base * m // n >= 8})
     # Gaps are whole multiples of the shot spacing: c * gap should be a multiple of 2 pi (phase 0, not any phase).
-    scores = {c: float(np.cos(c * gap).mean()) for c in candidates}
+    scores = {c: float(np.cos(c * (gap - shift)).mean()) for c in candidates}
     best = max(scores.values())
     if best < 0.5:
         return None, best, len(gap)
     steps = min(c for c, v in scores.items() if v >= 0.95 * best)
     return steps, float(scores[steps]), len(gap)
+
+
+def _smallest_cluster(gap: np.ndarray) -> float:
+    """The smallest gap (rad) that a cluster of gaps gathers around: one shot, or the fewest shots seen apart.
+
+    A cluster is at least 0.5% of the gaps (and 10) within 10% of one value, so that a few odd small
+    gaps (noise, a doubled return) do not count.
+    """
+    g = np.sort(gap)
+    need = max(10, int(0.005 * len(g)))
+    low = g[: max(need, len(g) // 5)]
+    count = np.searchsorted(g, 1.1 * low) - np.searchsorted(g, 0.9 * low)
+    first = int(np.argmax(count >= need)) if np.any(count >= need) else 0
+    v = low[first]
+    return float(np.median(g[np.searchsorted(g, 0.9 * v) : np.searchsorted(g, 1.1 * v)]))
 
 
 def _horizontal_offset(a: np.ndarray, s: np.ndarray, steps: int) -> float:

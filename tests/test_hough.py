@@ -177,6 +177,14 @@ def test_scattered_clutter_does_not_become_lasers(kitti):
     assert np.mean(intr.rows(points) == truth) >= 0.999
 
 
+def test_shot_count_from_a_tenth_of_a_scan(kitti):
+    points, truth = kitti["000000"]
+    keep = np.random.default_rng(3).random(len(points)) < 0.1  # neighbours now ~20 shots apart
+    intr = estimate_intrinsics(points[keep])
+    assert intr.num_lasers == 64 and intr.azimuth_steps == 4000
+    assert np.mean(intr.rows(points) == truth) >= 0.999
+
+
 @pytest.mark.parametrize("lasers", [16, 32, 64, 128])
 def test_simulated_sensors_give_the_right_laser_count(lasers):
     spec = SensorSpec.uniform(lasers)
