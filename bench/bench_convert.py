@@ -4,14 +4,15 @@ Input: KITTI-size scans (the real KITTI frames in ../shared/data when present,
 else the shipped fixtures), copied to N frames. The laser intrinsics are
 estimated once beforehand and passed as a file, so no timing includes them.
 
-1. Conversion frames/s on one core, and the shard-writing overhead: the whole
-   conversion (read + assemble + targets + encode + zstd + write) against
-   read + assemble + targets alone on the same frames.
-2. Scaling: 2 worker processes against 1 on the same frames.
-3. Linearity: 10 frames against 100 frames (seconds per frame).
+1. Conversion frames/s on one core, and the shard-writing overhead: per frame,
+   read + assemble + targets, then encode + zstd + write of the same frame,
+   timed interleaved (so load from other work hits both alike); and the
+   end-to-end ``convert()`` on one core.
+2. Scaling: 2 worker processes against 1 on the same frames (best of 2).
+3. Linearity: 10 frames against 100 frames (seconds per frame, best of 2).
 4. ``ShardDataset`` random access of 64 x 2048 frames on one core, next to
    ``np.load`` of the same arrays from .npy files (one file per tensor), in the
-   same random order; float32 and float16 storage.
+   same random order, alternating, best of 3; float32 and float16 storage.
 
 Prints figures and ratios; asserts nothing.
 
@@ -31,7 +32,7 @@ import numpy as np
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.hough import estimate_intrinsics
 from rangekit.io.kitti import KittiDataset
-from rangekit.shards import ShardDataset
+from rangekit.shards import ShardDataset, ShardWriter
 from rangekit.shards.sources import open_source
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,15 +49,15 @@ def kitti_copy(source: Path, root: Path, n: int) -> Path:
     return root
 
 
-CPU = {"last": 0.0}
+LAST_CPU = [0.0]
 
 
 def timed(fn) -> float:
-    """Wall seconds of ``fn()``; its CPU seconds (this process and reaped workers) go to ``CPU["last"]``."""
+    """Wall seconds of ``fn()``; its CPU seconds (this process and reaped workers) go to ``LAST_CPU[0]``."""
     before, start = os.times(), time.perf_counter()
     fn()
     wall, after = time.perf_counter() - start, os.times()
-    CPU["last"] = sum(getattr(after, k) - getattr(before, k) for k in ("user", "system", "children_user", "children_system"))
+    LAST_CPU[0] = sum(getattr(after, k) - getattr(before, k) for k in ("user", "system", "children_user", "children_system"))
     return wall
 
 
@@ -64,7 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=100, help="frames of the large conversion (linearity)")
     parser.add_argument("--per-core-frames", type=int, default=40, help="frames of the one-core and scaling runs")
-    parser.add_argument("--reads", type=int, default=200, help="random reads per reader")
+    parser.add_argument("--reads", type=int, default=100, help="random reads per reader and pass")
     args = parser.parse_args()
 
     source = SHARED / "training" if (SHARED / "training" / "velodyne").is_dir() else REPO / "fixtures" / "kitti" / "training"
@@ -87,39 +88,49 @@ def main() -> None:
             out = work / name
             return timed(lambda: convert(config(n, **kw), out, RunOptions(workers=workers)))
 
-        # 1. one core: pipeline alone vs the whole conversion, same frames
+        # 1. one core: per frame, the pipeline then the shard writer, interleaved on the same frames
         n = args.per_core_frames
-        cfg = config(n, frames_per_shard=n)
-        src = open_source(cfg)
+        src = open_source(config(n))
         sensor = {"intrinsics": intrinsics.to_dict()}
         src.sample(0, sensor)  # warm caches
-        def pipeline_alone():
+        pipeline_s = write_s = 0.0
+        with ShardWriter(work / "interleaved.mcap") as writer:
             for i in range(n):
-                src.sample(i, sensor)  # dropped at once, as the conversion drops each written frame
-
-        pipeline = timed(pipeline_alone)
-        pipeline_cpu = CPU["last"]
-        whole = run(n, 1, "one_core", frames_per_shard=n)
-        whole_cpu = CPU["last"]
-        print(f"\n1. conversion on one core ({n} frames; wall clock, CPU seconds in brackets)")
-        print(f"   read + assemble + targets alone : {n / pipeline:6.2f} frames/s ({pipeline / n * 1e3:.0f} ms/frame; "
-              f"CPU {pipeline_cpu / n * 1e3:.0f} ms/frame)")
-        print(f"   whole conversion (writes shards): {n / whole:6.2f} frames/s ({whole / n * 1e3:.0f} ms/frame; "
-              f"CPU {whole_cpu / n * 1e3:.0f} ms/frame)")
-        print(f"   shard-writing overhead          : {100 * (whole - pipeline) / pipeline:+.1f} % wall, "
-              f"{100 * (whole_cpu - pipeline_cpu) / pipeline_cpu:+.1f} % CPU  (target <= 30 %)")
+                t0 = time.perf_counter()
+                sample, _ = src.sample(i, sensor)
+                t1 = time.perf_counter()
+                writer.add(sample, i)
+                write_s += time.perf_counter() - t1
+                pipeline_s += t1 - t0
+                del sample
+            t3 = time.perf_counter()
+        write_s += time.perf_counter() - t3  # finish, fsync, sha256, rename
+        whole = min(run(n, 1, f"one_core_{k}", frames_per_shard=n) for k in range(2))
+        print(f"\n1. conversion on one core ({n} frames)")
+        print(f"   read + assemble + targets: {pipeline_s / n * 1e3:5.0f} ms/frame   ({n / pipeline_s:5.2f} frames/s)")
+        print(f"   + shard writing          : {write_s / n * 1e3:5.0f} ms/frame   (encode, zstd, write, fsync, sha256)")
+        print(f"   shard-writing overhead   : {100 * write_s / pipeline_s:+5.1f} %  (same frames, interleaved; target <= 30 %)")
+        print(f"   end-to-end convert()     : {whole / n * 1e3:5.0f} ms/frame   ({n / whole:5.2f} frames/s per core, best of 2)")
 
         # 2. scaling: 2 workers vs 1 on the same frames (8 shards)
         per_shard = max(1, n // 8)
-        one = run(n, 1, "scale_1", frames_per_shard=per_shard)
-        two = run(n, 2, "scale_2", frames_per_shard=per_shard)
-        print("\n2. scaling on this machine")
-        print(f"   1 worker : {one:6.2f} s   2 workers: {two:6.2f} s   speed-up {one / two:.2f}x  (target >= 1.7x)")
+        runs = {}
+        for k in range(2):  # alternate, keep the best of each
+            for workers in (1, 2):
+                wall = run(n, workers, f"scale_{workers}_{k}", frames_per_shard=per_shard)
+                if wall < runs.get(workers, (float("inf"),))[0]:
+                    runs[workers] = (wall, LAST_CPU[0])
+        (one, one_cpu), (two, two_cpu) = runs[1], runs[2]
+        print("\n2. scaling on this machine (best of 2 each; cores = CPU seconds / wall seconds)")
+        print(f"   1 worker : {one:6.2f} s ({one_cpu / one:.2f} cores)   2 workers: {two:6.2f} s ({two_cpu / two:.2f} cores)"
+              f"   speed-up {one / two:.2f}x  (target >= 1.7x)")
+        print(f"   CPU seconds 2 workers / 1 worker: {two_cpu / one_cpu:.2f} (1.00 = no parallel overhead; "
+              f"a run given fewer than 2 cores by other work cannot reach 2x)")
 
         # 3. linearity: 10 vs N frames, 2 workers, 5 frames per shard
-        small = run(10, 2, "lin_10", frames_per_shard=5)
-        large = run(args.frames, 2, "lin_n", frames_per_shard=5)
-        print("\n3. cost against frames (2 workers)")
+        small = min(run(10, 2, f"lin_10_{k}", frames_per_shard=5) for k in range(2))
+        large = min(run(args.frames, 2, f"lin_n_{k}", frames_per_shard=5) for k in range(2))
+        print("\n3. cost against frames (2 workers, best of 2 each)")
         print(f"   10 frames : {small:6.2f} s ({small / 10 * 1e3:.0f} ms/frame)")
         print(f"   {args.frames} frames: {large:6.2f} s ({large / args.frames * 1e3:.0f} ms/frame)"
               f"   time ratio {large / small:.1f} for {args.frames / 10:.0f}x the frames")
@@ -127,7 +138,7 @@ def main() -> None:
         # 4. random access reads vs np.load of the same arrays
         print("\n4. random-access reads on one core (64 x 2048 frames)")
         rng = np.random.default_rng(0)
-        for dtype, folder in (("float32", "lin_n"), ("float16", "half")):
+        for dtype, folder in (("float32", "lin_n_0"), ("float16", "half")):
             if dtype == "float16":
                 run(min(args.frames, 20), 2, folder, frames_per_shard=5, dtype="float16")
             ds = ShardDataset(work / folder)
@@ -149,8 +160,10 @@ def main() -> None:
                 for i in order:
                     [np.load(f) for f in files[int(i)]]
 
-            shards = timed(read_shards)
-            loads = timed(read_npy)
+            shards = loads = float("inf")
+            for _ in range(3):  # alternate, best of 3 each
+                shards = min(shards, timed(read_shards))
+                loads = min(loads, timed(read_npy))
             size = sum(a.nbytes for k, a in ds[0].items() if k != "meta") / 2**20
             print(f"   {dtype}: ShardDataset {args.reads / shards:6.1f} frames/s   np.load {args.reads / loads:6.1f} frames/s"
                   f"   ratio {loads / shards:.2f}   ({size:.1f} MiB of arrays per frame; target >= 200 frames/s)")
