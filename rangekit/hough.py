@@ -34,6 +34,10 @@ from .sensor import LaserIntrinsics
 from .shot_grid import estimate_shot_grid
 
 
+_JOINT_POINTS = 400_000
+"""Points (an even subsample) that several frames refine on together, and that fit the shot grid."""
+
+
 @dataclass
 class HoughConfig:
     """Options of the Hough intrinsics estimator (metres, radians).
@@ -149,8 +153,11 @@ def hough_estimate(
     else:
         stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
         acc = accumulate(d[::stride], z[::stride], cfg)
+        # Refine on an even subsample of all frames, then polish on every point.
+        stride = max(1, int(math.ceil(len(d) / _JOINT_POINTS)))
+        lines = KLines(d[::stride], z[::stride], cfg).run(np.vstack([f[0] for f in found]), first=False)
         fit = KLines(d, z, cfg)
-        lines = fit.run(np.vstack([f[0] for f in found]), first=False)
+        lines = fit.run(lines, first=False, iterations=2)
     lines = _choose(fit, lines, num_lasers, cfg)
     acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
     intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg)
@@ -428,7 +435,8 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
     steps = 2048
     if cfg.estimate_azimuth:
         azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
-        grid = estimate_shot_grid(azimuth[inl], 1.0 / d[inl], row[inl], n_l, frame[inl])
+        use = np.flatnonzero(inl)[:: max(1, int(math.ceil(inl.sum() / _JOINT_POINTS)))]
+        grid = estimate_shot_grid(azimuth[use], 1.0 / d[use], row[use], n_l, frame[use])
         if grid is None:
             diagnostics["warnings"].append(
                 "no regular shot grid explains the azimuths (motion-compensated or resampled cloud?): "

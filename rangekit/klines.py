@@ -75,11 +75,15 @@ class KLines:
         sz, sa = self.sigma
         return 4.0 * (sz + sa * self.d) + 5e-4
 
-    def run(self, lines: np.ndarray, first: bool = True) -> np.ndarray:
-        """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending."""
+    def run(self, lines: np.ndarray, first: bool = True, iterations: int | None = None) -> np.ndarray:
+        """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending.
+
+        ``first``: the lines come straight from the accumulator (the first gate is its bin size);
+        ``iterations`` defaults to the config's.
+        """
         lines = sort_by_slope(lines)
         self.support = np.zeros(0, dtype=np.int64)
-        for it in range(self.cfg.iterations):
+        for it in range(self.cfg.iterations if iterations is None else iterations):
             self.assign(lines)
             e = self.residual(lines)
             gate = self.cfg.height_step + self.cfg.tan_step * self.d if first and it == 0 else self.gate()
@@ -140,29 +144,28 @@ class KLines:
         idx = np.flatnonzero(use)
         if len(idx) == 0:
             return lines
-        rows, dd = self.row[idx], self.d[idx]
-        order = np.lexsort((dd, rows))
-        idx, rows, dd = idx[order], rows[order], dd[order]
-        key = rows * 1e4 + dd  # distances stay below 1e4 m, so rows never mix
+        key = self.row[idx] * 1e4 + self.d[idx]  # distances stay below 1e4 m, so rows never mix
+        order = np.argsort(key)
+        idx, key = idx[order], key[order]
+        rows = self.row[idx]
         inside = np.searchsorted(key, key + window, side="right") - np.arange(len(key))
         starts = np.searchsorted(rows, np.arange(len(lines) + 1))
+        counts = np.diff(starts)
+        present = np.flatnonzero(counts > 0)
+        n_core = np.zeros(len(lines), dtype=np.int64)
+        n_core[present] = np.maximum.reduceat(inside, starts[present])
         lines = lines.copy()
-        for j in range(len(lines)):
+        # Only lines with a dense core and a few points beyond it are looked at.
+        for j in np.flatnonzero((counts >= 20) & (n_core >= 0.5 * counts) & (counts - n_core >= 5)):
             lo, hi = starts[j], starts[j + 1]
-            n = hi - lo
-            if n < 20:
-                continue
             best = lo + int(np.argmax(inside[lo:hi]))
             core = slice(best, best + int(inside[best]))
-            n_core = core.stop - core.start
-            if n_core < 0.5 * n or n - n_core < 5:
-                continue
             dc, zc = self.d[idx[core]], self.z[idx[core]]
             line = fit_line(dc, zc)
             if line is None:
                 continue
             rms = float(np.sqrt(np.mean((zc - line[0] - dc * line[1]) ** 2)))
-            sigma_t = rms / (float(np.std(dc)) * math.sqrt(n_core)) + 1e-5
+            sigma_t = rms / (float(np.std(dc)) * math.sqrt(len(dc))) + 1e-5
             if abs(line[1] - lines[j, 1]) > 5.0 * sigma_t:
                 lines[j] = line
         return lines
@@ -181,10 +184,8 @@ class KLines:
         if n_l < 2:
             return lines
         idx = np.flatnonzero(self.inlier)
-        idx = idx[np.argsort(self.row[idx], kind="stable")]
         rows, dd, zz = self.row[idx], self.d[idx], self.z[idx]
         gate = self.gate()[idx]
-        starts = np.searchsorted(rows, np.arange(n_l + 1))
         m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
         # Cheap screen on moments over every pair: each set's RMS about the pooled line must be near the noise.
         screen = 3.0 * float(np.median(gate))
@@ -192,7 +193,12 @@ class KLines:
         line, _ = pooled_fit(m[:, i] + m[:, j])
         rms = np.maximum(rms_about(m[:, i], line), rms_about(m[:, j], line))
         ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen))
+        if len(ok) == 0:
+            return lines
         candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
+        order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
+        rows, dd, zz, gate = rows[order], dd[order], zz[order], gate[order]
+        starts = np.searchsorted(rows, np.arange(n_l + 1))
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
         for a, b in candidates:
