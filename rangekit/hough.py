@@ -155,8 +155,10 @@ def hough_estimate(
         acc = accumulate(d[::stride], z[::stride], cfg)
         # Refine on an even subsample of all frames, then polish on every point.
         stride = max(1, int(math.ceil(len(d) / _JOINT_POINTS)))
-        lines = KLines(d[::stride], z[::stride], cfg).run(np.vstack([f[0] for f in found]), first=False)
+        sub = KLines(d[::stride], z[::stride], cfg)
+        lines = sub.run(np.vstack([f[0] for f in found]), first=False)
         fit = KLines(d, z, cfg)
+        fit.sigma = sub.sigma
         lines = fit.run(lines, first=False, iterations=2)
     lines = _choose(fit, lines, num_lasers, cfg)
     acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
