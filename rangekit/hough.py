@@ -46,9 +46,13 @@ class HoughConfig:
     / ``tan_step`` are the accumulator's bins (height in m, slope in
     tan(inclination)); ``min_distance`` drops returns nearer than this
     (horizontal, m: the ego vehicle); ``vote_points`` caps how many points
-    vote (an even subsample of the canonical order); ``min_laser_points``
-    is the least support a laser needs, ``support_fraction`` the least
-    support relative to the median laser's.
+    vote (an even subsample of the canonical order); ``max_lasers`` caps
+    the count; ``min_points`` is the fewest points an estimate (and each
+    frame) needs, ``min_laser_points`` the least support a laser needs and
+    ``support_fraction`` the least relative to the median laser's;
+    ``iterations`` is the number of k-lines passes per stage;
+    ``estimate_azimuth=False`` skips the shot grid (placeholders 2048 and
+    zero offsets).
     """
 
     height_range: tuple[float, float] = (-0.5, 0.5)
