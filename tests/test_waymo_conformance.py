@@ -203,3 +203,18 @@ def test_dense_and_sparse_paths_agree(decoded, laser):
             assert np.array_equal(built.point_index, reference.point_index)
             assert np.array_equal(built.fields["no_label_zone"], reference.fields["no_label_zone"])
             assert built.stats == reference.stats
+
+
+def test_no_label_zone_is_channel_3_equal_to_one(decoded):
+    """WOD's channel 3 holds 1 at pixels in a no label zone and -1 elsewhere (the official filter keeps != 1)."""
+    from rangekit.io.waymo import images
+
+    segment, frames, _ = decoded
+    record = segment.read_record(0)
+    raw, _ = images.inflate_laser(record, "FRONT", (1, 2))
+    for ret, image in raw.items():
+        flag = image[..., 3]
+        assert set(np.unique(flag).tolist()) <= {-1.0, 1.0}
+        zone = frames[0].range_images[("FRONT", ret)].fields["no_label_zone"]
+        assert np.array_equal(zone, flag == 1.0)
+        assert 0 < zone.mean() < 0.5  # a few zones, not the whole image

@@ -145,21 +145,33 @@ def build_range_image(
         np.greater(image[..., 0], 0.0, out=valid)
         count = int(np.count_nonzero(valid))
         point_index = _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle)
-        np.not_equal(image[..., 3], 0.0, out=no_label_zone)
+        np.equal(image[..., 3], NO_LABEL_ZONE, out=no_label_zone)
     return RangeImage(tensor, valid, point_index, fields={"no_label_zone": no_label_zone}, stats={"valid": count})
 
+
+NO_LABEL_ZONE = 1.0
+"""Value of WOD's range-image channel 3 at pixels in a no label zone (elsewhere -1)."""
 
 _BLOCK_PIXELS = 16384  # a block's ~20 float32 / float64 work arrays fit in a core's L2 cache
 
 
 def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, tables, calibration, pixel_pose, world_to_vehicle) -> int:
-    """Fill ``rows`` of the outputs (``valid`` included), computing every pixel; returns the next point index."""
+    """Fill ``rows`` of the outputs (``valid`` included), computing every pixel; returns the next point index.
+
+    Empty pixels are cleared with a bitwise AND against an all-ones / all-zeros
+    word per pixel, fused with the copy out of the interleaved WOD image: one
+    pass per channel, and exact (+0.0 at empty pixels, whatever they held).
+    """
     _, _, sin_inc, cos_inc, sin_az, cos_az = tables
     pixels = image[rows]
     shape = pixels.shape[:2]
-    ranges = geometry.scratch("ranges", shape, np.float32)
-    np.copyto(ranges, pixels[..., 0])
-    xyz = geometry.laser_frame_points(ranges, sin_inc[rows, None], cos_inc[rows, None], sin_az[None, :], cos_az[None, :])
+    ok = np.greater(pixels[..., 0], 0.0, out=valid[rows])
+    keep = np.negative(ok, dtype=np.int32, out=geometry.scratch("keep", shape, np.int32))  # -1 valid, 0 empty
+    source = pixels.view(np.int32)
+    target = tensor.view(np.int32)
+    for c in range(3):  # range, intensity, elongation
+        np.bitwise_and(source[..., c], keep, out=target[c, rows])
+    xyz = geometry.laser_frame_points(tensor[0, rows], sin_inc[rows, None], cos_inc[rows, None], sin_az[None, :], cos_az[None, :])
     out = tensor[5:8, rows]
     if pixel_pose is None:
         geometry.transform(xyz, calibration.extrinsic, out, exact=False)
@@ -167,20 +179,16 @@ def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, t
         rotation, translation = pixel_pose.grid()
         vehicle = geometry.transform(xyz, calibration.extrinsic, geometry.scratch("vehicle", xyz.shape, np.float32), exact=True)
         geometry.motion_compensate(vehicle, _rows(rotation, rows), _rows(translation, rows), world_to_vehicle, out)
-    ok = np.greater(ranges, 0.0, out=valid[rows])
-    empty = np.logical_not(ok, out=geometry.scratch("empty", shape, bool))
-    np.fmax(ranges, 0.0, out=tensor[0, rows])  # empty pixels have range <= 0 (or NaN)
-    for c in (1, 2):
-        tensor[c, rows] = pixels[..., c]
-    # clear the empty pixels (putmask is several times faster than a masked copyto)
-    np.putmask(tensor[1:3, rows], np.broadcast_to(empty, (2, *shape)), 0.0)
-    np.putmask(tensor[5:8, rows], np.broadcast_to(empty, (3, *shape)), 0.0)
-    np.not_equal(pixels[..., 3], 0.0, out=no_label_zone[rows])
+    np.bitwise_and(target[5:8, rows], keep, out=target[5:8, rows])
+    np.equal(pixels[..., 3], NO_LABEL_ZONE, out=no_label_zone[rows])
+    # point index: running count of valid pixels, -1 (0 - 1) at empty ones
     index = point_index[rows].reshape(-1)
-    index.fill(-1)
-    where = np.flatnonzero(ok)
-    index[where] = np.arange(first, first + len(where), dtype=np.int32)
-    return first + len(where)
+    np.cumsum(ok.reshape(-1), dtype=np.int32, out=index)
+    count = int(index[-1])
+    index += first
+    index &= keep.reshape(-1)
+    index -= 1
+    return first + count
 
 
 def _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle) -> np.ndarray:
