@@ -137,7 +137,7 @@ def main() -> None:
     single = build_sample(assemble(points, intrinsics, width=2048, layers=1), boxes)
     front = build_sample(assemble(points, intrinsics, width=2048, fov="front90"), boxes)
     policy = augment.AugmentPolicy(flip_probability=0.5, seed=0)
-    print(f"\naugment, per sample ({_mb(sample):.1f} MB of tensors, {sample['layers/mask'].shape[0]} extra layers)")
+    print(f"\naugment, per sample ({_mb(sample):.1f} MB of tensors, {int(sample['layers/layer'].max(initial=0))} extra layers, {len(sample['layers/points'])} points in them)")
     augment_rows = [
         ("flip, 64 x 2048", timed(args.repeat, lambda: augment.flip(sample))),
         ("shift 100 columns, 64 x 2048 (roll)", timed(args.repeat, lambda: augment.shift(sample, 100))),

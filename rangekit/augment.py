@@ -28,12 +28,9 @@ from .errors import ConfigError
 from .sample import Sample
 
 _X, _Y, _AZ = CHANNEL_INDEX["x"], CHANNEL_INDEX["y"], CHANNEL_INDEX["azimuth"]
-_CHANNEL_IMAGES = (T.RANGE_IMAGE, T.LAYERS_RANGE_IMAGE)
 _PIXEL_IMAGES = (
     T.MASK,
     T.POINT_INDEX,
-    T.LAYERS_MASK,
-    T.LAYERS_POINT_INDEX,
     T.TARGET_CLASS,
     T.TARGET_INSTANCE,
     T.TARGET_TOP_SAME,
@@ -93,7 +90,8 @@ def _geometry(sample: Sample) -> tuple[int, int, int]:
 
 
 def _check_names(sample: Sample) -> None:
-    known = (*_CHANNEL_IMAGES, *_PIXEL_IMAGES, *_UNCHANGED, T.BOXES, T.TARGET_BOX, T.TARGET_LEFT_SAME, T.TARGET_BOX_RELATIVE)
+    known = (T.RANGE_IMAGE, *_PIXEL_IMAGES, *_UNCHANGED, *T.LAYER_NAMES, T.BOXES, T.TARGET_BOX, T.TARGET_LEFT_SAME,
+             T.TARGET_BOX_RELATIVE)
     unknown = [k for k in sample.tensors if k not in known and not k.startswith(T.FIELD_PREFIX)]
     if unknown:
         raise ConfigError(f"augment: no rule to transform tensor(s) {', '.join(sorted(unknown))}")
@@ -144,20 +142,23 @@ def transform(sample: Sample, flip: bool, columns: int) -> Sample:
     angle = shift_angle(k, full_width)
     owned = None
     out: dict[str, np.ndarray] = {}
+    if T.LAYERS_POINTS in sample.tensors:
+        out.update(_move_layer_points(sample, flip, roll, width, angle))
     for name, value in sample.tensors.items():
+        if name in out:
+            continue
         if name in _UNCHANGED:
             out[name] = value
         elif name == T.BOXES:
             out[name] = _move_boxes(value.T.copy(), flip, angle).T.copy()
         elif name == T.TARGET_LEFT_SAME:
             out[name] = _permute_left_same(value, flip, roll, full)
-        elif not flip and roll == 0 and name not in (*_CHANNEL_IMAGES, T.TARGET_BOX):
+        elif not flip and roll == 0 and name not in (T.RANGE_IMAGE, T.TARGET_BOX):
             out[name] = value  # a crop's window moves: its pixels stay
         else:
             moved = _permute_columns(value, flip, roll)
-            if name in _CHANNEL_IMAGES:
-                mask = _permute_columns(sample[T.MASK if name == T.RANGE_IMAGE else T.LAYERS_MASK], flip, roll)
-                _move_channels(moved, flip, angle, mask)
+            if name == T.RANGE_IMAGE:
+                _move_channels(moved, flip, angle, _permute_columns(sample[T.MASK], flip, roll))
             elif name == T.TARGET_BOX:
                 if owned is None:
                     owned = np.flatnonzero(_permute_columns(sample[T.TARGET_INSTANCE], flip, roll) >= 0)
@@ -220,28 +221,49 @@ def _wrap_into(angle: np.ndarray) -> None:
 
 
 def _move_channels(image: np.ndarray, flip: bool, angle: float, mask: np.ndarray) -> None:
-    """Mirror and / or rotate the y, x and azimuth channels of a (..., 8, H, W) image in place."""
-    for slab, slab_mask in zip(image.reshape(-1, *image.shape[-3:]), mask.reshape(-1, *mask.shape[-2:])):
-        x, y, azimuth = slab[_X], slab[_Y], slab[_AZ]
-        if flip:
-            _negate_into(y)
-            _negate_into(azimuth)
-        if not angle:
-            continue
+    """Mirror and / or rotate the y, x and azimuth channels of an (8, H, W) image in place."""
+    x, y, azimuth = image[_X], image[_Y], image[_AZ]
+    if flip:
+        _negate_into(y)
+        _negate_into(azimuth)
+    if angle:
         # Assembled images hold 0 at empty pixels, Waymo's the column's angle everywhere: keep either.
-        held = slab_mask | (azimuth != 0)
-        if np.count_nonzero(held) < held.size // 2:  # sparse (extra layers): the held pixels only
-            idx = np.flatnonzero(held)
-            flat_x, flat_y, flat_azimuth = x.reshape(-1), y.reshape(-1), azimuth.reshape(-1)
-            flat_x[idx], flat_y[idx] = rotate_xy(flat_x[idx], flat_y[idx], angle)
-            turned = flat_azimuth[idx] + np.float32(angle)
-            _wrap_into(turned)
-            flat_azimuth[idx] = turned
-        else:
-            _rotate_into(x, y, angle)
-            azimuth += np.float32(angle)
-            _wrap_into(azimuth)
-            azimuth[~held] = 0.0
+        held = mask | (azimuth != 0)
+        _rotate_into(x, y, angle)
+        azimuth += np.float32(angle)
+        _wrap_into(azimuth)
+        azimuth[~held] = 0.0
+
+
+def _move_layer_points(sample: Sample, flip: bool, roll: int, width: int, angle: float) -> dict[str, np.ndarray]:
+    """The extra-layer point list mirrored and / or rotated, moved to its new pixels and re-sorted.
+
+    Columns move like the image's (reversed within the stored width, then
+    rolled); the list is sorted again by (layer, row, col).
+    """
+    points = sample[T.LAYERS_POINTS].copy()
+    if flip:
+        _negate_into(points[:, _Y])
+        _negate_into(points[:, _AZ])
+    if angle:
+        x, y = rotate_xy(points[:, _X], points[:, _Y], angle)
+        points[:, _X], points[:, _Y] = x, y
+        azimuth = points[:, _AZ] + np.float32(angle)
+        _wrap_into(azimuth)
+        points[:, _AZ] = azimuth
+    out = {name: sample[name] for name in T.LAYER_NAMES}
+    out[T.LAYERS_POINTS] = points
+    if not flip and roll == 0:
+        return out  # a crop's window moves: its pixels stay
+    col = out[T.LAYERS_COL].astype(np.int64)
+    if flip:
+        col = width - 1 - col
+    if roll:
+        col = (col + roll) % width
+    height = sample[T.MASK].shape[0]
+    order = np.argsort((out[T.LAYERS_LAYER].astype(np.int64) * height + out[T.LAYERS_ROW]) * width + col, kind="stable")
+    out[T.LAYERS_COL] = col.astype(np.int32)
+    return {name: value[order] for name, value in out.items()}
 
 
 def _move_boxes(params: np.ndarray, flip: bool, angle: float) -> np.ndarray:

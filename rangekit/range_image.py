@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -25,7 +26,9 @@ class RangeImage:
     layers (e.g. Waymo's ``no_label_zone``), ``layers`` the extra layers, each
     a RangeImage of the same shape (an assembly's second-closest, third-closest
     ... point per pixel; Waymo's second return), and ``stats`` counts (see
-    ``rangekit.assembly`` for an assembly's keys).
+    ``rangekit.assembly`` for an assembly's keys). :meth:`layer_points` gives
+    the extra layers as a point list (the form Samples and shards store);
+    :meth:`LayerPoints.images` turns such a list back into dense layers.
 
     Images assembled from a point cloud also carry one entry per input point:
     ``point_row`` / ``point_col`` (N,) int32, the pixel of the point in this
@@ -100,6 +103,23 @@ class RangeImage:
     def _all_layers(self, layers: bool) -> list["RangeImage"]:
         return [self, *self.layers] if layers else [self]
 
+    def layer_points(self) -> "LayerPoints":
+        """The extra layers' stored points as a list: layer by layer, row-major pixel order within a layer."""
+        parts = []
+        for k, layer in enumerate(self.layers, start=1):
+            row, col = np.nonzero(layer.mask)
+            parts.append((layer.tensor[:, row, col].T, row, col, np.full(row.size, k), layer.point_index[row, col]))
+        if not parts:
+            return LayerPoints.empty()
+        points, row, col, number, index = (np.concatenate(column) for column in zip(*parts))
+        return LayerPoints(
+            np.ascontiguousarray(points, dtype=np.float32),
+            row.astype(np.int32),
+            col.astype(np.int32),
+            number.astype(np.int32),
+            index.astype(np.int32),
+        )
+
     def unproject(self, layers: bool = True) -> np.ndarray:
         """(K, C) float32 channel rows of the stored points, channels ``CHANNELS``.
 
@@ -119,3 +139,49 @@ class RangeImage:
             f"RangeImage({self.height}x{self.width}, valid={int(self.mask.sum())}, "
             f"column_offset={self.column_offset}, full_width={self.full_width}, layers={len(self.layers)})"
         )
+
+
+class LayerPoints(NamedTuple):
+    """The points of a range image's extra layers as flat (K,) lists, one entry per stored point.
+
+    ``points`` (K, 8) float32 channel values in ``CHANNELS`` order (the
+    pixel's values in its layer); ``row``, ``col`` (K,) int32 its pixel;
+    ``layer`` (K,) int32 its layer number (1 = ``RangeImage.layers[0]``, as
+    ``RangeImage.point_layer`` counts); ``point_index`` (K,) int32 its source
+    point (-1 when the image did not come from a point cloud). Sorted by
+    (layer, row, col), at most one point per (layer, pixel).
+    """
+
+    points: np.ndarray
+    row: np.ndarray
+    col: np.ndarray
+    layer: np.ndarray
+    point_index: np.ndarray
+
+    @classmethod
+    def empty(cls) -> "LayerPoints":
+        none = np.zeros(0, dtype=np.int32)
+        return cls(np.zeros((0, len(CHANNELS)), dtype=np.float32), none, none.copy(), none.copy(), none.copy())
+
+    @property
+    def num_layers(self) -> int:
+        """Extra layers holding a point (the highest layer number)."""
+        return int(self.layer.max()) if self.layer.size else 0
+
+    def images(self, shape: tuple[int, int], count: int | None = None, column_offset: int = 0,
+               full_width: int | None = None) -> list[RangeImage]:
+        """The dense extra layers: ``count`` (default :attr:`num_layers`) RangeImages of ``shape`` (H, W).
+
+        Empty pixels hold 0 and point index -1, as in an assembled image.
+        """
+        count = self.num_layers if count is None else count
+        height, width = shape
+        tensor = np.zeros((count, len(CHANNELS), height, width), dtype=np.float32)
+        mask = np.zeros((count, height, width), dtype=bool)
+        point_index = np.full((count, height, width), -1, dtype=np.int32)
+        k = self.layer.astype(np.int64) - 1
+        tensor[k, :, self.row, self.col] = self.points
+        mask[k, self.row, self.col] = True
+        point_index[k, self.row, self.col] = self.point_index
+        return [RangeImage(tensor[i], mask[i], point_index[i], column_offset=column_offset, full_width=full_width)
+                for i in range(count)]

@@ -26,9 +26,13 @@ from .sample import Sample
 RANGE_IMAGE = "range_image"
 MASK = "mask"
 POINT_INDEX = "point_index"
-LAYERS_RANGE_IMAGE = "layers/range_image"
-LAYERS_MASK = "layers/mask"
+LAYERS_POINTS = "layers/points"
+LAYERS_ROW = "layers/row"
+LAYERS_COL = "layers/col"
+LAYERS_LAYER = "layers/layer"
 LAYERS_POINT_INDEX = "layers/point_index"
+LAYER_NAMES: tuple[str, ...] = (LAYERS_POINTS, LAYERS_ROW, LAYERS_COL, LAYERS_LAYER, LAYERS_POINT_INDEX)
+"""The extra layers as a point list: the fields of :class:`rangekit.range_image.LayerPoints`, in order."""
 FIELD_PREFIX = "field/"
 TARGET_CLASS = "target/class"
 TARGET_INSTANCE = "target/instance"
@@ -171,9 +175,7 @@ def build_sample(
         RANGE_IMAGE: range_image.tensor,
         MASK: range_image.mask,
         POINT_INDEX: range_image.point_index,
-        LAYERS_RANGE_IMAGE: _stack([ri.tensor for ri in range_image.layers], range_image.tensor, np.float32),
-        LAYERS_MASK: _stack([ri.mask for ri in range_image.layers], range_image.mask, bool),
-        LAYERS_POINT_INDEX: _stack([ri.point_index for ri in range_image.layers], range_image.point_index, np.int32),
+        **dict(zip(LAYER_NAMES, range_image.layer_points())),
         BOXES: box_params,
         BOX_CLASS: class_map.lookup(boxes.class_names),
     }
@@ -204,22 +206,6 @@ def _fov_edges(range_image: RangeImage) -> list[float] | None:
     return [float(wrap_angle(left)), float(wrap_angle(left - range_image.width * step))]
 
 
-def _stack(images: list[np.ndarray], like: np.ndarray, dtype) -> np.ndarray:
-    """The (L, ...) stack of ``images``: their common base array when they are its consecutive views."""
-    if not images:
-        return np.zeros((0, *like.shape), dtype=dtype)
-    base = images[0].base
-    if (
-        isinstance(base, np.ndarray)
-        and base.dtype == dtype
-        and base.shape == (len(images), *like.shape)
-        and base.flags.c_contiguous
-        and all(image.base is base and image.ctypes.data == base[i].ctypes.data for i, image in enumerate(images))
-    ):
-        return base
-    return np.stack(images).astype(dtype, copy=False)
-
-
 def _difficulty(boxes: Boxes, box_points: np.ndarray, dataset: str) -> np.ndarray:
     if dataset != "waymo":
         return boxes.difficulty.astype(np.int8)
@@ -231,7 +217,7 @@ def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int) -> dict[
     """All :data:`TARGET_NAMES` tensors from a Sample's image, mask, layers and box list.
 
     ``tensors`` needs ``range_image``, ``mask``, ``boxes`` and ``box_class``
-    (``layers/*`` optional, counted in ``box_points``). ``full_width`` is the
+    (``layers/points`` optional, counted in ``box_points``). ``full_width`` is the
     width of the full sweep: on a full 360 degree image (width ==
     full_width) column 0's left neighbour is the last column.
     """
@@ -261,10 +247,10 @@ def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int) -> dict[
     out[TARGET_BOX_RELATIVE] = relative.reshape(7, height, width)
 
     points = pixels.copy()
-    if LAYERS_MASK in tensors and len(params):
-        for layer_image, layer_mask in zip(tensors[LAYERS_RANGE_IMAGE], tensors[LAYERS_MASK]):
-            inside = point_owners(layer_image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1, layer_mask], params)
-            points += np.bincount(inside[inside >= 0], minlength=len(params)).astype(np.int32)
+    if LAYERS_POINTS in tensors and len(params):
+        layer_xyz = np.asarray(tensors[LAYERS_POINTS])[:, CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1].T
+        inside = point_owners(layer_xyz, params)
+        points += np.bincount(inside[inside >= 0], minlength=len(params)).astype(np.int32)
     out[BOX_PIXELS] = pixels
     out[BOX_POINTS] = points
     return out

@@ -161,6 +161,28 @@ def test_unproject_gives_back_every_point_bit_exactly(sim):
     assert len(main_only) == ri.stats["layer0"]
 
 
+def test_layer_points_list_every_extra_point_and_give_back_the_dense_layers(sim):
+    """The point-list form of the extra layers (what samples and shards store) loses nothing."""
+    spec, scan = sim
+    ri = assemble(scan.points, spec.intrinsics(), width=700)
+    listed = ri.layer_points()
+    assert listed.num_layers == len(ri.layers) >= 2
+    main = ri.stats["layer0"]
+    assert len(listed.points) == ri.stats["extra_layers"] == len(scan.points) - main
+    # the rows of unproject() after the main image's, bit for bit, in the same order
+    assert listed.points.dtype == np.float32 and listed.points.tobytes() == ri.unproject()[main:].tobytes()
+    assert np.array_equal(listed.point_index, ri.unproject_index()[main:])
+    i = listed.point_index
+    assert np.array_equal(listed.row, ri.point_row[i]) and np.array_equal(listed.col, ri.point_col[i])
+    assert np.array_equal(listed.layer, ri.point_layer[i])
+    key = (listed.layer.astype(np.int64) * ri.height + listed.row) * ri.width + listed.col
+    assert np.all(np.diff(key) > 0)  # sorted by (layer, row, col), one point per layer and pixel
+    for dense, layer in zip(listed.images(ri.shape), ri.layers, strict=True):
+        assert np.array_equal(dense.tensor, layer.tensor) and np.array_equal(dense.mask, layer.mask)
+        assert np.array_equal(dense.point_index, layer.point_index)
+    assert len(assemble(scan.points, spec.intrinsics(), width=2048).layer_points().points) == 0
+
+
 def test_fov_front90_is_the_front_columns_of_the_full_image(sim):
     spec, scan = sim
     full = assemble(scan.points, spec.intrinsics(), width=2048)

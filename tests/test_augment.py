@@ -16,14 +16,15 @@ from rangekit import augment as A
 from rangekit.assembly import assemble
 from rangekit.sample import Sample
 from rangekit.synth import Scene, simulate
-from rangekit.targets import build_sample, compute_targets
+from rangekit.range_image import LayerPoints
+from rangekit.targets import LAYER_NAMES, build_sample, compute_targets
 
 from test_assembly import symmetric_spec
 
 WIDTH = 2048
 # Rotation-invariant or rotated float values are recomputed by the reference from
 # float32 coordinates: they agree to float32 rounding, not bit for bit.
-FLOAT_TOLERANCE = {"range_image": 2e-5, "layers/range_image": 2e-5, "boxes": 1e-5, "target/box": 1e-5, "target/box_relative": 1e-5}
+FLOAT_TOLERANCE = {"range_image": 2e-5, "layers/points": 2e-5, "boxes": 1e-5, "target/box": 1e-5, "target/box_relative": 1e-5}
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +50,8 @@ def assert_samples_equal(got: Sample, want: Sample, exact_floats: bool) -> None:
             # x, y, z come from the same rotation of the same float32 values: bit-exact.
             if name == "range_image":
                 assert np.array_equal(got[name][5:8], value[5:8])
+            if name == "layers/points":
+                assert np.array_equal(got[name][:, 5:8], value[:, 5:8])
         else:
             assert np.array_equal(got[name], value), name
     for key in ("column_offset", "full_width", "width"):
@@ -93,11 +96,11 @@ def test_flip_equals_assembling_the_mirrored_scan(scene, fov):
 def test_flip_is_exact_and_an_involution(scene):
     spec, scan, boxes = scene
     sample = make_sample(spec, scan.points, boxes, width=512)  # four shots a column: extra layers too
-    assert sample["layers/mask"].shape[0] >= 1
+    assert sample["layers/layer"].max() >= 2  # several extra layers
     flipped = A.flip(sample)
     reference = make_sample(spec, A.mirror_points(scan.points), mirrored(boxes), width=512)
     # A mirror only negates: the image floats agree bit for bit.
-    for name in ("range_image", "layers/range_image", "mask", "point_index", "layers/point_index", "target/left_same"):
+    for name in ("range_image", "mask", "point_index", *LAYER_NAMES, "target/left_same"):
         assert np.array_equal(flipped[name], reference[name]), name
     twice = A.flip(flipped)
     for name, value in sample.tensors.items():
@@ -126,11 +129,16 @@ def test_shift_rolls_a_full_sweep_with_wrap_around(scene):
     sample = make_sample(spec, scan.points, boxes, width=512)
     shifted = A.shift(sample, 10)
     assert np.array_equal(shifted["point_index"], np.roll(sample["point_index"], 10, axis=1))
-    assert np.array_equal(shifted["layers/mask"], np.roll(sample["layers/mask"], 10, axis=2))
+    dense, shifted_dense = (LayerPoints(*(s[name] for name in LAYER_NAMES)).images((64, 512)) for s in (sample, shifted))
+    assert len(dense) == len(shifted_dense) >= 2
+    for before, after in zip(dense, shifted_dense):
+        assert np.array_equal(after.mask, np.roll(before.mask, 10, axis=1))
+        assert np.array_equal(after.point_index, np.roll(before.point_index, 10, axis=1))
     back = A.shift(shifted, -10)
-    for name in ("mask", "point_index", "target/instance", "target/left_same", "layers/point_index"):
+    for name in ("mask", "point_index", "target/instance", "target/left_same", "layers/point_index", "layers/col"):
         assert np.array_equal(back[name], sample[name]), name
     np.testing.assert_allclose(back["range_image"], sample["range_image"], atol=2e-5)
+    np.testing.assert_allclose(back["layers/points"], sample["layers/points"], atol=2e-5)
     assert back.meta["augment"] == [{"shift": 10}, {"shift": 502}]
 
 
@@ -189,18 +197,23 @@ def test_one_pass_transform_equals_flip_then_shift(scene, fov):
     assert_targets_recompute(once)
 
 
+def stored_as_half(name: str, value: np.ndarray) -> bool:
+    """What ``--dtype float16`` shards store as float16: per-pixel float images and the layers' point values."""
+    return value.dtype == np.float32 and (value.ndim >= 3 or name == "layers/points")
+
+
 def test_float16_samples_keep_their_dtypes(scene):
     """Shards may store per-pixel floats as float16; augmenting such a sample keeps float16 and agrees."""
     spec, scan, boxes = scene
     sample = make_sample(spec, scan.points, boxes, width=512)
     half = Sample(
-        {k: v.astype(np.float16) if v.dtype == np.float32 and v.ndim >= 3 else v for k, v in sample.tensors.items()},
+        {k: v.astype(np.float16) if stored_as_half(k, v) else v for k, v in sample.tensors.items()},
         sample.meta,
     )
     for augmented, reference in ((A.flip(half), A.flip(sample)), (A.shift(half, 37), A.shift(sample, 37))):
         for name, value in reference.tensors.items():
             assert augmented[name].dtype == half[name].dtype, name
-            if value.dtype == np.float32 and value.ndim >= 3:
+            if stored_as_half(name, value):
                 np.testing.assert_allclose(augmented[name], value, rtol=2e-3, atol=2e-2, err_msg=name)
             else:
                 assert np.array_equal(augmented[name], value), name

@@ -22,7 +22,7 @@ from rangekit.errors import ConfigError, InputError
 from rangekit.io.kitti import KittiDataset
 from rangekit.sensor import LaserIntrinsics
 from rangekit.shards import Manifest, ShardDataset, ShardReader, sha256_file
-from rangekit.targets import build_sample
+from rangekit.targets import LAYER_NAMES, build_sample
 
 from conftest import FIXTURES, REPO
 
@@ -85,7 +85,7 @@ def test_shards_hold_the_pipeline_output_of_each_frame(tmp_path, fixture_root):
         stats = result.manifest.frames[i].stats
         assert stats["input"] == os.path.getsize(ds_in.velodyne_path(i)) // 16  # every point of the file counted
         assert stats["layer0"] == int(want["mask"].sum())
-        assert stats["extra_layers"] == int(want["layers/mask"].sum())
+        assert stats["extra_layers"] == len(want["layers/points"])
         assert sum(v for k, v in stats.items() if k.startswith("boxes/")) == len(frame.boxes)
     m = Manifest.load(out)
     assert m.sensor["intrinsics"] == LaserIntrinsics.from_json(INTRINSICS).to_dict()
@@ -221,7 +221,8 @@ def test_float16_storage(tmp_path, reference):
     root, ref_out, _ = reference
     convert(config(root, dtype="float16", limit=2), tmp_path / "h", RunOptions(workers=1))
     half, full = ShardDataset(tmp_path / "h")[1], ShardDataset(ref_out)[1]
-    assert half["range_image"].dtype == np.float16 and half["layers/range_image"].dtype == np.float16
+    assert half["range_image"].dtype == np.float16 and half["layers/points"].dtype == np.float16
+    np.testing.assert_array_equal(half["layers/points"], full["layers/points"].astype(np.float16))
     np.testing.assert_array_equal(half["range_image"], full["range_image"].astype(np.float16))
     for name in ("mask", "point_index", "target/class", "target/instance", "boxes", "box_class"):
         assert half[name].dtype == full[name].dtype
@@ -258,10 +259,11 @@ def test_waymo_segment_shards_hold_the_official_points(tmp_path, waymo_dir):
     channels = [0, 1, 2, 5, 6, 7]  # range, intensity, elongation, x, y, z: the reference's columns
     for f in range(2):
         item = ds[f]
-        for image, mask, ret in ((item["range_image"], item["mask"], 1),
-                                 (item["layers/range_image"][0], item["layers/mask"][0], 2)):
-            points = np.stack([image[c][mask] for c in channels], axis=1)
-            np.testing.assert_array_equal(points, reference[f"frame{f}_laser1_return{ret}"])
+        points = np.stack([item["range_image"][c][item["mask"]] for c in channels], axis=1)
+        np.testing.assert_array_equal(points, reference[f"frame{f}_laser1_return1"])
+        # return 2: the extra layer's point list, row-major like the reference
+        assert np.all(item["layers/layer"] == 1)
+        np.testing.assert_array_equal(item["layers/points"][:, channels], reference[f"frame{f}_laser1_return2"])
         stats = ds.manifest.frames[f].stats
         assert stats["layer0"] == len(reference[f"frame{f}_laser1_return1"])
         assert stats["extra_layers"] == len(reference[f"frame{f}_laser1_return2"])
@@ -279,8 +281,13 @@ def test_waymo_segment_shards_hold_the_official_points(tmp_path, waymo_dir):
     assert item["range_image"].shape == (8, 64, round(2650 / 4))
     # column c looks along azimuth pi - (c + 0.5) 2 pi / W: +45 degrees is the boundary before column 993.75 -> 994
     full = ds[0]
-    for name in ("range_image", "mask", "target/class", "layers/range_image"):
+    for name in ("range_image", "mask", "target/class"):
         np.testing.assert_array_equal(item[name], full[name][..., 994 : 994 + 662], err_msg=name)
+    inside = (full["layers/col"] >= 994) & (full["layers/col"] < 994 + 662)
+    assert 0 < inside.sum() < len(inside)
+    np.testing.assert_array_equal(item["layers/col"], full["layers/col"][inside] - 994)
+    for name in ("layers/points", "layers/row", "layers/layer", "layers/point_index"):
+        np.testing.assert_array_equal(item[name], full[name][inside], err_msg=name)
     assert item["meta"]["column_offset"] == 994 and item["meta"]["full_width"] == 2650
     assert front.manifest.frames[0].stats["outside_crop"] > 0
 
@@ -311,7 +318,7 @@ def test_real_kitti_with_estimated_intrinsics(tmp_path, kitti_root):
         frame = ds_in[i]
         want = build_sample(assemble(frame.points, intrinsics, width=2048, fov="full"), frame.boxes, None,
                             {"frame_id": frame.frame_id, "dataset": "kitti"})
-        for name in ("range_image", "mask", "point_index", "layers/range_image", "target/class", "boxes"):
+        for name in ("range_image", "mask", "point_index", *LAYER_NAMES, "target/class", "boxes"):
             np.testing.assert_array_equal(ds[i][name], want[name], err_msg=name)
         stats = m.frames[i].stats
         assert stats["input"] == len(frame.points) == os.path.getsize(ds_in.velodyne_path(i)) // 16

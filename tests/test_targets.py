@@ -156,7 +156,7 @@ def test_pixel_counts_and_box_targets(sim):
     assert np.array_equal(sample["target/n_points"], np.where(inst >= 0, per_box[np.maximum(inst, 0)], 0))
     assert sample["target/num_valid"][0] == sample["mask"].sum()
     # Every point of the image (all layers) in a box, counted per box.
-    layers_xyz = np.moveaxis(sample["layers/range_image"][:, 5:8], 1, -1)[sample["layers/mask"]]
+    layers_xyz = sample["layers/points"][:, 5:8]
     xyz, _ = pixel_points(sample)
     owners = points_in_boxes(np.concatenate([xyz, layers_xyz]), sample["boxes"])
     assert len(layers_xyz) > 0

@@ -57,7 +57,9 @@ def test_sample_targets_come_from_the_labels(segment_path):
     sample = dataset.sample(0)
     image = frame.range_images[("TOP", 1)]
     assert np.array_equal(sample["range_image"], image.tensor)
-    assert sample["layers/range_image"].shape == (1, len(CHANNELS), *image.shape)  # return 2 as the layer
+    second = frame.range_images[("TOP", 2)]  # return 2 as the layer, listed point by point
+    assert np.all(sample["layers/layer"] == 1) and len(sample["layers/points"]) == second.mask.sum() > 0
+    assert np.array_equal(sample["layers/points"], second.tensor[:, second.mask].T)
     assert sample.meta["dataset"] == "waymo" and sample.meta["frame_id"] == frame.frame_id
     # classes: Vehicle 1, Pedestrian 2, Cyclist 3, Sign 4
     assert np.array_equal(sample["box_class"], WAYMO_CLASS_MAP.lookup(frame.boxes.class_names))

@@ -22,25 +22,29 @@ def _contiguous(array: np.ndarray) -> np.ndarray:
     return array if array.flags.c_contiguous else np.array(array, order="C")
 
 
-def is_per_pixel(array: np.ndarray, image_shape: tuple[int, int] | None) -> bool:
-    """True when ``array``'s last two axes are the (H, W) of the frame's image."""
-    return image_shape is not None and array.ndim >= 2 and tuple(array.shape[-2:]) == tuple(image_shape)
+POINT_LIST_PREFIX = "layers/"
+"""Tensors under this prefix are per-point lists (the extra layers), never per-pixel images."""
+HALF_PRECISION_LISTS = ("layers/points",)
+"""Per-point float lists that ``dtype="float16"`` stores as float16, like the per-pixel floats."""
+
+
+def is_per_pixel(name: str, array: np.ndarray, image_shape: tuple[int, int] | None) -> bool:
+    """True when tensor ``name``'s last two axes are the (H, W) of the frame's image."""
+    return (image_shape is not None and array.ndim >= 2 and tuple(array.shape[-2:]) == tuple(image_shape)
+            and not name.startswith(POINT_LIST_PREFIX))
 
 
 def image_shape_of(sample: Sample) -> tuple[int, int] | None:
     """(H, W) of the sample's image, taken from its ``mask`` tensor (or None without one)."""
-    for name in ("mask", "layers/mask"):
-        if name in sample.tensors:
-            return tuple(sample.tensors[name].shape[-2:])
-    return None
+    return tuple(sample.tensors["mask"].shape[-2:]) if "mask" in sample.tensors else None
 
 
 def cast_for_storage(sample: Sample, dtype: str) -> dict[str, np.ndarray]:
     """The tensors to store, C-contiguous; ``dtype="float16"`` casts per-pixel float32 tensors.
 
     Per-pixel float32 tensors (last two axes = the image's H, W: the channels,
-    extra-layer channels, float targets) become float16. Integer and bool
-    tensors and every non-image tensor (the box list) keep their dtype.
+    float targets) and the extra layers' channel values (``layers/points``)
+    become float16. Integer and bool tensors and the box list keep their dtype.
     """
     if dtype not in STORE_DTYPES:
         raise ValueError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
@@ -48,7 +52,7 @@ def cast_for_storage(sample: Sample, dtype: str) -> dict[str, np.ndarray]:
     out = {}
     for name, array in sample.tensors.items():
         array = np.asarray(array)
-        if dtype == "float16" and array.dtype == np.float32 and is_per_pixel(array, shape):
+        if dtype == "float16" and array.dtype == np.float32 and (is_per_pixel(name, array, shape) or name in HALF_PRECISION_LISTS):
             array = array.astype(np.float16)
         out[name] = _contiguous(array)
     return out

@@ -18,7 +18,7 @@ from ..errors import InputError
 
 MANIFEST_NAME = "manifest.json"
 FORMAT_NAME = "rangekit-shards"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass

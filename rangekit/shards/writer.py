@@ -29,22 +29,17 @@ SHARD_METADATA = "rangekit.shard"
 PARTIAL_SUFFIX = ".partial"
 
 
-VARYING_PREFIXES = ("layers/",)
-"""Per-pixel tensors whose leading axis (the number of extra layers) varies per frame."""
-
-
 def tensor_spec(tensors: dict[str, np.ndarray], image_shape: tuple[int, int] | None) -> dict[str, dict]:
     """Name -> {dtype, shape} for a frame; ``None`` marks an axis that varies between frames.
 
-    Varying: the leading axis of non-image tensors (box lists) and of the
-    extra-layer stacks (``layers/*``).
+    Varying: the leading axis of every tensor that is not a per-pixel image
+    (box lists, the extra layers' point lists).
     """
     spec = {}
     for name in sorted(tensors):
         array = tensors[name]
         shape: list[int | None] = list(array.shape)
-        per_pixel = is_per_pixel(array, image_shape)
-        if array.ndim and (not per_pixel or (name.startswith(VARYING_PREFIXES) and array.ndim > 2)):
+        if array.ndim and not is_per_pixel(name, array, image_shape):
             shape[0] = None
         spec[name] = {"dtype": str(array.dtype), "shape": shape}
     return spec

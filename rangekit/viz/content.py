@@ -7,9 +7,10 @@ import numpy as np
 
 from ..conventions import CHANNEL_INDEX
 from ..errors import InputError
-from ..range_image import RangeImage
+from ..range_image import LayerPoints, RangeImage
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
+from ..targets import LAYER_NAMES
 
 
 @dataclass
@@ -95,8 +96,8 @@ def content_from_sample(
     The 3D points are every stored point: the main image's, then each extra layer's.
 
     Expects the names of ``docs/targets.md``: ``range_image`` (8, H, W),
-    ``mask``, ``point_index``, ``layers/range_image`` (K, 8, H, W) with
-    ``layers/mask`` (K, H, W), ``target/class``, ``target/instance``, further
+    ``mask``, ``point_index``, the extra layers' point list ``layers/*``
+    (shown as dense per-layer images), ``target/class``, ``target/instance``, further
     ``target/*``, ``boxes`` (M, 7) and ``box_class`` (M,) class ids.
     ``class_names`` (training id -> name) defaults to the sample's own
     ``meta["class_map"]``.
@@ -116,8 +117,10 @@ def content_from_sample(
     if len(box_ids) != len(boxes):
         raise InputError(f"{len(boxes)} boxes but {len(box_ids)} box_class entries", record=sample.meta.get("frame_id"))
     layers = []
-    if "layers/range_image" in t and "layers/mask" in t:
-        layers = [(np.asarray(a, np.float32), np.asarray(m).astype(bool)) for a, m in zip(t["layers/range_image"], t["layers/mask"])]
+    if all(name in t for name in LAYER_NAMES):
+        listed = LayerPoints(*(np.asarray(t[name]) for name in LAYER_NAMES))
+        listed = listed._replace(points=listed.points.astype(np.float32))
+        layers = [(layer.tensor, layer.mask) for layer in listed.images(mask.shape)]
     targets = {}
     if with_targets:
         targets = {
