@@ -71,6 +71,10 @@ def test_threads_do_not_change_the_output(decoded, waymo_dir):
         assert np.array_equal(image.tensor, again.range_images[key].tensor), key
         assert np.array_equal(image.point_index, again.range_images[key].point_index), key
     assert np.array_equal(frames[1].points, again.points)
+    top_only = WaymoSegment(waymo_dir / "segment.tfrecord", lasers=("TOP",), workers=2)  # pose job beside the TOP job
+    assert top_only.workers == 2
+    for ret in (1, 2):
+        assert np.array_equal(top_only[1].range_images[("TOP", ret)].tensor, again.range_images[("TOP", ret)].tensor)
 
 
 def test_image_layout_and_masks(decoded):

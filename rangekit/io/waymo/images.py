@@ -7,7 +7,7 @@ pose), check their shapes, and turn them into points with ``geometry``.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -21,6 +21,13 @@ def inflate_laser(
     record: FrameRecord, name: str, returns: Sequence[int]
 ) -> tuple[dict[int, np.ndarray], "PixelPoses | None"]:
     """Inflate and shape-check one laser's range images [H, W, 4] (and the TOP pixel pose)."""
+    images = inflate_returns(record, name, returns)
+    pixel_pose = top_pixel_poses(record) if name == "TOP" else None
+    return images, _matching_pose(pixel_pose, images)
+
+
+def inflate_returns(record: FrameRecord, name: str, returns: Sequence[int]) -> dict[int, np.ndarray]:
+    """Inflate and shape-check one laser's range images [H, W, 4], by return."""
     if name not in record.lasers:
         raise FrameDecodeError(f"frame has no {name} laser (has: {', '.join(record.lasers)})")
     if name not in record.calibrations:
@@ -41,32 +48,54 @@ def inflate_laser(
         if first is not None and image.shape != first.shape:
             raise FrameDecodeError(f"{name} return {ret} range image is {image.shape[:2]}, return 1 is {first.shape[:2]}")
         images[ret] = image
-    pixel_pose = None
-    if name == "TOP" and images:
-        if laser.pixel_pose is None:
-            raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
-        pose = inflate_matrix(laser.pixel_pose, 6, "TOP range image pose")
+    return images
+
+
+def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
+    """Inflate the TOP lidar's per-pixel poses, with their per-column rotations; None without a TOP laser."""
+    laser = record.lasers.get("TOP")
+    if laser is None:
+        return None  # inflate_returns says so
+    if laser.pixel_pose is None:
+        raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
+    poses = PixelPoses(inflate_matrix(laser.pixel_pose, 6, "TOP range image pose"))
+    if poses.per_column:
+        poses.grid()
+    return poses
+
+
+def _matching_pose(pixel_pose: "PixelPoses | None", images: dict[int, np.ndarray]) -> "PixelPoses | None":
+    if pixel_pose is not None:
         shape = next(iter(images.values())).shape
-        if pose.shape[:2] != shape[:2]:
-            raise FrameDecodeError(f"TOP pixel pose is {pose.shape[:2]}, its range image is {shape[:2]}")
-        pixel_pose = PixelPoses(pose)
-    return images, pixel_pose
+        if pixel_pose.image.shape[:2] != shape[:2]:
+            raise FrameDecodeError(f"TOP pixel pose is {pixel_pose.image.shape[:2]}, its range image is {shape[:2]}")
+    return pixel_pose
 
 
 def laser_range_images(
-    record: FrameRecord, name: str, returns: Sequence[int], world_to_vehicle: np.ndarray | None
+    record: FrameRecord,
+    name: str,
+    returns: Sequence[int],
+    world_to_vehicle: np.ndarray | None,
+    pixel_pose: "Callable[[], PixelPoses | None] | None" = None,
 ) -> dict[tuple[str, int], RangeImage]:
     """Decode one laser of ``record``: {(name, return): RangeImage}.
 
+    ``pixel_pose`` (TOP): a function giving ``top_pixel_poses(record)``, e.g.
+    the ``result`` of a job inflating them alongside; by default they are
+    inflated here, after the range images.
     The returns' tensors are views of one (returns, 8, H, W) block: one large
     allocation gets huge pages, many fewer page faults than one per return.
     """
-    images, pixel_pose = inflate_laser(record, name, returns)
+    images = inflate_returns(record, name, returns)
+    poses = None
+    if name == "TOP":
+        poses = _matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), images)
     calibration = record.calibrations[name]
     shape = next(iter(images.values())).shape[:2]
     block = np.zeros((len(images), len(CHANNELS), *shape), dtype=np.float32)
     return {
-        (name, ret): build_range_image(image, calibration, pixel_pose, world_to_vehicle, tensor=tensor)
+        (name, ret): build_range_image(image, calibration, poses, world_to_vehicle, tensor=tensor)
         for (ret, image), tensor in zip(images.items(), block)
     }
 

@@ -24,7 +24,7 @@ from .frame import (
     label_difficulty,
     parse_frame,
 )
-from .images import inflate_laser, laser_range_images
+from .images import inflate_laser, laser_range_images, top_pixel_poses
 from .tfrecord import TFRecordFile
 
 RETURNS: tuple[int, int] = (1, 2)
@@ -175,7 +175,8 @@ class WaymoSegment:
         # TOP first: it is the largest job, so it starts while the others queue.
         self.lasers = tuple(sorted(dict.fromkeys(lasers), key=lambda name: LASER_IDS[name]))
         self.returns = tuple(sorted(set(returns)))
-        self.workers = max(1, min(len(self.lasers), workers if workers is not None else (os.cpu_count() or 1)))
+        jobs = len(self.lasers) + ("TOP" in self.lasers)  # one per laser, and the TOP pixel poses
+        self.workers = max(1, min(jobs, workers if workers is not None else (os.cpu_count() or 1)))
         self.records = TFRecordFile(self.path, stop_at_bad_framing=skip_bad)
         self.skipped: list[tuple[int, str]] = []
         self._good: list[int] | None = None
@@ -227,13 +228,17 @@ class WaymoSegment:
                 parts = [laser_range_images(parsed, name, self.returns, world_to_vehicle) for name in self.lasers]
                 boxes = frame_boxes(parsed.labels)
             else:
+                # The TOP pixel poses inflate alongside the TOP range images (submitted first, so started
+                # before the TOP job waits for them).
+                poses = pool.submit(top_pixel_poses, parsed) if "TOP" in self.lasers else None
                 futures = [
-                    pool.submit(laser_range_images, parsed, name, self.returns, world_to_vehicle) for name in self.lasers
+                    pool.submit(laser_range_images, parsed, name, self.returns, world_to_vehicle, poses and poses.result)
+                    for name in self.lasers
                 ]
                 try:
                     boxes = frame_boxes(parsed.labels)  # meanwhile, in this thread
                 finally:
-                    wait(futures)  # no job may still read the payload once this returns
+                    wait(futures + ([poses] if poses else []))  # no job may still read the payload once this returns
                 parts = [future.result() for future in futures]
         except (FrameDecodeError, np.linalg.LinAlgError) as exc:
             raise self._error(record, exc) from None
