@@ -25,7 +25,7 @@ from rangekit.shards import (
     collate,
     sha256_file,
 )
-from rangekit.shards.codec import decode_sample, encode_tensors
+from rangekit.shards.codec import blob_header, decode_sample, encode_tensors
 from rangekit.shards.writer import TOPIC
 
 H, W = 16, 128
@@ -323,3 +323,26 @@ def test_torch_dataloader(tmp_path, samples):
     streamed = DataLoader(ds.stream().as_torch(), batch_size=None, num_workers=2)
     assert sorted(int(item["meta"]["index"]) for item in streamed) == list(range(5))
     assert torch.is_tensor(next(iter(DataLoader(ds, batch_size=None)))["range_image"])
+
+
+def test_box_targets_are_stored_foreground_only_and_read_back_dense(tmp_path, samples):
+    rng = np.random.default_rng(3)
+    sample = samples[0].copy()
+    instance = np.where(rng.random((H, W)) < 0.05, rng.integers(0, 3, (H, W)), -1).astype(np.int32)
+    box = np.where(instance >= 0, rng.normal(0, 1, (7, H, W)), 0).astype(np.float32)
+    sample.tensors.update({"target/instance": instance, "target/box": box, "target/box_relative": 2 * box})
+    write_shard(tmp_path / "b.mcap", [sample])
+    reader = ShardReader(tmp_path / "b.mcap")
+    header = blob_header(reader.read_blob(0))
+    foreground = int((instance >= 0).sum())
+    assert 0 < foreground < H * W // 10
+    assert "target/box" not in header and header["foreground/target/box"]["shape"] == [foreground, 7]
+    assert header["foreground/target/box_relative"]["shape"] == [foreground, 7]
+    assert reader.tensors["foreground/target/box"]["shape"] == [None, 7]
+    back = reader[0]
+    assert_same(back, sample)
+    assert back["target/box"].flags.writeable and back["target/box"].flags.c_contiguous
+    sample.tensors["target/box"] = box + (instance < 0)  # non-zero where no box is: not storable foreground-only
+    with pytest.raises(ValueError, match="non-zero on pixels without a box"):
+        write_shard(tmp_path / "c.mcap", [sample])
+    assert not (tmp_path / "c.mcap").exists()

@@ -3,6 +3,12 @@
 A blob holds the sample's tensors by name and, in the safetensors header's
 ``__metadata__``, the sample's ``meta`` as canonical JSON (sorted keys) under
 ``"meta"``. Nothing needs pickle; any safetensors reader can open it.
+
+The per-pixel box targets (``target/box``, ``target/box_relative``) are 0 on
+every pixel outside a box (~95% of a KITTI image), so a blob stores only
+their foreground pixels: ``foreground/target/box`` (F, 7), the values of the
+F pixels with ``target/instance >= 0`` in row-major order. Decoding expands
+them back to the dense (7, H, W) tensors.
 """
 from __future__ import annotations
 
@@ -24,8 +30,12 @@ def _contiguous(array: np.ndarray) -> np.ndarray:
 
 POINT_LIST_PREFIX = "layers/"
 """Tensors under this prefix are per-point lists (the extra layers), never per-pixel images."""
-HALF_PRECISION_LISTS = ("layers/points",)
-"""Per-point float lists that ``dtype="float16"`` stores as float16, like the per-pixel floats."""
+FOREGROUND_PREFIX = "foreground/"
+FOREGROUND_TARGETS = ("target/box", "target/box_relative")
+"""(C, H, W) targets that are 0 off the boxes' pixels: stored as ``foreground/<name>`` (F, C)."""
+INSTANCE = "target/instance"
+HALF_PRECISION_LISTS = ("layers/points", *(FOREGROUND_PREFIX + name for name in FOREGROUND_TARGETS))
+"""Float lists that ``dtype="float16"`` stores as float16, like the per-pixel floats they stand for."""
 
 
 def is_per_pixel(name: str, array: np.ndarray, image_shape: tuple[int, int] | None) -> bool:
@@ -39,18 +49,65 @@ def image_shape_of(sample: Sample) -> tuple[int, int] | None:
     return tuple(sample.tensors["mask"].shape[-2:]) if "mask" in sample.tensors else None
 
 
+def _foreground(instance: np.ndarray) -> np.ndarray:
+    """Row-major flat indices of the pixels that belong to a box."""
+    return np.flatnonzero(instance.reshape(-1) >= 0)
+
+
+def pack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``tensors`` with each :data:`FOREGROUND_TARGETS` tensor as its (F, C) foreground values.
+
+    Needs ``target/instance`` (without it nothing changes). Raises
+    ``ValueError`` when a box target is non-zero off the foreground, where
+    the stored form could not give it back.
+    """
+    names = [name for name in FOREGROUND_TARGETS if name in tensors]
+    if INSTANCE not in tensors or not names:
+        return tensors
+    foreground = _foreground(np.asarray(tensors[INSTANCE]))
+    out = dict(tensors)
+    for name in names:
+        dense = np.asarray(out.pop(name))
+        flat = dense.reshape(dense.shape[0], -1)
+        values = np.ascontiguousarray(flat[:, foreground].T)
+        if np.count_nonzero(flat) != np.count_nonzero(values):
+            raise ValueError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
+                             "it cannot be stored foreground-only")
+        out[FOREGROUND_PREFIX + name] = values
+    return out
+
+
+def unpack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The inverse of :func:`pack_foreground`: dense (C, H, W) targets, 0 off the foreground."""
+    packed = [name for name in tensors if name.startswith(FOREGROUND_PREFIX)]
+    if not packed:
+        return tensors
+    instance = tensors[INSTANCE]
+    foreground = _foreground(instance)
+    out = {}
+    for name, values in tensors.items():
+        if name in packed:
+            dense = np.zeros((values.shape[1], instance.size), dtype=values.dtype)
+            dense[:, foreground] = values.T
+            out[name.removeprefix(FOREGROUND_PREFIX)] = dense.reshape(values.shape[1], *instance.shape)
+        else:
+            out[name] = values
+    return out
+
+
 def cast_for_storage(sample: Sample, dtype: str) -> dict[str, np.ndarray]:
-    """The tensors to store, C-contiguous; ``dtype="float16"`` casts per-pixel float32 tensors.
+    """The tensors to store, C-contiguous and box targets foreground-only; ``dtype="float16"`` casts floats.
 
     Per-pixel float32 tensors (last two axes = the image's H, W: the channels,
-    float targets) and the extra layers' channel values (``layers/points``)
-    become float16. Integer and bool tensors and the box list keep their dtype.
+    float targets), the extra layers' channel values (``layers/points``) and
+    the foreground box targets become float16. Integer and bool tensors and
+    the box list keep their dtype.
     """
     if dtype not in STORE_DTYPES:
         raise ValueError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
     shape = image_shape_of(sample)
     out = {}
-    for name, array in sample.tensors.items():
+    for name, array in pack_foreground(sample.tensors).items():
         array = np.asarray(array)
         if dtype == "float16" and array.dtype == np.float32 and (is_per_pixel(name, array, shape) or name in HALF_PRECISION_LISTS):
             array = array.astype(np.float16)
@@ -120,7 +177,8 @@ _DTYPES = {"BOOL": "|b1", "U8": "|u1", "I8": "|i1", "U16": "<u2", "I16": "<i2", 
 def decode_sample(blob: bytes | memoryview, where: str = "<blob>") -> Sample:
     """Parse a blob written by :func:`encode_sample` back into a :class:`Sample`.
 
-    The arrays are views of ``blob`` (writable when ``blob`` is), not copies.
+    The arrays are views of ``blob`` (writable when ``blob`` is), not copies,
+    except the box targets, expanded from their foreground values.
     """
     try:
         header = blob_header(blob)
@@ -139,4 +197,4 @@ def decode_sample(blob: bytes | memoryview, where: str = "<blob>") -> Sample:
     except (ValueError, KeyError, TypeError, struct.error, json.JSONDecodeError) as exc:
         raise InputError(f"not a safetensors frame blob: {exc}", where) from None
     meta = json.loads(header.get("__metadata__", {}).get("meta", "{}"))
-    return Sample(tensors, meta)
+    return Sample(unpack_foreground(tensors), meta)
