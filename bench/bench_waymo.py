@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -22,8 +23,10 @@ from pathlib import Path
 
 from isal import isal_zlib
 
-from rangekit.io.waymo import WaymoSegment
-from rangekit.io.waymo.frame import parse_frame
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # measure this checkout, not an installed copy
+import rangekit  # noqa: E402
+from rangekit.io.waymo import WaymoSegment  # noqa: E402
+from rangekit.io.waymo.frame import parse_frame  # noqa: E402
 
 OFFICIAL_MS_RETURN1 = 680.0
 OFFICIAL_ZLIB_FLOOR_MS = 66.0  # the zlib floor measured alongside that figure (issue 5)
@@ -57,6 +60,7 @@ def main() -> None:
 
     segment = WaymoSegment(args.segment)
     serial = WaymoSegment(args.segment, workers=1)
+    top = WaymoSegment(args.segment, lasers=("TOP",))  # what a TOP-lidar conversion decodes
     frames = len(segment)
     blobs = [payloads(segment, r) for r in range(frames)]
     size = sum(len(b) for frame in blobs for b in frame) / frames
@@ -74,7 +78,7 @@ def main() -> None:
     def inflate_isal_threads(record: int) -> None:
         list(pool.map(isal_zlib.decompress, blobs[record]))
 
-    segment.decode(0), serial.decode(0)  # warm-up: page cache, imports, threads
+    segment.decode(0), serial.decode(0), top.decode(0)  # warm-up: page cache, imports, threads
     # Interleave the measurements so that load from other processes hits all alike.
     runs = {
         "rangekit": segment.decode,
@@ -82,6 +86,7 @@ def main() -> None:
         "isal": inflate_isal,
         "zlib": inflate_zlib,
         "isal_threads": inflate_isal_threads,
+        "top": top.decode,
     }
     serial_cpu = ("rangekit_serial", "isal", "zlib")  # one thread: its CPU time is less disturbed by other load
     results: dict[str, list[float]] = {name: [] for name in [*runs, *(f"{n}_cpu" for n in serial_cpu)]}
@@ -93,6 +98,7 @@ def main() -> None:
     ms = {name: min(values) for name, values in results.items()}
     pool.shutdown()
 
+    print(f"rangekit: {Path(rangekit.__file__).parent}")
     print(f"segment: {args.segment} ({frames} frames, {size / 1e6:.2f} MB compressed range images per frame)")
     print(f"best of {args.repeat}; decoding threads: {segment.workers} (os.cpu_count() = {os.cpu_count()})")
     print(f"rangekit full frame (5 lasers x 2 returns + TOP pose): {ms['rangekit']:7.1f} ms/frame")
@@ -100,6 +106,7 @@ def main() -> None:
     print(f"floor, inflate only with isal (one thread):           {ms['isal']:7.1f} ms/frame")
     print(f"floor, inflate only with zlib (one thread):           {ms['zlib']:7.1f} ms/frame")
     print(f"floor, inflate only with isal on {segment.workers} threads:            {ms['isal_threads']:7.1f} ms/frame")
+    print(f"rangekit TOP only, both returns + pose, {top.workers} threads:    {ms['top']:7.1f} ms/frame")
     print(f"ratio to isal floor: {ms['rangekit'] / ms['isal']:.2f}x   (target <= 1.5x); workers=1: "
           f"{ms['rangekit_serial'] / ms['isal']:.2f}x; vs the threaded isal floor: {ms['rangekit'] / ms['isal_threads']:.2f}x")
     print(f"ratio to zlib floor: {ms['rangekit'] / ms['zlib']:.2f}x; workers=1: {ms['rangekit_serial'] / ms['zlib']:.2f}x")
