@@ -141,7 +141,7 @@ def matmul_is_fma_chain() -> bool:
     magnitudes of range images and of global coordinates, at several widths.
     """
     rng = np.random.default_rng(20191)
-    for n, scale in ((16384, 80.0), (16384, 4e4), (2650 * 6 + 7, 4e4), (3, 80.0), (1001, 5.0)):
+    for n, scale in ((32768, 80.0), (32768, 4e4), (2650 * 12 + 7, 4e4), (2650 * 6, 4e4), (3, 80.0), (1001, 5.0)):
         a = rng.standard_normal((3, 3)).astype(F32)
         b = (rng.standard_normal((3, n)) * scale).astype(F32)
         wide = b.astype(F64)

@@ -181,7 +181,7 @@ def build_range_image(
 NO_LABEL_ZONE = 1.0
 """Value of WOD's range-image channel 3 at pixels in a no label zone (elsewhere -1)."""
 
-_BLOCK_PIXELS = 16384  # a block's ~20 float32 / float64 work arrays fit in a core's L2 cache
+_BLOCK_PIXELS = 32768  # a block's work arrays (~60 bytes a pixel) fit in a 2 MB L2 cache; measured best of 4K..1M
 
 
 def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, tables, calibration, pixel_pose, world_to_vehicle) -> int:
