@@ -70,7 +70,8 @@ def pack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         dense = np.asarray(out.pop(name))
         flat = dense.reshape(dense.shape[0], -1)
         values = np.ascontiguousarray(flat[:, foreground].T)
-        if np.count_nonzero(flat) != np.count_nonzero(values):
+        bits = f"u{dense.itemsize}"  # bit patterns: a -0.0 counts as non-zero, and integer counting is fast
+        if np.count_nonzero(flat.view(bits)) != np.count_nonzero(values.view(bits)):
             raise ValueError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
                              "it cannot be stored foreground-only")
         out[FOREGROUND_PREFIX + name] = values
