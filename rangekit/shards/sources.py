@@ -45,6 +45,7 @@ class KittiSource:
         self.split = self.ds.split
         n = len(self.ds)
         self.count = n if config.limit <= 0 else min(config.limit, n)
+        self._intrinsics: tuple[dict[str, Any], LaserIntrinsics] | None = None
 
     def __len__(self) -> int:
         return self.count
@@ -80,13 +81,19 @@ class KittiSource:
         intrinsics = estimate_intrinsics(clouds)
         return {"intrinsics": intrinsics.to_dict(), "origin": f"estimated from the first {len(clouds)} frames"}
 
+    def intrinsics(self, sensor: dict[str, Any]) -> LaserIntrinsics:
+        """``sensor``'s LaserIntrinsics, kept between frames (its row lookup table costs more than a frame)."""
+        if self._intrinsics is None or self._intrinsics[0] != sensor["intrinsics"]:
+            self._intrinsics = (sensor["intrinsics"], LaserIntrinsics.from_dict(sensor["intrinsics"]))
+        return self._intrinsics[1]
+
     def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
         """Frame ``index`` read, assembled into a range image and turned into a training sample."""
         from ..assembly import assemble
         from ..targets import build_sample
 
-        intrinsics = LaserIntrinsics.from_dict(sensor["intrinsics"])
         frame = self.ds[index]
+        intrinsics = self.intrinsics(sensor)
         image = assemble(frame.points, intrinsics, width=self.config.width, fov=self.config.fov, layers=self.config.layers)
         meta = {"frame_id": frame.frame_id, "dataset": "kitti", "split": self.split, "source": frame.source}
         sample = build_sample(image, frame.boxes, class_map(self.config), meta)
