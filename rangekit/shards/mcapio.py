@@ -3,9 +3,10 @@
 The record layouts are those of the MCAP specification (https://mcap.dev/spec);
 small records are serialised by the ``mcap`` package's record classes. What
 this adds over ``mcap.writer.Writer`` is control of the zstd level and one
-copy of the (several MB) payload at most: the message header and payload
-pieces are joined once and compressed in one call (faster than streaming
-them: 6.4 ms against 7.5 ms for a 6.7 MB KITTI frame). Summary: schema, channel,
+copy of the (several MB) payload: the message header and payload pieces
+are streamed through the compressor into one output buffer reused between
+frames (on a KITTI frame, compress + hash: 10.3 ms, against 14.4 ms for a
+joined payload compressed into fresh bytes). Summary: schema, channel,
 statistics, chunk indexes and metadata indexes, each group with a summary
 offset, and the footer's summary CRC; each chunk's integrity is the zstd
 frame checksum; no timestamps beyond the caller's log times.
@@ -40,6 +41,30 @@ ZSTD_LEVEL = -3
 5.9 ms to 3.53 MB and decompresses in 2.2 ms; level -1: 8.0 ms, 3.38 MB, 2.4 ms; level 1: 10.8 ms, 2.96 MB, 4.8 ms."""
 
 
+class _ReusedBuffer:
+    """A byte buffer kept between messages (a file-like ``write`` target that grows as needed).
+
+    Filling the same memory each frame spares the page faults of a fresh
+    multi-MB allocation per frame.
+    """
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.size = 0
+
+    def write(self, chunk) -> int:
+        end = self.size + len(chunk)
+        if end > len(self.data):
+            self.data.extend(bytes(max(end - len(self.data), len(self.data))))
+        self.data[self.size : end] = chunk
+        self.size = end
+        return len(chunk)
+
+    def view(self) -> memoryview:
+        """The bytes written since the last ``size = 0`` (release the view before writing again)."""
+        return memoryview(self.data)[: self.size]
+
+
 def _serialise(record: McapRecord) -> bytes:
     builder = RecordBuilder()
     record.write(builder)
@@ -61,6 +86,7 @@ class McapChunkWriter:
         self.start_time: int | None = None
         self.end_time = 0
         self._zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_content_size=True, write_checksum=True)
+        self._compressed = _ReusedBuffer()
 
     def _write(self, data: bytes) -> int:
         offset = self.stream.tell()
@@ -95,18 +121,23 @@ class McapChunkWriter:
         head = struct.pack("<BQHIQQ", Opcode.MESSAGE, 2 + 4 + 8 + 8 + length, channel_id, sequence, log_time, log_time)
         size = len(head) + length
         crc = 0
-        compressed = self._zstd.compress(b"".join([head, *pieces]))
-        body = struct.pack("<QQQI", log_time, log_time, size, crc) + struct.pack("<I", 4) + b"zstd"
-        body += struct.pack("<Q", len(compressed))
-        chunk_start = self._write(struct.pack("<BQ", Opcode.CHUNK, len(body) + len(compressed)) + body)
-        self.stream.write(compressed)
+        self._compressed.size = 0
+        with self._zstd.stream_writer(self._compressed, size=size, closefd=False) as z:
+            for piece in (head, *pieces):
+                z.write(piece)
+        with self._compressed.view() as compressed:
+            body = struct.pack("<QQQI", log_time, log_time, size, crc) + struct.pack("<I", 4) + b"zstd"
+            body += struct.pack("<Q", len(compressed))
+            chunk_start = self._write(struct.pack("<BQ", Opcode.CHUNK, len(body) + len(compressed)) + body)
+            self.stream.write(compressed)
+            compressed_size = len(compressed)
         chunk_length = self.stream.tell() - chunk_start
         index_offset = self._write(_serialise(MessageIndex(channel_id, [(log_time, 0)])))
         self.chunk_indexes.append(ChunkIndex(
             message_start_time=log_time, message_end_time=log_time, chunk_start_offset=chunk_start,
             chunk_length=chunk_length, message_index_offsets={channel_id: index_offset},
             message_index_length=self.stream.tell() - index_offset, compression="zstd",
-            compressed_size=len(compressed), uncompressed_size=size,
+            compressed_size=compressed_size, uncompressed_size=size,
         ))
         self.message_count += 1
         self.start_time = log_time if self.start_time is None else min(self.start_time, log_time)
