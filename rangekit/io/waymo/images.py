@@ -93,11 +93,31 @@ def laser_range_images(
         poses = _matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), images)
     calibration = record.calibrations[name]
     shape = next(iter(images.values())).shape[:2]
-    block = np.zeros((len(images), len(CHANNELS), *shape), dtype=np.float32)
     return {
-        (name, ret): build_range_image(image, calibration, poses, world_to_vehicle, tensor=tensor)
-        for (ret, image), tensor in zip(images.items(), block)
+        (name, ret): build_range_image(image, calibration, poses, world_to_vehicle, out=out)
+        for (ret, image), out in zip(images.items(), output_arrays(len(images), *shape))
     }
+
+
+def output_arrays(count: int, height: int, width: int) -> list[tuple[np.ndarray, ...]]:
+    """``count`` sets of (tensor, mask, point_index, no_label_zone) arrays for ``build_range_image(out=)``.
+
+    All are views of one zero-filled allocation: a large one gets huge
+    pages, so some thousand page faults fewer a frame than separate (H, W)
+    arrays. (A view keeps the whole allocation alive.)
+    """
+    pixels = height * width
+    sizes = (len(CHANNELS) * pixels * 4, pixels, pixels * 4, pixels)  # bytes: tensor, mask, point_index, zone
+    kinds = ((np.float32, (len(CHANNELS), height, width)), (bool, (height, width)), (np.int32, (height, width)), (bool, (height, width)))
+    memory = np.zeros(count * sum(sizes), dtype=np.uint8)
+    sets, start = [], 0
+    for _ in range(count):
+        arrays = []
+        for size, (dtype, shape) in zip(sizes, kinds):
+            arrays.append(memory[start : start + size].view(dtype).reshape(shape))
+            start += size
+        sets.append(tuple(arrays))
+    return sets
 
 
 def angle_tables(calibration: LaserCalibration, height: int, width: int) -> tuple[np.ndarray, ...]:
@@ -136,7 +156,7 @@ def build_range_image(
     pixel_pose: "PixelPoses | None" = None,
     world_to_vehicle: np.ndarray | None = None,
     dense: bool | None = None,
-    tensor: np.ndarray | None = None,
+    out: tuple[np.ndarray, ...] | None = None,
 ) -> RangeImage:
     """``RangeImage`` from an inflated [H, W, 4] WOD range image.
 
@@ -148,23 +168,19 @@ def build_range_image(
     Images with mostly valid pixels are computed on the whole grid, a block
     of rows at a time so that the many passes stay in cache; sparse ones
     (second returns) on their valid pixels only. ``dense`` forces one way;
-    both give the same result. ``tensor``: a zero-filled (8, H, W) float32
-    array to fill (default: a new one).
+    both give the same result. ``out``: the arrays to fill, as
+    ``output_arrays`` gives them (default: new ones).
     """
     height, width = image.shape[:2]
     tables = angle_tables(calibration, height, width)
     inclinations, azimuths = tables[:2]
-    if tensor is None:
-        tensor = np.zeros((len(CHANNELS), height, width), dtype=np.float32)
+    tensor, valid, point_index, no_label_zone = output_arrays(1, height, width)[0] if out is None else out
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
-    valid = np.empty((height, width), dtype=bool)
-    no_label_zone = np.empty((height, width), dtype=bool)
     if dense is None:  # judged on every 8th row; either way the output is the same
         sample = image[::8, :, 0]
         dense = 2 * int(np.count_nonzero(sample > 0)) > sample.size
     if dense:
-        point_index = np.empty((height, width), dtype=np.int32)
         block = max(1, _BLOCK_PIXELS // width)
         count = 0
         for r0 in range(0, height, block):
@@ -173,7 +189,7 @@ def build_range_image(
     else:
         np.greater(image[..., 0], 0.0, out=valid)
         count = int(np.count_nonzero(valid))
-        point_index = _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle)
+        _sparse(image, valid, count, tensor, point_index, tables, calibration, pixel_pose, world_to_vehicle)
         np.equal(image[..., 3], NO_LABEL_ZONE, out=no_label_zone)
     return RangeImage(tensor, valid, point_index, fields={"no_label_zone": no_label_zone}, stats={"valid": count})
 
@@ -220,8 +236,8 @@ def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, t
     return first + count
 
 
-def _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_to_vehicle) -> np.ndarray:
-    """Fill the tensor at the valid pixels only; returns the point index."""
+def _sparse(image, valid, count, tensor, point_index, tables, calibration, pixel_pose, world_to_vehicle) -> None:
+    """Fill the (zero-filled) tensor at the valid pixels only, and the point index."""
     _, _, sin_inc, cos_inc, sin_az, cos_az = tables
     width = image.shape[1]
     index = np.flatnonzero(valid)
@@ -239,9 +255,8 @@ def _sparse(image, valid, count, tensor, tables, calibration, pixel_pose, world_
     for c in range(3):
         flat[c, index] = pixels[:, c]
         flat[5 + c, index] = points[c]
-    point_index = np.full(image.shape[:2], -1, dtype=np.int32)
+    point_index.fill(-1)
     point_index.reshape(-1)[index] = np.arange(count, dtype=np.int32)
-    return point_index
 
 
 def _rows(entries, rows: slice):
