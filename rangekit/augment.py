@@ -140,7 +140,7 @@ def transform(sample: Sample, flip: bool, columns: int) -> Sample:
     if not flip and k == 0:
         return Sample(dict(sample.tensors), _new_meta(sample, offset, width, full_width, step))
     angle = shift_angle(k, full_width)
-    owned = None
+    foreground = None
     out: dict[str, np.ndarray] = {}
     if T.LAYERS_POINTS in sample.tensors:
         out.update(_move_layer_points(sample, flip, roll, width, angle))
@@ -155,20 +155,45 @@ def transform(sample: Sample, flip: bool, columns: int) -> Sample:
             out[name] = _permute_left_same(value, flip, roll, full)
         elif not flip and roll == 0 and name not in (T.RANGE_IMAGE, T.TARGET_BOX):
             out[name] = value  # a crop's window moves: its pixels stay
+        elif name in (T.TARGET_BOX, T.TARGET_BOX_RELATIVE):
+            if foreground is None:
+                foreground = _foreground_moves(sample[T.TARGET_INSTANCE], flip, roll)
+            out[name] = _move_box_targets(name, value, *foreground, flip, angle)
         else:
             moved = _permute_columns(value, flip, roll)
             if name == T.RANGE_IMAGE:
                 _move_channels(moved, flip, angle, _permute_columns(sample[T.MASK], flip, roll))
-            elif name == T.TARGET_BOX:
-                if owned is None:
-                    owned = np.flatnonzero(_permute_columns(sample[T.TARGET_INSTANCE], flip, roll) >= 0)
-                flat = moved.reshape(7, -1)
-                flat[:, owned] = _move_boxes(flat[:, owned], flip, angle)
-            elif name == T.TARGET_BOX_RELATIVE and flip:
-                _negate_into(moved[1])
-                _negate_heading(moved[6])
             out[name] = moved
     return Sample(out, _new_meta(sample, offset, width, full_width, step))
+
+
+def _foreground_moves(instance: np.ndarray, flip: bool, roll: int) -> tuple[np.ndarray, np.ndarray]:
+    """(before, after): flat indices of the pixels of a box, and where the columns' move takes each."""
+    width = instance.shape[-1]
+    before = np.flatnonzero(instance.reshape(-1) >= 0)
+    row, col = np.divmod(before, width)
+    if flip:
+        col = width - 1 - col
+    return before, row * width + (col + roll) % width
+
+
+def _move_box_targets(name: str, value: np.ndarray, before: np.ndarray, after: np.ndarray, flip: bool,
+                      angle: float) -> np.ndarray:
+    """``target/box`` or ``target/box_relative`` moved: its foreground values carried over, 0 elsewhere.
+
+    The targets are 0 off the boxes' pixels (docs/targets.md), so only the
+    foreground is read and written; the rest is fresh zeroed memory.
+    """
+    channels = value.shape[0]
+    values = value.reshape(channels, -1)[:, before]
+    if name == T.TARGET_BOX:
+        _move_boxes(values, flip, angle)
+    elif flip:  # box_relative: rotation invariant, mirrored
+        _negate_into(values[1])
+        _negate_heading(values[6])
+    moved = np.zeros(value.shape, dtype=value.dtype)
+    moved.reshape(channels, -1)[:, after] = values
+    return moved
 
 
 def _permute_columns(value: np.ndarray, flip: bool, roll: int) -> np.ndarray:
