@@ -63,6 +63,18 @@ def test_points_match_official_utilities(decoded):
     assert not failures, "\n".join(failures)
 
 
+def test_iteration_gives_the_indexed_frames(decoded, waymo_dir):
+    """Iterating reads each record into one reused buffer: earlier frames must not change."""
+    _, frames, _ = decoded
+    iterated = list(WaymoSegment(waymo_dir / "segment.tfrecord"))
+    assert len(iterated) == len(frames)
+    for got, expected in zip(iterated, frames):
+        assert got.frame_id == expected.frame_id
+        assert np.array_equal(got.boxes.params, expected.boxes.params)
+        assert np.array_equal(got.points, expected.points)
+        assert np.array_equal(got.pose, expected.pose)
+
+
 def test_threads_do_not_change_the_output(decoded, waymo_dir):
     _, frames, _ = decoded
     serial = WaymoSegment(waymo_dir / "segment.tfrecord", workers=1)

@@ -163,17 +163,22 @@ def test_reads_are_bounded_by_one_record(waymo_dir, payloads, monkeypatch):
     import os
 
     sizes = []
-    real = os.pread
+    real, real_v = os.pread, os.preadv
 
     def spy(fd, size, offset):
         sizes.append(size)
         return real(fd, size, offset)
 
+    def spy_v(fd, buffers, offset):
+        sizes.append(sum(len(b) for b in buffers))
+        return real_v(fd, buffers, offset)
+
     monkeypatch.setattr(os, "pread", spy)
+    monkeypatch.setattr(os, "preadv", spy_v)
     segment = WaymoSegment(waymo_dir / "segment.tfrecord", workers=1)
     frames = list(segment)
     assert len(frames) == 2
-    assert max(sizes) <= max(len(p) for p in payloads) + 4
+    assert max(sizes) == max(len(p) for p in payloads) + 4  # one record's payload and CRC at a time
 
 
 def test_truncated_file(tmp_path, waymo_dir):

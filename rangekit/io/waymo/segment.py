@@ -271,7 +271,7 @@ class WaymoSegment:
             else:
                 good = []
                 self.skipped = []
-                for record, payload in enumerate(self.records):
+                for record, payload in enumerate(self.records.stream(reuse=True)):  # each payload is done with before the next
                     try:
                         if isinstance(payload, InputError):
                             raise payload
@@ -306,7 +306,7 @@ class WaymoSegment:
                 yield self.decode(record)
             return
         self.skipped = []
-        for record, payload in enumerate(self.records):
+        for record, payload in enumerate(self.records.stream(reuse=True)):  # each payload is done with before the next
             try:
                 if isinstance(payload, InputError):
                     raise payload

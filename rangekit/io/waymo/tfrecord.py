@@ -167,14 +167,18 @@ class TFRecordFile:
         return data
 
     def __iter__(self) -> Iterator[memoryview | InputError]:
-        """Stream every record in file order (one read per record).
+        return self.stream()
+
+    def stream(self, reuse: bool = False) -> Iterator[memoryview | InputError]:
+        """Stream every record in file order (one read per record); also ``iter(file)``.
 
         A record whose payload CRC fails comes out as its ``InputError`` (so a
         caller can skip it); broken framing ends the stream as ``offsets()``
-        does.
+        does. ``reuse`` as for ``read``: each payload is valid only until the
+        next one is read.
         """
         for index, (offset, length) in enumerate(self.offsets()):
-            blob = self._pread(length + _FOOTER.size, offset)
+            blob = self._pread(length + _FOOTER.size, offset, reuse=reuse)
             try:
                 yield self._check_payload(index, blob, length)
             except InputError as exc:
