@@ -234,3 +234,20 @@ def test_no_label_zone_is_channel_3_equal_to_one(decoded):
         zone = frames[0].range_images[("FRONT", ret)].fields["no_label_zone"]
         assert np.array_equal(zone, flag == 1.0)
         assert 0 < zone.mean() < 0.5  # a few zones, not the whole image
+
+
+@pytest.mark.parametrize("count, height, width", [(1, 64, 2650), (2, 3, 5), (2, 7, 1)])
+def test_output_arrays_are_aligned_disjoint_and_zero(count, height, width):
+    """One allocation holds a laser's outputs; each array is aligned for its type and owns its own bytes."""
+    from rangekit.io.waymo import images
+
+    sets = images.output_arrays(count, height, width)
+    assert len(sets) == count
+    arrays = [array for arrays in sets for array in arrays]
+    for (tensor, mask, index, zone) in sets:
+        assert tensor.shape == (len(CHANNELS), height, width) and tensor.dtype == np.float32
+        assert mask.shape == index.shape == zone.shape == (height, width)
+        assert (mask.dtype, index.dtype, zone.dtype) == (bool, np.int32, bool)
+    for i, array in enumerate(arrays):
+        assert array.flags.aligned and array.flags.c_contiguous and not array.any()
+        assert not any(np.shares_memory(array, other) for other in arrays[i + 1 :])

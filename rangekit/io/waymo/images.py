@@ -104,20 +104,19 @@ def output_arrays(count: int, height: int, width: int) -> list[tuple[np.ndarray,
 
     All are views of one zero-filled allocation: a large one gets huge
     pages, so some thousand page faults fewer a frame than separate (H, W)
-    arrays. (A view keeps the whole allocation alive.)
+    arrays. (A view keeps the whole allocation alive.) The tensors come
+    first, then the point indices, then the flags, so that every array is
+    aligned for its type.
     """
     pixels = height * width
-    sizes = (len(CHANNELS) * pixels * 4, pixels, pixels * 4, pixels)  # bytes: tensor, mask, point_index, zone
-    kinds = ((np.float32, (len(CHANNELS), height, width)), (bool, (height, width)), (np.int32, (height, width)), (bool, (height, width)))
-    memory = np.zeros(count * sum(sizes), dtype=np.uint8)
-    sets, start = [], 0
-    for _ in range(count):
-        arrays = []
-        for size, (dtype, shape) in zip(sizes, kinds):
-            arrays.append(memory[start : start + size].view(dtype).reshape(shape))
-            start += size
-        sets.append(tuple(arrays))
-    return sets
+    channels = len(CHANNELS)
+    memory = np.zeros(count * pixels * (4 * channels + 4 + 1 + 1), dtype=np.uint8)
+    tensors, rest = np.split(memory, [count * pixels * 4 * channels])
+    indices, flags = np.split(rest, [count * pixels * 4])
+    tensors = tensors.view(np.float32).reshape(count, channels, height, width)
+    indices = indices.view(np.int32).reshape(count, height, width)
+    flags = flags.view(bool).reshape(2, count, height, width)
+    return [(tensors[i], flags[0, i], indices[i], flags[1, i]) for i in range(count)]
 
 
 def angle_tables(calibration: LaserCalibration, height: int, width: int) -> tuple[np.ndarray, ...]:
