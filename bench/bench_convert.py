@@ -13,6 +13,8 @@ estimated once beforehand and passed as a file, so no timing includes them.
 4. ``ShardDataset`` random access of 64 x 2048 frames on one core, next to
    ``np.load`` of the same arrays from .npy files (one file per tensor), in the
    same random order, alternating, best of 3; float32 and float16 storage.
+5. What one frame stores: bytes per stored tensor, raw and zstd-compressed
+   alone, and the zstd time of the whole payload (best of 5).
 
 Prints figures and ratios; asserts nothing.
 
@@ -28,11 +30,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import zstandard
 
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.hough import estimate_intrinsics
 from rangekit.io.kitti import KittiDataset
 from rangekit.shards import ShardDataset, ShardWriter
+from rangekit.shards.codec import cast_for_storage, encode_sample
+from rangekit.shards.mcapio import ZSTD_LEVEL
 from rangekit.shards.sources import open_source
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,6 +64,32 @@ def timed(fn) -> float:
     wall, after = time.perf_counter() - start, os.times()
     LAST_CPU[0] = sum(getattr(after, k) - getattr(before, k) for k in ("user", "system", "children_user", "children_system"))
     return wall
+
+
+def best_ms(fn, repeat: int = 5) -> float:
+    """Best wall milliseconds of ``repeat`` calls of ``fn``."""
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best * 1e3
+
+
+def stored_form(sample) -> None:
+    """Section 5: bytes per stored tensor of one frame and the payload's zstd times."""
+    zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True, write_content_size=True)
+    stored = cast_for_storage(sample, "float32")
+    print(f"\n5. one stored frame (float32, zstd level {ZSTD_LEVEL}; tensors over 10 kB, largest first)")
+    for name, array in sorted(stored.items(), key=lambda item: -item[1].nbytes):
+        if array.nbytes > 10_000:
+            packed = len(zstd.compress(array.tobytes()))
+            print(f"   {name:32s} {str(array.dtype):8s} {str(list(array.shape)):16s} {array.nbytes / 1e6:6.2f} MB -> {packed / 1e6:5.2f} MB")
+    blob = encode_sample(sample)
+    packed = zstd.compress(blob)
+    unpack = zstandard.ZstdDecompressor()
+    print(f"   payload {len(blob) / 1e6:.2f} MB -> {len(packed) / 1e6:.2f} MB: compress {best_ms(lambda: zstd.compress(blob)):.1f} ms, "
+          f"decompress {best_ms(lambda: unpack.decompress(packed)):.1f} ms")
 
 
 def main() -> None:
@@ -106,6 +137,7 @@ def main() -> None:
             t3 = time.perf_counter()
         write_s += time.perf_counter() - t3  # finish, fsync, sha256, rename
         whole = min(run(n, 1, f"one_core_{k}", frames_per_shard=n) for k in range(2))
+        first_sample, _ = src.sample(0, sensor)
         print(f"\n1. conversion on one core ({n} frames)")
         print(f"   read + assemble + targets: {pipeline_s / n * 1e3:5.0f} ms/frame   ({n / pipeline_s:5.2f} frames/s)")
         print(f"   + shard writing          : {write_s / n * 1e3:5.0f} ms/frame   (encode, zstd, write, fsync, sha256)")
@@ -167,6 +199,7 @@ def main() -> None:
             size = sum(a.nbytes for k, a in ds[0].items() if k != "meta") / 2**20
             print(f"   {dtype}: ShardDataset {args.reads / shards:6.1f} frames/s   np.load {args.reads / loads:6.1f} frames/s"
                   f"   ratio {loads / shards:.2f}   ({size:.1f} MiB of arrays per frame; target >= 200 frames/s)")
+        stored_form(first_sample)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
