@@ -1,8 +1,9 @@
 """Range images of one laser: inflate the WOD payloads, then build ``RangeImage`` tensors.
 
 ``laser_range_images`` is the unit of work of a frame (one per laser, run
-in parallel by ``WaymoSegment``): inflate both returns (and the TOP pixel
-pose), check their shapes, and turn them into points with ``geometry``.
+in parallel by ``WaymoSegment``, beside a ``top_pixel_poses`` job for the
+TOP pixel pose): inflate both returns, check their shapes, and turn them
+into points with ``geometry``.
 """
 from __future__ import annotations
 
@@ -84,8 +85,7 @@ def laser_range_images(
     ``pixel_pose`` (TOP): a function giving ``top_pixel_poses(record)``, e.g.
     the ``result`` of a job inflating them alongside; by default they are
     inflated here, after the range images.
-    The returns' tensors are views of one (returns, 8, H, W) block: one large
-    allocation gets huge pages, many fewer page faults than one per return.
+    All returns' arrays share one allocation (``output_arrays``).
     """
     images = inflate_returns(record, name, returns)
     poses = None
