@@ -95,6 +95,11 @@ def _check_names(sample: Sample) -> None:
     unknown = [k for k in sample.tensors if k not in known and not k.startswith(T.FIELD_PREFIX)]
     if unknown:
         raise ConfigError(f"augment: no rule to transform tensor(s) {', '.join(sorted(unknown))}")
+    if T.TARGET_INSTANCE not in sample.tensors and (T.TARGET_BOX in sample.tensors or T.TARGET_BOX_RELATIVE in sample.tensors):
+        raise ConfigError(f"augment: box targets move with their pixels, found through {T.TARGET_INSTANCE}; the sample has none")
+    partial = [name for name in T.LAYER_NAMES if name not in sample.tensors]
+    if 0 < len(partial) < len(T.LAYER_NAMES):
+        raise ConfigError(f"augment: the extra layers' point list lacks {', '.join(partial)}")
 
 
 def _new_meta(sample: Sample, offset: int, width: int, full_width: int, step: dict[str, Any]) -> dict[str, Any]:

@@ -184,6 +184,12 @@ def test_unknown_tensors_and_missing_geometry_are_errors(scene):
         A.flip(odd)
     with pytest.raises(ConfigError, match="full_width"):
         A.shift(Sample(sample.tensors, {}), 3)
+    no_instance = {k: v for k, v in sample.tensors.items() if k != "target/instance"}
+    with pytest.raises(ConfigError, match="target/instance"):
+        A.flip(Sample(no_instance, sample.meta))
+    no_layer_cols = {k: v for k, v in sample.tensors.items() if k != "layers/col"}
+    with pytest.raises(ConfigError, match="layers/col"):
+        A.shift(Sample(no_layer_cols, sample.meta), 3)
 
 
 @pytest.mark.parametrize("fov", [None, "front90"])
