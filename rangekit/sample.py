@@ -1,7 +1,7 @@
 """Sample: the unit that targets, augmentation, shards and data loaders share.
 
 A sample is a flat mapping of names to numpy arrays plus JSON-serialisable
-metadata. Names group with ``/`` (``target/class``, ``layers/mask``). The
+metadata. Names group with ``/`` (``target/class``, ``layers/points``). The
 names and their meaning are listed in ``docs/targets.md``; shards store the
 arrays as one safetensors blob and ``meta`` as JSON, so nothing here may be a
 Python object that needs pickle.
