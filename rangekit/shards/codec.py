@@ -17,7 +17,7 @@ import struct
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import ConfigError, InputError
 from ..sample import Sample
 
 STORE_DTYPES = ("float32", "float16")
@@ -105,7 +105,7 @@ def cast_for_storage(sample: Sample, dtype: str) -> dict[str, np.ndarray]:
     the box list keep their dtype.
     """
     if dtype not in STORE_DTYPES:
-        raise ValueError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
+        raise ConfigError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
     shape = image_shape_of(sample)
     out = {}
     for name, array in pack_foreground(sample.tensors).items():

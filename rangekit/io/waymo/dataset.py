@@ -5,7 +5,7 @@ import bisect
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from ...errors import InputError
+from ...errors import ConfigError, InputError
 from .frame import LASER_NAMES
 from .segment import RETURNS, WaymoFrame, WaymoSegment
 
@@ -55,7 +55,7 @@ class WaymoDataset:
         self.paths = segment_paths(source)
         self.segments = [WaymoSegment(p, skip_bad=skip_bad, lasers=lasers, returns=returns, workers=workers) for p in self.paths]
         if target_laser not in self.segments[0].lasers or 1 not in self.segments[0].returns:
-            raise ValueError(f"target_laser {target_laser!r} must be among the decoded lasers with return 1")
+            raise ConfigError(f"target_laser {target_laser!r} must be among the decoded lasers with return 1")
         self.target_laser = target_laser
         self.class_map = class_map
         self._starts: list[int] | None = None

@@ -10,7 +10,7 @@ import numpy as np
 
 from ...boxes import Boxes
 from ...conventions import CHANNEL_INDEX
-from ...errors import InputError
+from ...errors import ConfigError, InputError
 from ...frame import Frame
 from ...range_image import RangeImage
 from . import f32math
@@ -171,7 +171,7 @@ class WaymoSegment:
         self.skip_bad = skip_bad
         unknown = [name for name in lasers if name not in LASER_IDS]
         if unknown or not returns or not set(returns) <= set(RETURNS):
-            raise ValueError(f"lasers must be among {tuple(LASER_IDS)} and returns a non-empty subset of {RETURNS}")
+            raise ConfigError(f"lasers must be among {tuple(LASER_IDS)} and returns a non-empty subset of {RETURNS}")
         # TOP first: it is the largest job, so it starts while the others queue.
         self.lasers = tuple(sorted(dict.fromkeys(lasers), key=lambda name: LASER_IDS[name]))
         self.returns = tuple(sorted(set(returns)))
