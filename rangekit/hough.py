@@ -14,8 +14,9 @@ and the lasers are where the lines meet. Per frame, the estimate
    voting points comparing each with every line, then on all points.
 
 Several frames then refine together; the lasers the data support are kept
-(all, or the ``num_lasers`` best) and the shot grid is fitted
-(:mod:`rangekit.shot_grid`). Nothing depends on the order the points are
+(all, or the ``num_lasers`` best), the heights of ill-conditioned lasers
+shrink toward their emitter block's curve (:mod:`rangekit.height_prior`)
+and the shot grid is fitted (:mod:`rangekit.shot_grid`). Nothing depends on the order the points are
 stored in: each frame is put in a canonical (lexicographic) order first, so
 a shuffled cloud gives the same bytes.
 """
@@ -29,6 +30,7 @@ import numpy as np
 from skimage.feature import peak_local_max
 
 from .errors import ConfigError, EstimationError, InputError
+from .height_prior import HeightPrior, apply_height_prior
 from .klines import KLines, moments
 from .sensor import LaserIntrinsics
 from .shot_grid import estimate_shot_grid
@@ -52,7 +54,9 @@ class HoughConfig:
     ``support_fraction`` the least relative to the median laser's;
     ``iterations`` is the number of k-lines passes per stage;
     ``estimate_azimuth=False`` skips the shot grid (placeholders 2048 and
-    zero offsets).
+    zero offsets); ``height_prior=False`` keeps every laser's free
+    least-squares height (no shrinkage toward its block's curve, see
+    :mod:`rangekit.height_prior`).
     """
 
     height_range: tuple[float, float] = (-0.5, 0.5)
@@ -66,6 +70,7 @@ class HoughConfig:
     support_fraction: float = 0.1
     iterations: int = 5
     estimate_azimuth: bool = True
+    height_prior: bool = True
 
     def __post_init__(self) -> None:
         lo, hi = self.height_range
@@ -398,6 +403,9 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
     """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first)."""
     n_l = len(lines)
     row, inl = fit.row, fit.inlier
+    prior = _height_prior(d, z, lines, fit) if cfg.height_prior else None
+    if prior is not None:
+        lines = np.column_stack([prior.height, prior.slope])
     e = fit.residual(lines)
     rr, dd, ee = row[inl], d[inl], e[inl]
     count = np.bincount(rr, minlength=n_l)
@@ -436,6 +444,13 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         },
         "warnings": [],
     }
+    if prior is not None:
+        diagnostics["height_prior_blocks"] = prior.blocks
+        diagnostics["per_laser"]["height_sigma_mm"] = [float(v * 1000) for v in prior.height_sigma]
+        diagnostics["per_laser"]["height_prior_weight"] = [float(v) for v in prior.weight]
+        for f, w in zip(flags, prior.weight):
+            if w >= 0.5:
+                f.append("height-prior")
     offset = np.zeros(n_l)
     horizontal = np.zeros(n_l)
     steps = 2048
@@ -460,6 +475,15 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         diagnostics=diagnostics,
         horizontal_offset=horizontal,
     )
+
+
+def _height_prior(d: np.ndarray, z: np.ndarray, lines: np.ndarray, fit: KLines) -> HeightPrior:
+    """The lines after the per-block height prior (:mod:`rangekit.height_prior`), from each line's inlier points."""
+    rr, dd, zz = fit.row[fit.inlier], d[fit.inlier], z[fit.inlier]
+    n, sd, sdd, _, sdz = moments(rr, dd, zz, len(lines))
+    e = zz - lines[rr, 0] - dd * lines[rr, 1]
+    rms = np.sqrt(np.bincount(rr, weights=e * e, minlength=len(lines)) / np.maximum(n, 1))
+    return apply_height_prior(lines[:, 0], lines[:, 1], n, sd, sdd, sdz, rms)
 
 
 def _flags(count, rms, peak, span, hi, ti, unexplained) -> list[list[str]]:

@@ -122,28 +122,59 @@ def least_squares_on_true_rows(points: np.ndarray, truth: np.ndarray) -> tuple[n
     return np.array(incl), np.array(height)
 
 
-def test_kitti_estimates_match_least_squares_on_the_true_rows(kitti, kitti_single):
+def slopes_at_fixed_heights(points: np.ndarray, truth: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """Per-laser least-squares tan(inclination) on the storage-order rows with the height held at ``height``."""
+    d = np.hypot(points[:, 0], points[:, 1]).astype(np.float64)
+    z = points[:, 2].astype(np.float64)
+    slopes = []
+    for laser in range(truth.max() + 1):
+        m = truth == laser
+        h, t = np.linalg.lstsq(np.column_stack([np.ones(m.sum()), d[m]]), z[m], rcond=None)[0]
+        keep = np.abs(z[m] - h - t * d[m]) < 2e-3
+        dd, zz = d[m][keep], z[m][keep]
+        slopes.append(np.sum(dd * (zz - height[laser])) / np.sum(dd * dd))
+    return np.array(slopes)
+
+
+@pytest.fixture(scope="module")
+def kitti_free(kitti):
+    """One estimate per frame without the height prior: every laser keeps its free least-squares line."""
+    cfg = HoughConfig(height_prior=False)
+    return {f: estimate_intrinsics(shuffled(p, seed=i), config=cfg) for i, (f, (p, _)) in enumerate(kitti.items())}
+
+
+def test_kitti_estimates_match_least_squares_on_the_true_rows(kitti, kitti_free, kitti_single):
     truth_fit = {}
     for frame, (points, truth) in kitti.items():
         incl, height = least_squares_on_true_rows(points, truth)
         truth_fit[frame] = incl
-        np.testing.assert_allclose(kitti_single[frame].inclination, incl, rtol=0, atol=0.01e-3)
-        np.testing.assert_allclose(kitti_single[frame].height, height, rtol=0, atol=0.1e-3)
-    # The true rows themselves put laser 60 of frames 000001 and 000002 0.25 mrad apart (the limit below).
+        np.testing.assert_allclose(kitti_free[frame].inclination, incl, rtol=0, atol=0.01e-3)
+        np.testing.assert_allclose(kitti_free[frame].height, height, rtol=0, atol=0.1e-3)
+        # With the prior, the lasers it leaves alone keep the free fit; the others lie on the least-squares
+        # line of their true rows through the height the prior gave them.
+        est = kitti_single[frame]
+        free = np.array(est.diagnostics["per_laser"]["height_prior_weight"]) == 0
+        np.testing.assert_allclose(est.inclination[free], incl[free], rtol=0, atol=0.01e-3)
+        np.testing.assert_allclose(est.height[free], height[free], rtol=0, atol=0.1e-3)
+        held = np.arctan(slopes_at_fixed_heights(points, truth, est.height))
+        np.testing.assert_allclose(est.inclination[~free], held[~free], rtol=0, atol=0.01e-3)
+    # The true rows themselves put laser 60 of frames 000001 and 000002 0.25 mrad apart: a free fit cannot agree.
     assert abs(truth_fit["000001"][60] - truth_fit["000002"][60]) > 0.2e-3
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="laser 60 (-23.3 deg) sees only the road 4.0-4.5 m away in frame 000001; its slope there is known to "
-    "+-0.08 mrad, and frames 000001 / 000002 differ by 0.25 mrad. A least-squares fit on the storage-order "
-    "true rows differs by the same 0.25 mrad: the data, not the assignment, set this limit.",
-)
-def test_kitti_frames_agree_within_0_2_mrad_on_every_laser(kitti_single):
+def test_kitti_frames_agree_within_0_2_mrad_on_every_laser(kitti_single, kitti_free):
+    """The height prior brings laser 60 of frame 000001 (only road 4.0-4.5 m away) within 0.2 mrad of the others."""
     for i, a in enumerate(FRAMES):
         for b in FRAMES[i + 1 :]:
-            d_incl, _ = _agreement(kitti_single[a], kitti_single[b])
-            assert d_incl.max() <= 0.2
+            d_incl, d_height = _agreement(kitti_single[a], kitti_single[b])
+            assert d_incl.max() <= 0.2 and d_height.max() <= 5.0
+    assert _agreement(kitti_free["000001"], kitti_free["000002"])[0][60] > 0.2  # without it, it does not
+    per = kitti_single["000001"].diagnostics["per_laser"]
+    assert per["height_prior_weight"][60] >= 0.5 and "height-prior" in per["flags"][60]
+    assert "short-span" in per["flags"][60]
+    # The well-conditioned upper block needs no prior on any frame.
+    for est in kitti_single.values():
+        assert not np.any(est.diagnostics["per_laser"]["height_prior_weight"][:32])
 
 
 def test_storage_order_does_not_matter(kitti):
@@ -233,6 +264,30 @@ def test_single_simulated_scan_flags_the_lasers_it_cannot_pin(hdl64e_drive):
     assert set(off_target.tolist()) <= flagged
     assert all("short-span" in intr.diagnostics["per_laser"]["flags"][r] for r in off_target)
     assert "low-confidence" in repr(intr)
+
+
+def test_height_prior_pins_road_ring_lasers_of_a_sensor_whose_heights_follow_its_blocks(hdl64e_drive):
+    """Heights exactly linear in tan(inclination) per block (KITTI's own slope): on one street the prior
+    more than halves the worst errors of the lasers that see only a road ring; random heights get none."""
+    base, scans = hdl64e_drive
+    height = np.where(np.arange(64) < 32, 0.2065, 0.1303) + 0.06 * np.tan(base.inclination)
+    spec = SensorSpec(base.inclination, height, base.azimuth_offset, azimuth_steps=base.azimuth_steps)
+    scan = simulate(spec, Scene.random(0, ground_z=-1.73), seed=0)
+    errors = {}
+    for prior in (False, True):
+        intr = estimate_intrinsics(scan.points, config=HoughConfig(height_prior=prior))
+        assert intr.num_lasers == 64 and np.mean(intr.rows(scan.points) == scan.laser) >= 0.999
+        errors[prior] = np.abs(intr.inclination - spec.inclination), np.abs(intr.height - spec.height)
+    (free_incl, free_height), (incl, height_error) = errors[False], errors[True]
+    assert free_incl.max() > 0.6e-3 and incl.max() <= 0.5 * free_incl.max()
+    assert height_error.max() <= 0.5 * free_height.max()
+    assert np.count_nonzero(incl > 0.2e-3) <= 1 < np.count_nonzero(free_incl > 0.2e-3)
+    weight = intr.diagnostics["per_laser"]["height_prior_weight"]
+    assert max(weight[:32]) == 0 and max(weight[32:]) > 0.9
+    # The drive's sensor scatters its heights +-4 mm at random: no block curve, no prior, on one street too.
+    random_heights = estimate_intrinsics(scans[0].points)
+    assert not any(random_heights.diagnostics["per_laser"]["height_prior_weight"])
+    assert not any(b["used"] for b in random_heights.diagnostics["height_prior_blocks"])
 
 
 @pytest.mark.parametrize("gap", [1e-4, 3e-4])
