@@ -91,7 +91,7 @@ def frame_and_intrinsics(args) -> tuple[kitti.Frame, LaserIntrinsics, str]:
     frame = ds[ds.frame_ids.index(path.stem)]
     if args.intrinsics:
         return frame, LaserIntrinsics.from_json(args.intrinsics), args.intrinsics
-    from rangekit.hough import estimate_intrinsics
+    from rangekit.calibration.hough import estimate_intrinsics
 
     return frame, estimate_intrinsics([ds[i].points for i in range(min(len(ds), 3))]), f"estimated from {root}"
 

@@ -33,7 +33,7 @@ import numpy as np
 import zstandard
 
 from rangekit.convert import ConvertConfig, RunOptions, convert
-from rangekit.hough import estimate_intrinsics
+from rangekit.calibration.hough import estimate_intrinsics
 from rangekit.io.kitti import KittiDataset
 from rangekit.shards import ShardDataset, ShardWriter
 from rangekit.shards.codec import cast_for_storage, encode_sample

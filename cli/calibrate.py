@@ -11,8 +11,8 @@ from rich.progress import track
 from rich.table import Table
 
 from rangekit.errors import ConfigError
-from rangekit.hough import HoughConfig, hough_estimate
-from rangekit.hough_plot import write_accumulator_png
+from rangekit.calibration.hough import HoughConfig, hough_estimate
+from rangekit.calibration.plot import write_accumulator_png
 from rangekit.io.kitti import KittiDataset, read_velodyne
 
 from .common import console, err_console, reports_errors

@@ -11,8 +11,8 @@ import os
 import sys
 from pathlib import Path
 
-from rangekit.hough import hough_estimate
-from rangekit.hough_plot import write_accumulator_png
+from rangekit.calibration.hough import hough_estimate
+from rangekit.calibration.plot import write_accumulator_png
 from rangekit.io.kitti import read_velodyne
 
 REPO = Path(__file__).resolve().parents[1]

@@ -33,7 +33,7 @@ COLOURS = ((255, 255, 255), (255, 64, 255), (64, 255, 255), (255, 255, 64), (255
 
 def load() -> tuple[np.ndarray, np.ndarray, LaserIntrinsics, str]:
     if (SHARED_KITTI / "training" / "velodyne" / "000001.bin").exists():
-        from rangekit.hough import estimate_intrinsics
+        from rangekit.calibration.hough import estimate_intrinsics
 
         frame = KittiDataset(SHARED_KITTI)[1]
         intrinsics, name = estimate_intrinsics([frame.points]), "KITTI training 000001"

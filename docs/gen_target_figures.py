@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from rangekit.assembly import assemble
-from rangekit.hough import estimate_intrinsics
+from rangekit.calibration.hough import estimate_intrinsics
 from rangekit.io.kitti import KittiDataset
 from rangekit.targets import build_sample
 from rangekit.viz import turbo

@@ -12,7 +12,7 @@ from .io import kitti
 from .io import waymo
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
-from .hough import HoughConfig, estimate_intrinsics
+from .calibration import HoughConfig, estimate_intrinsics
 from .convert import ConvertConfig, convert
 from .shards import ShardDataset
 from . import synth

@@ -295,7 +295,7 @@ def test_kitti_frames_rows_accounting_and_round_trip(kitti_frames):
 
 
 def test_kitti_native_width_puts_almost_every_point_in_layer0(kitti_frames):
-    from rangekit import hough
+    from rangekit.calibration import hough
 
     intr = hough.estimate_intrinsics([f.points for f in kitti_frames])
     for frame in kitti_frames:

@@ -15,7 +15,7 @@ import pytest
 
 from rangekit import estimate_intrinsics
 from rangekit.errors import ConfigError, EstimationError, InputError
-from rangekit.hough import HoughConfig, accumulate, hough_estimate
+from rangekit.calibration.hough import HoughConfig, accumulate, hough_estimate
 from rangekit.io.kitti import read_velodyne
 from rangekit.sensor import LaserIntrinsics
 from rangekit.synth import Scene, SensorSpec, simulate
@@ -388,7 +388,7 @@ def test_cli_calibrate_writes_json_png_and_a_table(kitti_root, tmp_path):
 
 
 def test_accumulator_picture_marks_every_laser(kitti):
-    from rangekit.hough_plot import render_accumulator
+    from rangekit.calibration.plot import render_accumulator
 
     points, _ = kitti["000002"]
     result = hough_estimate(points)

@@ -64,7 +64,7 @@ class KittiSource:
         choice = self.config.intrinsics
         if choice != "auto":
             return {"intrinsics": LaserIntrinsics.from_json(Path(choice)).to_dict(), "origin": str(choice)}
-        from ..hough import estimate_intrinsics
+        from ..calibration.hough import estimate_intrinsics
         from ..io.kitti import read_velodyne
 
         clouds = []

@@ -39,7 +39,7 @@ class ViewContent:
     ``class_image``/``instance_image`` per-pixel targets; ``targets`` further
     per-pixel target arrays by name; ``class_names`` training id -> name;
     ``intrinsics`` the estimator's result (KITTI raw data only) and
-    ``accumulator`` its ``rangekit.hough.HoughAccumulator`` when it was estimated here;
+    ``accumulator`` its ``rangekit.calibration.hough.HoughAccumulator`` when it was estimated here;
     ``full_width`` columns of the full sweep (for the horizontal resolution);
     ``title`` names the source and ``notes`` further lines of the summary.
     """

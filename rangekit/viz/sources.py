@@ -111,7 +111,7 @@ def _intrinsics(frame: Frame, options: ViewOptions):
     """(intrinsics, Hough accumulator or None): loaded from ``options.intrinsics`` or estimated from the frame."""
     if options.intrinsics is not None:
         return LaserIntrinsics.from_json(options.intrinsics), None
-    from ..hough import hough_estimate
+    from ..calibration.hough import hough_estimate
 
     result = hough_estimate([frame.points])
     return result.intrinsics, result.accumulator

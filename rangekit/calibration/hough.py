@@ -29,10 +29,10 @@ import cv2
 import numpy as np
 from skimage.feature import peak_local_max
 
-from .errors import ConfigError, EstimationError, InputError
+from ..errors import ConfigError, EstimationError, InputError
 from .height_prior import HeightPrior, apply_height_prior
 from .klines import KLines, moments
-from .sensor import LaserIntrinsics
+from ..sensor import LaserIntrinsics
 from .shot_grid import estimate_shot_grid
 
 

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import EstimationError
-from .sensor import LaserIntrinsics, _RowTable
+from ..errors import EstimationError
+from ..sensor import LaserIntrinsics, _RowTable
 
 if TYPE_CHECKING:
     from .hough import HoughConfig

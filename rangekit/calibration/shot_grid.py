@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import TWO_PI
+from ..conventions import TWO_PI
 
 _MAX_GAP_SHOTS = 8
 _MAX_GAP = 0.25

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from .hough import HoughAccumulator
-from .sensor import LaserIntrinsics, _write_atomic
+from ..sensor import LaserIntrinsics, _write_atomic
 
 _MARGIN_LEFT, _MARGIN_BOTTOM, _MARGIN_TOP, _MARGIN_RIGHT = 90, 60, 40, 20
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
