@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from skimage.feature import peak_local_max
 
 from ..errors import ConfigError, EstimationError, InputError
 from .height_prior import HeightPrior, apply_height_prior
@@ -301,6 +300,8 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
     a peak, ridges of a laser seen over a short distance span vanish with
     it). Peaks that attract too few points are suppressed.
     """
+    from skimage.feature import peak_local_max  # scikit-image pulls in scipy: ~0.3 s, paid only by estimation
+
     votes = acc.votes.copy()
     work = HoughAccumulator(votes, acc.heights, acc.tans)
     alive = np.ones(len(d), dtype=bool)
