@@ -113,10 +113,6 @@ class WaymoFrame(Frame):
         }
         return build_sample(image, self.boxes, class_map, meta)
 
-    def laser_points(self, laser: str = "TOP", ret: int = 1) -> np.ndarray:
-        """(K, 8) float32 points of one laser and return, channels ``CHANNELS``, row-major pixel order."""
-        return self.range_images[(laser, ret)].unproject()
-
     def __repr__(self) -> str:
         images = ", ".join(f"{name}/{r}: {ri.height}x{ri.width}" for (name, r), ri in self.range_images.items())
         return f"WaymoFrame({self.frame_id!r}, {images}, {self.boxes!r})"

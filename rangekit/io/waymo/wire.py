@@ -16,7 +16,6 @@ import numpy as np
 VARINT, FIXED64, LENGTH, FIXED32 = 0, 1, 2, 5
 
 _DOUBLE = struct.Struct("<d")
-_FLOAT = struct.Struct("<f")
 
 
 class WireError(ValueError):
@@ -92,11 +91,6 @@ def _expect(wire_type: int, allowed: tuple[int, ...], field: int, what: str) -> 
 def as_double(wire_type: int, value, field: int) -> float:
     _expect(wire_type, (FIXED64,), field, "double")
     return _DOUBLE.unpack(value)[0]
-
-
-def as_float(wire_type: int, value, field: int) -> float:
-    _expect(wire_type, (FIXED32,), field, "float")
-    return _FLOAT.unpack(value)[0]
 
 
 def as_int(wire_type: int, value, field: int) -> int:
