@@ -60,7 +60,7 @@ def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
 
 def _summary(result: ConvertResult) -> None:
     m = result.manifest
-    totals = m.totals()
+    points = m.point_counts()
     table = Table(title=f"{result.out} ({m.source['dataset']} {m.source['split']})", show_header=False)
     table.add_column("what")
     table.add_column("value", justify="right")
@@ -70,9 +70,11 @@ def _summary(result: ConvertResult) -> None:
         ("skipped frames", f"{len(m.skipped)}"),
         ("shards (written / reused)", f"{len(m.shards)} ({result.written} / {result.reused})"),
         ("size", f"{sum(s.bytes for s in m.shards) / 2**20:.1f} MiB"),
-        ("points in layer 0", f"{totals.get('layer0', 0):,}"),
-        ("points in extra layers", f"{totals.get('extra_layers', 0):,}"),
-        ("points dropped", f"{totals.get('input', 0) - totals.get('layer0', 0) - totals.get('extra_layers', 0):,}"),
+        ("points in layer 0", f"{points['layer0']:,}"),
+        ("points in extra layers", f"{points['extra_layers']:,}"),
+        ("points dropped (over --layers)", f"{points['dropped']:,}"),
+        ("points outside the --fov crop", f"{points['outside_crop']:,}"),
+        ("invalid points (NaN, zero range, out of view)", f"{points['invalid']:,}"),
         ("time", f"{result.seconds:.1f} s ({rate:.1f} frames/s written)"),
     ]
     for row in rows:

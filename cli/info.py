@@ -22,15 +22,17 @@ def info(
     head = Table(title=f"{shards}: {m.source.get('dataset')} {m.source.get('split')}", show_header=False)
     head.add_column("what")
     head.add_column("value")
-    dropped = totals.get("input", 0) - totals.get("layer0", 0) - totals.get("extra_layers", 0)
+    points = m.point_counts()
     for row in (
         ("frames", f"{m.num_frames} ({len(m.skipped)} skipped)"),
         ("shards", f"{len(m.shards)}, {sum(s.bytes for s in m.shards) / 2**20:.1f} MiB"),
         ("channels", ", ".join(m.channels)),
         ("storage dtype", str(m.config.get("dtype"))),
-        ("points in layer 0", f"{totals.get('layer0', 0):,}"),
-        ("points in extra layers", f"{totals.get('extra_layers', 0):,}"),
-        ("points dropped", f"{dropped:,}"),
+        ("points in layer 0", f"{points['layer0']:,}"),
+        ("points in extra layers", f"{points['extra_layers']:,}"),
+        ("points dropped (over --layers)", f"{points['dropped']:,}"),
+        ("points outside the --fov crop", f"{points['outside_crop']:,}"),
+        ("invalid points (NaN, zero range, out of view)", f"{points['invalid']:,}"),
     ):
         head.add_row(*row)
     console.print(head)

@@ -241,6 +241,21 @@ def test_info_summarises_a_shard_folder(reference):
     assert "all 6 shard checksums match" in cli.output
 
 
+def test_point_counts_put_every_input_point_in_one_category(tmp_path, fixture_root):
+    """A front-90 crop's points outside the crop are counted as such, not as dropped."""
+    result = convert(config(fixture_root, fov="front90"), tmp_path / "f", RunOptions(workers=1))
+    points = result.manifest.point_counts()
+    files = sorted((fixture_root / "training" / "velodyne").glob("*.bin"))
+    assert points["input"] == sum(f.stat().st_size // 16 for f in files)
+    assert points["dropped"] == 0  # no --layers cap
+    # Roughly three quarters of a 360 degree scan lie outside the front 90 degrees.
+    assert 0.6 < points["outside_crop"] / points["input"] < 0.9
+    assert sum(v for k, v in points.items() if k != "input") == points["input"]
+    cli = CliRunner().invoke(app, ["info", str(tmp_path / "f")])
+    assert re.search(rf"points outside the --fov crop\s*│\s*{points['outside_crop']:,}", cli.output), cli.output
+    assert re.search(r"points dropped \(over --layers\)\s*│\s*0\b", cli.output), cli.output
+
+
 def test_ray_engine_gives_the_local_bytes(tmp_path, reference):
     pytest.importorskip("ray")
     root, ref_out, _ = reference

@@ -81,6 +81,18 @@ class Manifest:
                 out[key] = out.get(key, 0) + int(value)
         return dict(sorted(out.items()))
 
+    def point_counts(self) -> dict[str, int]:
+        """Where the input points went, summed over frames: the assembly's own categories.
+
+        ``layer0`` / ``extra_layers`` kept, ``dropped`` over a ``--layers`` cap,
+        ``outside_crop`` outside the ``--fov`` crop, ``invalid`` non-finite,
+        zero-range or outside the lasers' vertical field of view.
+        """
+        totals = self.totals()
+        invalid = sum(totals.get(k, 0) for k in ("nonfinite", "zero_range", "outside_vertical_fov"))
+        keys = ("input", "layer0", "extra_layers", "dropped", "outside_crop")
+        return {**{k: totals.get(k, 0) for k in keys}, "invalid": invalid}
+
     def to_json(self) -> str:
         data = asdict(self)
         data["num_frames"] = self.num_frames
