@@ -237,7 +237,7 @@ def test_no_label_zone_is_channel_3_equal_to_one(decoded):
 
 
 @pytest.mark.parametrize("count, height, width", [(1, 64, 2650), (2, 3, 5), (2, 7, 1)])
-def test_output_arrays_are_aligned_disjoint_and_zero(count, height, width):
+def test_output_arrays_are_aligned_and_disjoint(count, height, width):
     """One allocation holds a laser's outputs; each array is aligned for its type and owns its own bytes."""
     from rangekit.io.waymo import images
 
@@ -249,5 +249,27 @@ def test_output_arrays_are_aligned_disjoint_and_zero(count, height, width):
         assert mask.shape == index.shape == zone.shape == (height, width)
         assert (mask.dtype, index.dtype, zone.dtype) == (bool, np.int32, bool)
     for i, array in enumerate(arrays):
-        assert array.flags.aligned and array.flags.c_contiguous and not array.any()
+        assert array.flags.aligned and array.flags.c_contiguous
         assert not any(np.shares_memory(array, other) for other in arrays[i + 1 :])
+
+
+@pytest.mark.parametrize("laser", ["TOP", "FRONT"])
+@pytest.mark.parametrize("dense", [True, False])
+def test_stale_output_memory_is_fully_overwritten(decoded, laser, dense):
+    """Built into arrays full of garbage (as a reused slab is), every element comes out as from fresh memory."""
+    from rangekit.io.waymo import f32math, images
+
+    segment, frames, _ = decoded
+    record = segment.read_record(0)
+    raw, pixel_pose = images.inflate_laser(record, laser, (1, 2))
+    world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
+    for ret, image in raw.items():
+        out = images.output_arrays(1, *image.shape[:2])[0]
+        for array in out:
+            array.view(np.uint8)[...] = 0x7F  # NaN-like floats, True flags, large indices
+        built = images.build_range_image(image, record.calibrations[laser], pixel_pose, world_to_vehicle, dense, out)
+        reference = frames[0].range_images[(laser, ret)]
+        assert np.array_equal(built.tensor.view(np.uint32), reference.tensor.view(np.uint32))  # bits: +0.0, not -0.0
+        assert np.array_equal(built.mask, reference.mask)
+        assert np.array_equal(built.point_index, reference.point_index)
+        assert np.array_equal(built.fields["no_label_zone"], reference.fields["no_label_zone"])

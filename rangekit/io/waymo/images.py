@@ -16,6 +16,7 @@ from ...conventions import CHANNEL_INDEX, CHANNELS
 from ...range_image import RangeImage
 from . import f32math, geometry
 from .frame import FrameDecodeError, FrameRecord, LaserCalibration, inflate_matrix
+from .slabs import SlabPool
 
 
 def inflate_laser(
@@ -79,13 +80,15 @@ def laser_range_images(
     returns: Sequence[int],
     world_to_vehicle: np.ndarray | None,
     pixel_pose: "Callable[[], PixelPoses | None] | None" = None,
+    slabs: SlabPool | None = None,
 ) -> dict[tuple[str, int], RangeImage]:
     """Decode one laser of ``record``: {(name, return): RangeImage}.
 
     ``pixel_pose`` (TOP): a function giving ``top_pixel_poses(record)``, e.g.
     the ``result`` of a job inflating them alongside; by default they are
     inflated here, after the range images.
-    All returns' arrays share one allocation (``output_arrays``).
+    All returns' arrays share one allocation (``output_arrays``), from
+    ``slabs`` when given.
     """
     images = inflate_returns(record, name, returns)
     poses = None
@@ -95,22 +98,24 @@ def laser_range_images(
     shape = next(iter(images.values())).shape[:2]
     return {
         (name, ret): build_range_image(image, calibration, poses, world_to_vehicle, out=out)
-        for (ret, image), out in zip(images.items(), output_arrays(len(images), *shape))
+        for (ret, image), out in zip(images.items(), output_arrays(len(images), *shape, slabs=slabs))
     }
 
 
-def output_arrays(count: int, height: int, width: int) -> list[tuple[np.ndarray, ...]]:
+def output_arrays(count: int, height: int, width: int, slabs: SlabPool | None = None) -> list[tuple[np.ndarray, ...]]:
     """``count`` sets of (tensor, mask, point_index, no_label_zone) arrays for ``build_range_image(out=)``.
 
-    All are views of one zero-filled allocation: a large one gets huge
-    pages, so some thousand page faults fewer a frame than separate (H, W)
-    arrays. (A view keeps the whole allocation alive.) The tensors come
-    first, then the point indices, then the flags, so that every array is
-    aligned for its type.
+    All are views of one allocation, uninitialised (``build_range_image``
+    writes every element): a slab of ``slabs`` when given, else new memory.
+    A large one gets huge pages, so some thousand page faults fewer a frame
+    than separate (H, W) arrays. (A view keeps the whole allocation alive.)
+    The tensors come first, then the point indices, then the flags, so that
+    every array is aligned for its type.
     """
     pixels = height * width
     channels = len(CHANNELS)
-    memory = np.zeros(count * pixels * (4 * channels + 4 + 1 + 1), dtype=np.uint8)
+    nbytes = count * pixels * (4 * channels + 4 + 1 + 1)
+    memory = np.empty(nbytes, dtype=np.uint8) if slabs is None else slabs.take(nbytes)
     tensors, rest = np.split(memory, [count * pixels * 4 * channels])
     indices, flags = np.split(rest, [count * pixels * 4])
     tensors = tensors.view(np.float32).reshape(count, channels, height, width)
@@ -168,7 +173,8 @@ def build_range_image(
     of rows at a time so that the many passes stay in cache; sparse ones
     (second returns) on their valid pixels only. ``dense`` forces one way;
     both give the same result. ``out``: the arrays to fill, as
-    ``output_arrays`` gives them (default: new ones).
+    ``output_arrays`` gives them (default: new ones); every element is
+    written, whatever they held.
     """
     height, width = image.shape[:2]
     tables = angle_tables(calibration, height, width)
@@ -236,8 +242,10 @@ def _dense_rows(image, valid, tensor, point_index, no_label_zone, rows, first, t
 
 
 def _sparse(image, valid, count, tensor, point_index, tables, calibration, pixel_pose, world_to_vehicle) -> None:
-    """Fill the (zero-filled) tensor at the valid pixels only, and the point index."""
+    """Fill the measured and x, y, z channels (zeros at empty pixels) and the point index at the valid pixels."""
     _, _, sin_inc, cos_inc, sin_az, cos_az = tables
+    tensor[:3] = 0.0
+    tensor[5:] = 0.0
     width = image.shape[1]
     index = np.flatnonzero(valid)
     rows, cols = np.divmod(index, width)

@@ -25,6 +25,7 @@ from .frame import (
     parse_frame,
 )
 from .images import inflate_laser, laser_range_images, top_pixel_poses
+from .slabs import SlabPool
 from .tfrecord import TFRecordFile
 
 RETURNS: tuple[int, int] = (1, 2)
@@ -144,7 +145,9 @@ class WaymoSegment:
     ``returns`` restrict what is decoded. ``workers`` threads decode a
     frame's lasers concurrently (inflating and numpy release the GIL);
     ``workers=1`` decodes in the calling thread. The output does not depend
-    on ``workers``.
+    on ``workers``. A frame's arrays fill memory that frames dropped earlier
+    filled (``slabs.SlabPool``; never while anything still views it):
+    the segment keeps up to two frames' worth of it, freed by ``close()``.
 
     Bad records (truncated, CRC mismatch, corrupt zlib data, a range image
     whose shape does not match its calibration, a record that is not a
@@ -178,6 +181,7 @@ class WaymoSegment:
         self._good: list[int] | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._pool_pid: int | None = None
+        self._slabs = SlabPool(keep=2 * len(self.lasers))  # two frames' worth of lasers sharing one size
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -198,6 +202,7 @@ class WaymoSegment:
         if self._pool is not None and self._pool_pid == os.getpid():
             self._pool.shutdown()
         self._pool = None
+        self._slabs.clear()
         self.records.close()
 
     # -- record level --------------------------------------------------------------
@@ -221,14 +226,20 @@ class WaymoSegment:
             world_to_vehicle = f32math.inverse(parsed.pose) if "TOP" in self.lasers else None
             pool = self._executor()
             if pool is None:
-                parts = [laser_range_images(parsed, name, self.returns, world_to_vehicle) for name in self.lasers]
+                parts = [
+                    laser_range_images(parsed, name, self.returns, world_to_vehicle, slabs=self._slabs)
+                    for name in self.lasers
+                ]
                 boxes = frame_boxes(parsed.labels)
             else:
                 # The TOP pixel poses inflate alongside the TOP range images (submitted first, so started
                 # before the TOP job waits for them).
                 poses = pool.submit(top_pixel_poses, parsed) if "TOP" in self.lasers else None
                 futures = [
-                    pool.submit(laser_range_images, parsed, name, self.returns, world_to_vehicle, poses and poses.result)
+                    pool.submit(
+                        laser_range_images, parsed, name, self.returns, world_to_vehicle,
+                        poses and poses.result, self._slabs,
+                    )
                     for name in self.lasers
                 ]
                 try:
