@@ -13,7 +13,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -107,7 +107,11 @@ class RunOptions:
 
 @dataclass
 class ShardTask:
-    """Write shard ``shard`` from frames ``start`` .. ``stop - 1`` into ``out``."""
+    """Write shard ``shard`` from frames ``start`` .. ``stop - 1`` into ``out``.
+
+    ``threads``: how many threads a frame's decoding may use (0: all cores),
+    so that worker processes side by side do not oversubscribe the cores.
+    """
 
     shard: int
     start: int
@@ -115,6 +119,7 @@ class ShardTask:
     config: dict[str, Any]
     sensor: dict[str, Any]
     out: str
+    threads: int = 0
 
     @property
     def file(self) -> str:
@@ -165,7 +170,7 @@ def run_task(task: ShardTask) -> dict:
     ``skip_bad`` is off.
     """
     config = ConvertConfig.from_dict(task.config)
-    source = open_source(config, task.sensor)
+    source = open_source(config, task.sensor, task.threads)
     out = Path(task.out)
     frames, skipped = [], []
     writer = ShardWriter(out / task.file, dtype=config.dtype,
@@ -260,6 +265,17 @@ def plan(config: ConvertConfig, sensor: dict[str, Any], out: Path, count: int) -
             for k, start in enumerate(range(0, count, step))]
 
 
+def decode_threads(options: RunOptions, tasks: int) -> int:
+    """Threads per frame's decoding: the cores left to each of the processes that run side by side.
+
+    A Ray task holds one CPU of its node, so it decodes on one thread.
+    """
+    if options.engine == "ray":
+        return 1
+    side_by_side = max(1, min(options.workers, tasks))
+    return max(1, (os.cpu_count() or 1) // side_by_side)
+
+
 def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], records: list[dict]) -> Manifest:
     """The manifest of a finished conversion from its shard records (in shard order)."""
     shards, frames, tensors = [], [], {}
@@ -320,6 +336,8 @@ def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None =
             if on_progress:
                 on_progress(len(record["frames"]) + len(record["skipped"]), False)
     reused = len(records)
+    threads = decode_threads(options, len(pending))
+    pending = [replace(task, threads=threads) for task in pending]
     if options.engine == "ray":
         results = run_ray(run_task, pending, options.workers, options.address)
     else:

@@ -386,3 +386,30 @@ def test_progress_reports_every_frame_once(tmp_path, reference):
     convert(config(root, frames_per_shard=3), tmp_path / "out", RunOptions(workers=1),
             on_progress=lambda n, converted: events.append((n, converted)))
     assert events == [(3, False)] + [(1, True)] * 3
+
+
+def test_decode_threads_share_the_cores_between_side_by_side_workers(monkeypatch):
+    from rangekit.convert import decode_threads
+
+    monkeypatch.setattr("os.cpu_count", lambda: 8)
+    assert decode_threads(RunOptions(workers=1), tasks=10) == 8
+    assert decode_threads(RunOptions(workers=2), tasks=10) == 4
+    assert decode_threads(RunOptions(workers=8), tasks=10) == 1
+    assert decode_threads(RunOptions(workers=8), tasks=2) == 4  # only two processes run: each gets half
+    assert decode_threads(RunOptions(workers=3), tasks=10) == 2
+    assert decode_threads(RunOptions(workers=4, engine="ray"), tasks=10) == 1
+
+
+def test_waymo_shards_do_not_depend_on_workers_or_decoding_threads(tmp_path, waymo_dir):
+    inputs = []
+    for name in "ab":
+        inputs.append(str(tmp_path / f"{name}.tfrecord"))
+        shutil.copyfile(waymo_dir / "segment.tfrecord", inputs[-1])
+    folders = []
+    for workers in (1, 2):  # one process decoding on all cores, two decoding on one each
+        folders.append(tmp_path / f"out{workers}")
+        convert(ConvertConfig("waymo", inputs, width="native", frames_per_shard=2), folders[-1], RunOptions(workers=workers))
+    files = sorted(p.name for p in folders[0].glob("shard-*.mcap"))
+    assert len(files) == 2
+    for name in [*files, "manifest.json"]:
+        assert (folders[0] / name).read_bytes() == (folders[1] / name).read_bytes(), name

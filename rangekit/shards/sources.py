@@ -4,7 +4,9 @@ A source is rebuilt from the (plain-data) conversion config in every worker,
 so a task is a pure function of (config, sensor description, frame indices).
 ``sensor()`` runs once in the driver (KITTI: estimate or load the
 ``LaserIntrinsics``; Waymo: the segments' calibrations) and its result is
-passed to every task and stored in the manifest.
+passed to every task and stored in the manifest. ``threads`` is how many
+threads one frame's decoding may use (0: as many as there are cores); it
+never changes the output.
 """
 from __future__ import annotations
 
@@ -35,7 +37,7 @@ class KittiSource:
 
     dataset = "kitti"
 
-    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None):
+    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
         from ..io.kitti import KittiDataset
 
         if len(config.inputs) != 1:
@@ -142,8 +144,9 @@ class WaymoSource:
     dataset = "waymo"
     laser = "TOP"
 
-    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None):
+    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
         self.config = config
+        self.threads = threads
         self.split = config.split
         self._segments: dict[int, Any] = {}
         if sensor is None:  # the driver: scan every segment's record headers once
@@ -159,7 +162,8 @@ class WaymoSource:
         if s not in self._segments:
             from ..io.waymo import WaymoSegment
 
-            self._segments[s] = WaymoSegment(self.config.inputs[s], skip_bad=self.config.skip_bad, lasers=(self.laser,))
+            self._segments[s] = WaymoSegment(self.config.inputs[s], skip_bad=self.config.skip_bad, lasers=(self.laser,),
+                                             workers=self.threads or None)
         return self._segments[s]
 
     def __len__(self) -> int:
@@ -226,13 +230,13 @@ class WaymoSource:
 SOURCES = {"kitti": KittiSource, "waymo": WaymoSource}
 
 
-def open_source(config: "ConvertConfig", sensor: dict[str, Any] | None = None):
+def open_source(config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
     """The frame source the config names; in a task, ``sensor`` (from the driver) spares rescanning inputs."""
     try:
         kind = SOURCES[config.dataset]
     except KeyError:
         raise ConfigError(f"unknown dataset {config.dataset!r} (known: {', '.join(sorted(SOURCES))})") from None
-    return kind(config, sensor)
+    return kind(config, sensor, threads)
 
 
 def read_sample(source, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
