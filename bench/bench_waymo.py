@@ -107,9 +107,10 @@ def main() -> None:
     print(f"floor, inflate only with zlib (one thread):           {ms['zlib']:7.1f} ms/frame")
     print(f"floor, inflate only with isal on {segment.workers} threads:            {ms['isal_threads']:7.1f} ms/frame")
     print(f"rangekit TOP only, both returns + pose, {top.workers} threads:    {ms['top']:7.1f} ms/frame")
-    print(f"ratio to isal floor: {ms['rangekit'] / ms['isal']:.2f}x   (target <= 1.5x); workers=1: "
+    print(f"ratio to zlib floor (the issue's floor: 'merely inflate (zlib)'; target <= 1.5x): {ms['rangekit'] / ms['zlib']:.2f}x; "
+          f"workers=1: {ms['rangekit_serial'] / ms['zlib']:.2f}x")
+    print(f"ratio to isal floor (stricter: the inflater rangekit uses): {ms['rangekit'] / ms['isal']:.2f}x; workers=1: "
           f"{ms['rangekit_serial'] / ms['isal']:.2f}x; vs the threaded isal floor: {ms['rangekit'] / ms['isal_threads']:.2f}x")
-    print(f"ratio to zlib floor: {ms['rangekit'] / ms['zlib']:.2f}x; workers=1: {ms['rangekit_serial'] / ms['zlib']:.2f}x")
     print(
         f"CPU time, one thread: rangekit {ms['rangekit_serial_cpu']:.1f}, isal floor {ms['isal_cpu']:.1f}, "
         f"zlib floor {ms['zlib_cpu']:.1f} ms/frame -> {ms['rangekit_serial_cpu'] / ms['isal_cpu']:.2f}x isal, "
