@@ -66,17 +66,16 @@ def read_velodyne(path: str | Path, drop_nonfinite: bool = False) -> np.ndarray:
         points = _read_open3d(path)
     else:
         raise InputError(f"unsupported point-cloud extension {suffix!r} (expected .bin, .pcd or .ply)", path)
+    if np.isfinite(points).all():  # the common case, without a per-point pass (all(axis=1) is slow)
+        return points
     bad = ~np.isfinite(points).all(axis=1)
-    n_bad = int(bad.sum())
-    if n_bad:
-        if not drop_nonfinite:
-            raise InputError(
-                f"{n_bad} of {len(points)} points have non-finite values (first at point {int(np.argmax(bad))}); "
-                "pass drop_nonfinite=True to drop them",
-                path,
-            )
-        points = points[~bad]
-    return points
+    if not drop_nonfinite:
+        raise InputError(
+            f"{int(bad.sum())} of {len(points)} points have non-finite values (first at point {int(np.argmax(bad))}); "
+            "pass drop_nonfinite=True to drop them",
+            path,
+        )
+    return points[~bad]
 
 
 def _read_open3d(path: Path) -> np.ndarray:
