@@ -23,6 +23,7 @@ Prints figures and ratios; asserts nothing.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import shutil
 import tempfile
@@ -76,8 +77,8 @@ def best_ms(fn, repeat: int = 5) -> float:
     return best * 1e3
 
 
-def stored_form(sample) -> None:
-    """Section 5: bytes per stored tensor of one frame and the payload's zstd times."""
+def stored_form(sample, work: Path) -> None:
+    """Section 5: bytes per stored tensor of one frame, and what storing it costs, step by step."""
     zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True, write_content_size=True)
     stored = cast_for_storage(sample, "float32")
     print(f"\n5. one stored frame (float32, zstd level {ZSTD_LEVEL}; tensors over 10 kB, largest first)")
@@ -90,6 +91,17 @@ def stored_form(sample) -> None:
     unpack = zstandard.ZstdDecompressor()
     print(f"   payload {len(blob) / 1e6:.2f} MB -> {len(packed) / 1e6:.2f} MB: compress {best_ms(lambda: zstd.compress(blob)):.1f} ms, "
           f"decompress {best_ms(lambda: unpack.decompress(packed)):.1f} ms")
+    target = work / "one_frame.bin"
+
+    def write_and_sync() -> None:
+        with open(target, "wb") as f:
+            f.write(packed)
+            f.flush()
+            os.fsync(f.fileno())
+
+    print(f"   storing it, step by step (best of 5): cast + encode {best_ms(lambda: encode_sample(sample)):.1f} ms, "
+          f"zstd {best_ms(lambda: zstd.compress(blob)):.1f} ms, sha256 of the compressed bytes "
+          f"{best_ms(lambda: hashlib.sha256(packed).digest()):.1f} ms, write + fsync {best_ms(write_and_sync):.1f} ms")
 
 
 def main() -> None:
@@ -124,24 +136,29 @@ def main() -> None:
         src = open_source(config(n))
         sensor = {"intrinsics": intrinsics.to_dict()}
         src.sample(0, sensor)  # warm caches
-        pipeline_s = write_s = 0.0
+        pipeline_s = write_s = pipeline_cpu = write_cpu = 0.0
         with ShardWriter(work / "interleaved.mcap") as writer:
             for i in range(n):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 sample, _ = src.sample(i, sensor)
-                t1 = time.perf_counter()
+                t1, c1 = time.perf_counter(), time.thread_time()
                 writer.add(sample, i)
                 write_s += time.perf_counter() - t1
+                write_cpu += time.thread_time() - c1
                 pipeline_s += t1 - t0
+                pipeline_cpu += c1 - c0
                 del sample
-            t3 = time.perf_counter()
+            t3, c3 = time.perf_counter(), time.thread_time()
         write_s += time.perf_counter() - t3  # finish, fsync, sha256, rename
+        write_cpu += time.thread_time() - c3
         whole = min(run(n, 1, f"one_core_{k}", frames_per_shard=n) for k in range(2))
         first_sample, _ = src.sample(0, sensor)
         print(f"\n1. conversion on one core ({n} frames)")
         print(f"   read + assemble + targets: {pipeline_s / n * 1e3:5.0f} ms/frame   ({n / pipeline_s:5.2f} frames/s)")
         print(f"   + shard writing          : {write_s / n * 1e3:5.0f} ms/frame   (encode, zstd, write, fsync, sha256)")
         print(f"   shard-writing overhead   : {100 * write_s / pipeline_s:+5.1f} %  (same frames, interleaved; target <= 30 %)")
+        print(f"   the same in CPU time     : {pipeline_cpu / n * 1e3:5.1f} + {write_cpu / n * 1e3:.1f} ms/frame = "
+              f"{100 * write_cpu / pipeline_cpu:+5.1f} %  (without waits for the disk: fsync, writeback throttling)")
         print(f"   end-to-end convert()     : {whole / n * 1e3:5.0f} ms/frame   ({n / whole:5.2f} frames/s per core, best of 2)")
 
         # 2. scaling: 2 workers vs 1 on the same frames (8 shards)
@@ -199,7 +216,7 @@ def main() -> None:
             size = sum(a.nbytes for k, a in ds[0].items() if k != "meta") / 2**20
             print(f"   {dtype}: ShardDataset {args.reads / shards:6.1f} frames/s   np.load {args.reads / loads:6.1f} frames/s"
                   f"   ratio {loads / shards:.2f}   ({size:.1f} MiB of arrays per frame; target >= 200 frames/s)")
-        stored_form(first_sample)
+        stored_form(first_sample, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
