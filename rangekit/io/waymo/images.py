@@ -1,9 +1,10 @@
 """Range images of one laser: inflate the WOD payloads, then build ``RangeImage`` tensors.
 
-``laser_range_images`` is the unit of work of a frame (one per laser, run
-in parallel by ``WaymoSegment``, beside a ``top_pixel_poses`` job for the
-TOP pixel pose): inflate both returns, check their shapes, and turn them
-into points with ``geometry``.
+``return_range_image`` is the unit of work of a frame (one per laser and
+return, run in parallel by ``WaymoSegment``, beside a ``top_pixel_poses``
+job for the TOP pixel pose): inflate one return, check its shape against
+the calibration, and turn it into points with ``geometry``;
+``check_same_shapes`` then compares a laser's returns.
 """
 from __future__ import annotations
 
@@ -30,27 +31,37 @@ def inflate_laser(
 
 def inflate_returns(record: FrameRecord, name: str, returns: Sequence[int]) -> dict[int, np.ndarray]:
     """Inflate and shape-check one laser's range images [H, W, 4], by return."""
+    images = {ret: inflate_return(record, name, ret) for ret in returns}
+    check_same_shapes(name, images)
+    return images
+
+
+def inflate_return(record: FrameRecord, name: str, ret: int) -> np.ndarray:
+    """Inflate one laser's return ``ret`` range image [H, W, 4], its rows checked against the calibration."""
     if name not in record.lasers:
         raise FrameDecodeError(f"frame has no {name} laser (has: {', '.join(record.lasers)})")
     if name not in record.calibrations:
         raise FrameDecodeError(f"context has no calibration for the {name} laser")
     laser = record.lasers[name]
     calibration = record.calibrations[name]
-    images: dict[int, np.ndarray] = {}
-    for ret in returns:
-        if ret not in laser.range_images:
-            raise FrameDecodeError(f"{name} laser has no return {ret} range image")
-        image = inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image")
-        if calibration.beam_inclinations is not None and len(calibration.beam_inclinations) != image.shape[0]:
-            raise FrameDecodeError(
-                f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
-                f"{len(calibration.beam_inclinations)} beam inclinations"
-            )
-        first = next(iter(images.values()), None)
-        if first is not None and image.shape != first.shape:
-            raise FrameDecodeError(f"{name} return {ret} range image is {image.shape[:2]}, return 1 is {first.shape[:2]}")
-        images[ret] = image
-    return images
+    if ret not in laser.range_images:
+        raise FrameDecodeError(f"{name} laser has no return {ret} range image")
+    image = inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image")
+    if calibration.beam_inclinations is not None and len(calibration.beam_inclinations) != image.shape[0]:
+        raise FrameDecodeError(
+            f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
+            f"{len(calibration.beam_inclinations)} beam inclinations"
+        )
+    return image
+
+
+def check_same_shapes(name: str, images: dict[int, np.ndarray | RangeImage]) -> None:
+    """Raise ``FrameDecodeError`` unless all of a laser's returns (raw or built) have one (H, W)."""
+    shapes = {ret: tuple(image.shape[:2]) if isinstance(image, np.ndarray) else image.shape for ret, image in images.items()}
+    first_ret, first = next(iter(shapes.items()))
+    for ret, shape in shapes.items():
+        if shape != first:
+            raise FrameDecodeError(f"{name} return {ret} range image is {shape}, return {first_ret} is {first}")
 
 
 def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
@@ -74,32 +85,27 @@ def _matching_pose(pixel_pose: "PixelPoses | None", images: dict[int, np.ndarray
     return pixel_pose
 
 
-def laser_range_images(
+def return_range_image(
     record: FrameRecord,
     name: str,
-    returns: Sequence[int],
+    ret: int,
     world_to_vehicle: np.ndarray | None,
     pixel_pose: "Callable[[], PixelPoses | None] | None" = None,
     slabs: SlabPool | None = None,
-) -> dict[tuple[str, int], RangeImage]:
-    """Decode one laser of ``record``: {(name, return): RangeImage}.
+) -> RangeImage:
+    """Decode laser ``name``'s return ``ret`` of ``record`` into a ``RangeImage``.
 
     ``pixel_pose`` (TOP): a function giving ``top_pixel_poses(record)``, e.g.
     the ``result`` of a job inflating them alongside; by default they are
-    inflated here, after the range images.
-    All returns' arrays share one allocation (``output_arrays``), from
-    ``slabs`` when given.
+    inflated here, after the range image. The arrays are views of one
+    allocation (``output_arrays``), from ``slabs`` when given.
     """
-    images = inflate_returns(record, name, returns)
+    image = inflate_return(record, name, ret)
     poses = None
     if name == "TOP":
-        poses = _matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), images)
-    calibration = record.calibrations[name]
-    shape = next(iter(images.values())).shape[:2]
-    return {
-        (name, ret): build_range_image(image, calibration, poses, world_to_vehicle, out=out)
-        for (ret, image), out in zip(images.items(), output_arrays(len(images), *shape, slabs=slabs))
-    }
+        poses = _matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), {ret: image})
+    out = output_arrays(1, *image.shape[:2], slabs=slabs)[0]
+    return build_range_image(image, record.calibrations[name], poses, world_to_vehicle, out=out)
 
 
 def output_arrays(count: int, height: int, width: int, slabs: SlabPool | None = None) -> list[tuple[np.ndarray, ...]]:

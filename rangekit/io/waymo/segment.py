@@ -1,6 +1,7 @@
 """WaymoSegment: one WOD ``.tfrecord`` segment as a sequence of decoded frames."""
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -24,7 +25,7 @@ from .frame import (
     label_difficulty,
     parse_frame,
 )
-from .images import inflate_laser, laser_range_images, top_pixel_poses
+from .images import check_same_shapes, inflate_laser, return_range_image, top_pixel_poses
 from .slabs import SlabPool
 from .tfrecord import TFRecordFile
 
@@ -174,14 +175,14 @@ class WaymoSegment:
         # TOP first: it is the largest job, so it starts while the others queue.
         self.lasers = tuple(sorted(dict.fromkeys(lasers), key=lambda name: LASER_IDS[name]))
         self.returns = tuple(sorted(set(returns)))
-        jobs = len(self.lasers) + ("TOP" in self.lasers)  # one per laser, and the TOP pixel poses
+        jobs = len(self.lasers) * len(self.returns) + ("TOP" in self.lasers)  # one per image, and the TOP pixel poses
         self.workers = max(1, min(jobs, workers if workers is not None else (os.cpu_count() or 1)))
         self.records = TFRecordFile(self.path, stop_at_bad_framing=skip_bad)
         self.skipped: list[tuple[int, str]] = []
         self._good: list[int] | None = None
         self._pool: ThreadPoolExecutor | None = None
         self._pool_pid: int | None = None
-        self._slabs = SlabPool(keep=2 * len(self.lasers))  # two frames' worth of lasers sharing one size
+        self._slabs = SlabPool(keep=2 * len(self.lasers) * len(self.returns))  # two frames' worth of images of one size
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -224,32 +225,32 @@ class WaymoSegment:
             # the payload is done with when this returns: read it into the thread's reused buffer
             parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
             world_to_vehicle = f32math.inverse(parsed.pose) if "TOP" in self.lasers else None
+            # One job per image, the larger first returns first (TOP, the largest, leading), so that
+            # the threads finish close together.
+            jobs = [(name, ret) for ret in self.returns for name in self.lasers]
             pool = self._executor()
             if pool is None:
-                parts = [
-                    laser_range_images(parsed, name, self.returns, world_to_vehicle, slabs=self._slabs)
-                    for name in self.lasers
-                ]
+                poses = functools.cache(lambda: top_pixel_poses(parsed))  # once, for both TOP returns
+                images = {job: return_range_image(parsed, *job, world_to_vehicle, poses, self._slabs) for job in jobs}
                 boxes = frame_boxes(parsed.labels)
             else:
-                # The TOP pixel poses inflate alongside the TOP range images (submitted first, so started
-                # before the TOP job waits for them).
+                # The TOP pixel poses inflate in a job of their own, submitted first, so started
+                # before a TOP job waits for them.
                 poses = pool.submit(top_pixel_poses, parsed) if "TOP" in self.lasers else None
-                futures = [
-                    pool.submit(
-                        laser_range_images, parsed, name, self.returns, world_to_vehicle,
-                        poses and poses.result, self._slabs,
-                    )
-                    for name in self.lasers
-                ]
+                futures = {
+                    job: pool.submit(return_range_image, parsed, *job, world_to_vehicle, poses and poses.result, self._slabs)
+                    for job in jobs
+                }
                 try:
                     boxes = frame_boxes(parsed.labels)  # meanwhile, in this thread
                 finally:
-                    wait(futures + ([poses] if poses else []))  # no job may still read the payload once this returns
-                parts = [future.result() for future in futures]
+                    wait([*futures.values(), *([poses] if poses else [])])  # no job may still read the payload
+                images = {job: future.result() for job, future in futures.items()}
+            for name in self.lasers:
+                check_same_shapes(name, {ret: images[(name, ret)] for ret in self.returns})
         except (FrameDecodeError, np.linalg.LinAlgError) as exc:
             raise self._error(record, exc) from None
-        images = {key: image for part in parts for key, image in part.items()}
+        images = {(name, ret): images[(name, ret)] for name in self.lasers for ret in self.returns}
         return WaymoFrame(
             frame_id=f"{parsed.context_name}_{parsed.timestamp_micros}",
             range_images=images,
