@@ -236,18 +236,16 @@ def test_no_label_zone_is_channel_3_equal_to_one(decoded):
         assert 0 < zone.mean() < 0.5  # a few zones, not the whole image
 
 
-@pytest.mark.parametrize("count, height, width", [(1, 64, 2650), (2, 3, 5), (2, 7, 1)])
-def test_output_arrays_are_aligned_and_disjoint(count, height, width):
-    """One allocation holds a laser's outputs; each array is aligned for its type and owns its own bytes."""
+@pytest.mark.parametrize("height, width", [(64, 2650), (3, 5), (7, 1)])
+def test_output_arrays_are_aligned_and_disjoint(height, width):
+    """One allocation holds an image's outputs; each array is aligned for its type and owns its own bytes."""
     from rangekit.io.waymo import images
 
-    sets = images.output_arrays(count, height, width)
-    assert len(sets) == count
-    arrays = [array for arrays in sets for array in arrays]
-    for (tensor, mask, index, zone) in sets:
-        assert tensor.shape == (len(CHANNELS), height, width) and tensor.dtype == np.float32
-        assert mask.shape == index.shape == zone.shape == (height, width)
-        assert (mask.dtype, index.dtype, zone.dtype) == (bool, np.int32, bool)
+    arrays = images.output_arrays(height, width)
+    tensor, mask, index, zone = arrays
+    assert tensor.shape == (len(CHANNELS), height, width) and tensor.dtype == np.float32
+    assert mask.shape == index.shape == zone.shape == (height, width)
+    assert (mask.dtype, index.dtype, zone.dtype) == (bool, np.int32, bool)
     for i, array in enumerate(arrays):
         assert array.flags.aligned and array.flags.c_contiguous
         assert not any(np.shares_memory(array, other) for other in arrays[i + 1 :])
@@ -264,7 +262,7 @@ def test_stale_output_memory_is_fully_overwritten(decoded, laser, dense):
     raw, pixel_pose = images.inflate_laser(record, laser, (1, 2))
     world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
     for ret, image in raw.items():
-        out = images.output_arrays(1, *image.shape[:2])[0]
+        out = images.output_arrays(*image.shape[:2])
         for array in out:
             array.view(np.uint8)[...] = 0x7F  # NaN-like floats, True flags, large indices
         built = images.build_range_image(image, record.calibrations[laser], pixel_pose, world_to_vehicle, dense, out)

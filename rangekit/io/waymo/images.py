@@ -104,30 +104,29 @@ def return_range_image(
     poses = None
     if name == "TOP":
         poses = _matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), {ret: image})
-    out = output_arrays(1, *image.shape[:2], slabs=slabs)[0]
+    out = output_arrays(*image.shape[:2], slabs=slabs)
     return build_range_image(image, record.calibrations[name], poses, world_to_vehicle, out=out)
 
 
-def output_arrays(count: int, height: int, width: int, slabs: SlabPool | None = None) -> list[tuple[np.ndarray, ...]]:
-    """``count`` sets of (tensor, mask, point_index, no_label_zone) arrays for ``build_range_image(out=)``.
+def output_arrays(height: int, width: int, slabs: SlabPool | None = None) -> tuple[np.ndarray, ...]:
+    """(tensor, mask, point_index, no_label_zone) arrays of one image, for ``build_range_image(out=)``.
 
     All are views of one allocation, uninitialised (``build_range_image``
     writes every element): a slab of ``slabs`` when given, else new memory.
-    A large one gets huge pages, so some thousand page faults fewer a frame
-    than separate (H, W) arrays. (A view keeps the whole allocation alive.)
-    The tensors come first, then the point indices, then the flags, so that
-    every array is aligned for its type.
+    A large one gets huge pages, so some hundred page faults fewer than
+    separate (H, W) arrays when it is fresh. (A view keeps the whole
+    allocation alive.) The tensor comes first, then the point index, then
+    the flags, so that every array is aligned for its type.
     """
     pixels = height * width
     channels = len(CHANNELS)
-    nbytes = count * pixels * (4 * channels + 4 + 1 + 1)
+    nbytes = pixels * (4 * channels + 4 + 1 + 1)
     memory = np.empty(nbytes, dtype=np.uint8) if slabs is None else slabs.take(nbytes)
-    tensors, rest = np.split(memory, [count * pixels * 4 * channels])
-    indices, flags = np.split(rest, [count * pixels * 4])
-    tensors = tensors.view(np.float32).reshape(count, channels, height, width)
-    indices = indices.view(np.int32).reshape(count, height, width)
-    flags = flags.view(bool).reshape(2, count, height, width)
-    return [(tensors[i], flags[0, i], indices[i], flags[1, i]) for i in range(count)]
+    tensor, rest = np.split(memory, [pixels * 4 * channels])
+    index, flags = np.split(rest, [pixels * 4])
+    flags = flags.view(bool).reshape(2, height, width)
+    return (tensor.view(np.float32).reshape(channels, height, width), flags[0],
+            index.view(np.int32).reshape(height, width), flags[1])
 
 
 def angle_tables(calibration: LaserCalibration, height: int, width: int) -> tuple[np.ndarray, ...]:
@@ -185,7 +184,7 @@ def build_range_image(
     height, width = image.shape[:2]
     tables = angle_tables(calibration, height, width)
     inclinations, azimuths = tables[:2]
-    tensor, valid, point_index, no_label_zone = output_arrays(1, height, width)[0] if out is None else out
+    tensor, valid, point_index, no_label_zone = output_arrays(height, width) if out is None else out
     tensor[CHANNEL_INDEX["inclination"]] = inclinations[:, None]
     tensor[CHANNEL_INDEX["azimuth"]] = azimuths[None, :]
     if dense is None:  # judged on every 8th row; either way the output is the same

@@ -144,7 +144,7 @@ class WaymoSegment:
     The file is streamed: ``len()`` reads only the record headers (an offset
     index built once), ``seg[i]`` reads and decodes one record. ``lasers`` and
     ``returns`` restrict what is decoded. ``workers`` threads decode a
-    frame's lasers concurrently (inflating and numpy release the GIL);
+    frame's images concurrently (inflating and numpy release the GIL);
     ``workers=1`` decodes in the calling thread. The output does not depend
     on ``workers``. A frame's arrays fill memory that frames dropped earlier
     filled (``slabs.SlabPool``; never while anything still views it):
