@@ -97,16 +97,17 @@ def read_payloads(path) -> list[bytes]:
     return out
 
 
-def replace_top_return1(frame: bytes, new_compressed: bytes, field_number: int = 2) -> bytes:
-    """The Frame with a field of the TOP laser's ri_return1 replaced (2: range image, 4: pixel pose)."""
+def replace_range_image(frame: bytes, new_compressed: bytes, laser: int, ri_field: int, field_number: int = 2) -> bytes:
+    """The Frame with a field of laser ``laser``'s ri_return (``ri_field`` 2: first, 3: second) replaced
+    (``field_number`` 2: range image, 4: pixel pose)."""
     fields = []
     for field, wire, value in pb_fields(frame):
         if field == 5:  # Frame.lasers
-            laser = pb_fields(value)
-            if any(f == 1 and v == 1 for f, _, v in laser):  # Laser.name == TOP
+            parts = pb_fields(value)
+            if any(f == 1 and v == laser for f, _, v in parts):  # Laser.name
                 rebuilt = []
-                for f, w, v in laser:
-                    if f == 2:  # Laser.ri_return1
+                for f, w, v in parts:
+                    if f == ri_field:
                         v = pb_encode([(rf, rw, new_compressed if rf == field_number else rv) for rf, rw, rv in pb_fields(v)])
                     rebuilt.append((f, w, v))
                 value = pb_encode(rebuilt)
@@ -114,12 +115,21 @@ def replace_top_return1(frame: bytes, new_compressed: bytes, field_number: int =
     return pb_encode(fields)
 
 
-def top_return1_compressed(frame: bytes) -> bytes:
+def replace_top_return1(frame: bytes, new_compressed: bytes, field_number: int = 2) -> bytes:
+    """The Frame with a field of the TOP laser's ri_return1 replaced (2: range image, 4: pixel pose)."""
+    return replace_range_image(frame, new_compressed, laser=1, ri_field=2, field_number=field_number)
+
+
+def range_image_compressed(frame: bytes, laser: int, ri_field: int) -> bytes:
     for field, _, value in pb_fields(frame):
-        if field == 5 and any(f == 1 and v == 1 for f, _, v in pb_fields(value)):
-            ri = next(v for f, _, v in pb_fields(value) if f == 2)
+        if field == 5 and any(f == 1 and v == laser for f, _, v in pb_fields(value)):
+            ri = next(v for f, _, v in pb_fields(value) if f == ri_field)
             return next(v for f, _, v in pb_fields(ri) if f == 2)
-    raise AssertionError("no TOP laser")
+    raise AssertionError(f"no laser {laser}")
+
+
+def top_return1_compressed(frame: bytes) -> bytes:
+    return range_image_compressed(frame, laser=1, ri_field=2)
 
 
 @pytest.fixture(scope="module")
@@ -239,6 +249,22 @@ def test_range_image_shape_must_match_calibration(tmp_path, payloads):
     _expect_error(path, 1, "63 rows", "64 beam inclinations")
     segment = WaymoSegment(path, skip_bad=True)
     assert len(segment) == 1 and segment.skipped[0][0] == 1
+
+
+def test_returns_of_one_laser_must_share_a_shape(tmp_path, payloads):
+    """FRONT's second return one column narrower than its first: its calibration cannot tell, the comparison does."""
+    matrix = pb_fields(zlib.decompress(range_image_compressed(payloads[0], laser=2, ri_field=3)))
+    data = next(v for f, _, v in matrix if f == 1)
+    narrower = np.frombuffer(data, dtype="<f4").reshape(200, 600, 4)[:, :599]
+    shape = pb_encode([(1, 0, 200), (1, 0, 599), (1, 0, 4)])
+    blob = zlib.compress(pb_encode([pb_len(1, np.ascontiguousarray(narrower).tobytes()), pb_len(2, shape)]))
+    path = tmp_path / "returns.tfrecord"
+    write_tfrecord(path, [replace_range_image(payloads[0], blob, laser=2, ri_field=3), payloads[1]])
+    for workers in (1, 2):
+        with pytest.raises(InputError, match=r"FRONT return 2 range image is \(200, 599\), return 1 is \(200, 600\)"):
+            WaymoSegment(path, workers=workers)[0]
+    segment = WaymoSegment(path, skip_bad=True)
+    assert len(segment) == 1 and segment.skipped[0][0] == 0
 
 
 def test_matrix_size_must_match_its_shape(tmp_path, payloads):
