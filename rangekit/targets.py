@@ -315,12 +315,9 @@ def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray) -> np.
     if len(params) == 0 or not mask.any():
         return owner
     xyz = image[CHANNEL_INDEX["x"] : CHANNEL_INDEX["z"] + 1]
-    middle, half = _column_arcs(xyz, mask)
-    span_middle, span_half = _box_spans(params)
-    # (boxes, columns) hits: a column is visited when its arc of point azimuths meets the box's span.
-    hits = np.abs(wrap_angle(middle[None, :] - span_middle[:, None])) <= half[None, :] + span_half[:, None]
+    visits = _box_columns(*_column_arcs(xyz, mask), *_box_spans(params))
     for m in range(len(params) - 1, -1, -1):  # reverse so the lowest index wins
-        cols = _as_columns(np.flatnonzero(hits[m]))
+        cols = _as_columns(visits[m])
         if cols is None:
             continue
         sub = xyz[:, :, cols]
@@ -331,6 +328,40 @@ def pixel_owners(image: np.ndarray, mask: np.ndarray, params: np.ndarray) -> np.
         columns = np.arange(width)[cols][at[inside]]
         owner[rows[inside], columns] = m
     return owner
+
+
+def _box_columns(middle: np.ndarray, half: np.ndarray, span_middle: np.ndarray, span_half: np.ndarray) -> list[np.ndarray]:
+    """Per box, the ascending columns whose arc of point azimuths meets the box's azimuth span.
+
+    The test is |wrap(middle - span_middle)| <= half + span_half (radians, as
+    ``_column_arcs`` and ``_box_spans`` give them), evaluated only on the
+    columns a binary search over the sorted arc middles finds within reach:
+    O(boxes x log columns + candidates), not O(boxes x columns).
+    """
+    valid = np.flatnonzero(half > -np.inf)
+    if valid.size == 0:
+        return [valid] * len(span_middle)
+    wrapped = wrap_angle(middle[valid])  # in [-pi, pi): a span's window wraps at most once each way
+    order = np.argsort(wrapped, kind="stable")
+    ordered, columns = wrapped[order], valid[order]
+    reach = float(half[valid].max())
+    visits = []
+    for centre, width in zip(wrap_angle(span_middle), span_half):
+        if width + reach >= math.pi:
+            candidates = valid
+        else:
+            lo, hi = centre - width - reach - _SEARCH_SLACK, centre + width + reach + _SEARCH_SLACK
+            candidates = np.sort(np.concatenate([
+                columns[np.searchsorted(ordered, lo + shift) : np.searchsorted(ordered, hi + shift, side="right")]
+                for shift in (-TWO_PI, 0.0, TWO_PI)
+            ]))
+        hit = np.abs(wrap_angle(middle[candidates] - span_middle[len(visits)])) <= half[candidates] + span_half[len(visits)]
+        visits.append(candidates[hit])
+    return visits
+
+
+_SEARCH_SLACK = 1e-9
+"""Radians added to a box's search window: wrapping the middles first may round them by ~1e-16."""
 
 
 def _near(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:

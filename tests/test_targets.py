@@ -67,6 +67,21 @@ def test_boxes_behind_across_the_seam_and_around_the_sensor():
         assert set(np.unique(expected)) >= {0, 1, 2}
 
 
+def test_box_columns_equal_the_brute_force_test():
+    """The binary-searched visits equal |wrap(middle - span)| <= half + span_half over every (box, column)."""
+    rng = np.random.default_rng(7)
+    for trial in range(40):
+        width = int(rng.integers(1, 400))
+        middle = rng.uniform(-2 * math.pi, 2 * math.pi, width)  # arcs' middles may leave [-pi, pi)
+        half = rng.uniform(0, 0.3 if trial % 2 else 0.01, width)
+        half[rng.random(width) < 0.2] = -np.inf  # empty columns
+        span_middle = np.concatenate([rng.uniform(-2 * math.pi, 2 * math.pi, 12), [math.pi, -math.pi]])
+        span_half = np.concatenate([rng.uniform(0, 1.0, 12), [0.05, 4.0]])  # 4.0: a box around the sensor
+        brute = np.abs(T.wrap_angle(middle[None, :] - span_middle[:, None])) <= half[None, :] + span_half[:, None]
+        visits = T._box_columns(middle, half, span_middle, span_half)
+        assert [v.tolist() for v in visits] == [np.flatnonzero(row).tolist() for row in brute]
+
+
 def test_owners_need_only_the_xyz_channels(sim):
     """Waymo-like images: x, y, z in a frame whose origin is 1.4 m behind the sensor, the
     azimuth channel the column's angle in the sensor frame (as Waymo stores it)."""
