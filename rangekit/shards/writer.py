@@ -72,6 +72,16 @@ def sha256_file(path: str | Path, block: int = 1 << 22) -> str:
     return digest.hexdigest()
 
 
+def _drop_cached(fd: int) -> None:
+    """Let the kernel drop a synced file's pages from the page cache (Linux; a no-op elsewhere).
+
+    A conversion writes far more than it will read back soon; the freed pages
+    serve the next shard's writes instead of crowding out other cached files.
+    """
+    if hasattr(os, "posix_fadvise"):
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+
+
 def _fsync_dir(folder: Path) -> None:
     fd = os.open(folder, os.O_RDONLY)
     try:
@@ -156,6 +166,7 @@ class ShardWriter:
                 self._writer.finish()
                 self._file.file.flush()
                 os.fsync(self._file.file.fileno())
+                _drop_cached(self._file.file.fileno())
             self._file.file.close()
         except BaseException:
             self._file.file.close()
