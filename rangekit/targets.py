@@ -347,7 +347,7 @@ def _box_columns(middle: np.ndarray, half: np.ndarray, span_middle: np.ndarray, 
     reach = float(half[valid].max())
     visits = []
     for centre, width in zip(wrap_angle(span_middle), span_half):
-        if width + reach >= math.pi:
+        if width + reach + _SEARCH_SLACK >= math.pi:  # the window would meet itself across the wrap
             candidates = valid
         else:
             lo, hi = centre - width - reach - _SEARCH_SLACK, centre + width + reach + _SEARCH_SLACK

@@ -400,16 +400,26 @@ def test_decode_threads_share_the_cores_between_side_by_side_workers(monkeypatch
     assert decode_threads(RunOptions(workers=4, engine="ray"), tasks=10) == 1
 
 
-def test_waymo_shards_do_not_depend_on_workers_or_decoding_threads(tmp_path, waymo_dir):
+def test_waymo_shards_do_not_depend_on_workers_or_decoding_threads(tmp_path, waymo_dir, monkeypatch):
+    from test_waymo_records import read_payloads, replace_range_image, write_tfrecord, _with_bad_label
+
+    monkeypatch.setattr("os.cpu_count", lambda: 2)  # 1 worker decodes on 2 threads, 2 workers on 1 each
     inputs = []
     for name in "ab":
         inputs.append(str(tmp_path / f"{name}.tfrecord"))
         shutil.copyfile(waymo_dir / "segment.tfrecord", inputs[-1])
+    payloads = read_payloads(waymo_dir / "segment.tfrecord")  # and a record with two problems, skipped alike
+    damaged = _with_bad_label(replace_range_image(payloads[0], b"bad", laser=1, ri_field=2))
+    inputs.append(str(tmp_path / "c.tfrecord"))
+    write_tfrecord(inputs[-1], [damaged, payloads[1]])
     folders = []
-    for workers in (1, 2):  # one process decoding on all cores, two decoding on one each
+    for workers in (1, 2):
         folders.append(tmp_path / f"out{workers}")
-        convert(ConvertConfig("waymo", inputs, width="native", frames_per_shard=2), folders[-1], RunOptions(workers=workers))
+        convert(ConvertConfig("waymo", inputs, width="native", frames_per_shard=2, skip_bad=True), folders[-1],
+                RunOptions(workers=workers))
     files = sorted(p.name for p in folders[0].glob("shard-*.mcap"))
-    assert len(files) == 2
+    assert len(files) == 3
+    skipped = Manifest.load(folders[0]).skipped
+    assert len(skipped) == 1 and "malformed laser label" in skipped[0].reason
     for name in [*files, "manifest.json"]:
         assert (folders[0] / name).read_bytes() == (folders[1] / name).read_bytes(), name

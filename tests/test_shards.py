@@ -125,6 +125,30 @@ def test_same_samples_same_bytes(tmp_path, samples):
     assert sha256_file(tmp_path / "c.mcap") != a.sha256
 
 
+def test_a_refused_page_cache_hint_loses_nothing(tmp_path, samples, monkeypatch):
+    """posix_fadvise is only a hint: a file system refusing it must not cost the synced shard."""
+    import os
+
+    def refuse(*args):
+        raise OSError(22, "Invalid argument")
+
+    monkeypatch.setattr(os, "posix_fadvise", refuse, raising=False)
+    writer = write_shard(tmp_path / "s.mcap", samples)
+    assert writer.sha256 == sha256_file(tmp_path / "s.mcap")
+    assert len(ShardReader(tmp_path / "s.mcap")) == len(samples)
+
+
+def test_gathered_pieces_are_their_bytes_joined():
+    from rangekit.shards.mcapio import _GatherBuffer
+
+    pieces = [b"head", memoryview(np.arange(6, dtype=np.float32)), memoryview(np.arange(4, dtype=np.uint8).reshape(2, 2)), b""]
+    buffer = _GatherBuffer()
+    with buffer.gather(pieces) as joined:
+        assert bytes(joined) == b"".join(bytes(p) for p in pieces)
+    with buffer.gather([b"ab"]) as again:  # the buffer is reused, and only the new bytes show
+        assert bytes(again) == b"ab"
+
+
 DTYPES = ["bool", "uint8", "int8", "int16", "uint16", "float16", "int32", "uint32", "float32", "float64", "int64", "uint64"]
 
 

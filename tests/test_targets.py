@@ -80,6 +80,9 @@ def test_box_columns_equal_the_brute_force_test():
         brute = np.abs(T.wrap_angle(middle[None, :] - span_middle[:, None])) <= half[None, :] + span_half[:, None]
         visits = T._box_columns(middle, half, span_middle, span_half)
         assert [v.tolist() for v in visits] == [np.flatnonzero(row).tolist() for row in brute]
+    # A window just short of a full turn once met itself across the wrap and listed a column twice.
+    middle, half = np.array([-math.pi + 3e-10, 0.5]), np.array([0.1, 0.1])
+    assert [v.tolist() for v in T._box_columns(middle, half, np.array([0.0]), np.array([math.pi - 0.1 - 1e-10]))] == [[0, 1]]
 
 
 def test_owners_need_only_the_xyz_channels(sim):

@@ -206,7 +206,8 @@ def test_dense_and_sparse_paths_agree(decoded, laser):
 
     segment, frames, _ = decoded
     record = segment.read_record(0)
-    raw, pixel_pose = images.inflate_laser(record, laser, (1, 2))
+    raw = images.inflate_returns(record, laser, (1, 2))
+    pixel_pose = images.top_pixel_poses(record) if laser == "TOP" else None
     calibration = record.calibrations[laser]
     world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
     for ret, image in raw.items():
@@ -227,7 +228,7 @@ def test_no_label_zone_is_channel_3_equal_to_one(decoded):
 
     segment, frames, _ = decoded
     record = segment.read_record(0)
-    raw, _ = images.inflate_laser(record, "FRONT", (1, 2))
+    raw = images.inflate_returns(record, "FRONT", (1, 2))
     for ret, image in raw.items():
         flag = image[..., 3]
         assert set(np.unique(flag).tolist()) <= {-1.0, 1.0}
@@ -259,7 +260,8 @@ def test_stale_output_memory_is_fully_overwritten(decoded, laser, dense):
 
     segment, frames, _ = decoded
     record = segment.read_record(0)
-    raw, pixel_pose = images.inflate_laser(record, laser, (1, 2))
+    raw = images.inflate_returns(record, laser, (1, 2))
+    pixel_pose = images.top_pixel_poses(record) if laser == "TOP" else None
     world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
     for ret, image in raw.items():
         out = images.output_arrays(*image.shape[:2])

@@ -267,6 +267,37 @@ def test_returns_of_one_laser_must_share_a_shape(tmp_path, payloads):
     assert len(segment) == 1 and segment.skipped[0][0] == 0
 
 
+def _with_bad_label(frame: bytes) -> bytes:
+    """The Frame with its first laser label's type as a length-delimited field (a varint is due)."""
+    fields, done = [], False
+    for field, wire, value in pb_fields(frame):
+        if field == 6 and not done:
+            value, done = pb_encode([pb_len(3, b"x")]), True
+        fields.append((field, wire, value))
+    return pb_encode(fields)
+
+
+@pytest.mark.parametrize("damage", ["two images", "label and image"])
+def test_a_record_with_several_problems_reports_the_same_one_every_way(tmp_path, payloads, damage):
+    """1 or 2 threads, checked up front (len with skip_bad) or while iterating: the same first problem."""
+    frame = replace_range_image(payloads[0], b"bad", laser=1, ri_field=3)  # TOP return 2, decoded late
+    frame = replace_range_image(frame, b"bad", laser=2, ri_field=2) if damage == "two images" else _with_bad_label(frame)
+    path = tmp_path / "several.tfrecord"
+    write_tfrecord(path, [frame, payloads[1]])
+    reasons = set()
+    for workers in (1, 2):
+        with pytest.raises(InputError) as info:
+            WaymoSegment(path, workers=workers)[0]
+        reasons.add(info.value.reason)
+        checked = WaymoSegment(path, skip_bad=True, workers=workers)
+        assert len(checked) == 1
+        streamed = WaymoSegment(path, skip_bad=True, workers=workers)
+        assert [f.record for f in streamed] == [1]
+        reasons |= {checked.skipped[0][1], streamed.skipped[0][1]}
+    assert len(reasons) == 1, reasons
+    assert ("FRONT return 1" if damage == "two images" else "malformed laser label") in reasons.pop()
+
+
 def test_matrix_size_must_match_its_shape(tmp_path, payloads):
     shape = pb_encode([(1, 0, 64), (1, 0, 2650), (1, 0, 4)])
     short = zlib.compress(pb_encode([pb_len(1, bytes(4 * 100)), pb_len(2, shape)]))
@@ -329,9 +360,9 @@ def test_label_fields_follow_label_proto():
     calib = record.calibrations["TOP"]
     assert calib.beam_inclinations is None and (calib.beam_inclination_min, calib.beam_inclination_max) == (-0.3, 0.04)
     with pytest.raises(FrameDecodeError, match="range image"):
-        from rangekit.io.waymo.images import inflate_laser
+        from rangekit.io.waymo.images import inflate_returns
 
-        inflate_laser(record, "TOP", (1,))
+        inflate_returns(record, "TOP", (1,))
 
 
 def test_real_labels(waymo_dir):

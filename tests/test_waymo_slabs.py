@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gc
+import threading
 
 import numpy as np
 
@@ -56,3 +57,16 @@ def test_dropped_frames_memory_is_reused(waymo_dir):
     assert segment[1].range_images[("TOP", 1)].tensor.ctypes.data == address
     segment.close()
     assert segment._slabs.nbytes == 0
+
+
+def test_a_forked_child_never_waits_on_the_parents_lock():
+    """As after a fork while another thread held the lock: the child's pool starts afresh instead of hanging."""
+    pool = SlabPool()
+    pool.take(64)
+    pool._lock.acquire()  # held for good, as by a thread that does not exist in the child
+    pool._pid = -1  # as seen from the child
+    worker = threading.Thread(target=pool.clear, daemon=True)
+    worker.start()
+    worker.join(timeout=10)
+    assert not worker.is_alive(), "clear() waited on a lock no thread will release"
+    assert pool.nbytes == 0 and pool.take(64).nbytes == 64

@@ -53,7 +53,11 @@ class _GatherBuffer:
         self.data = bytearray()
 
     def gather(self, pieces: Sequence[bytes | memoryview]) -> memoryview:
-        """The pieces joined, as a view of the buffer (release it before the next ``gather``)."""
+        """The pieces (any C-contiguous buffers) joined byte for byte, as a view of the buffer.
+
+        Release the view before the next ``gather``.
+        """
+        pieces = [memoryview(p).cast("B") for p in pieces]
         size = sum(len(p) for p in pieces)
         if size > len(self.data):
             self.data.extend(bytes(size - len(self.data)))

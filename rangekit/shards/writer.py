@@ -79,7 +79,10 @@ def _drop_cached(fd: int) -> None:
     serve the next shard's writes instead of crowding out other cached files.
     """
     if hasattr(os, "posix_fadvise"):
-        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        except OSError:  # only a hint: a file system may not take it, and the shard is written all the same
+            pass
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -20,15 +20,6 @@ from .frame import FrameDecodeError, FrameRecord, LaserCalibration, inflate_matr
 from .slabs import SlabPool
 
 
-def inflate_laser(
-    record: FrameRecord, name: str, returns: Sequence[int]
-) -> tuple[dict[int, np.ndarray], "PixelPoses | None"]:
-    """Inflate and shape-check one laser's range images [H, W, 4] (and the TOP pixel pose)."""
-    images = inflate_returns(record, name, returns)
-    pixel_pose = top_pixel_poses(record) if name == "TOP" else None
-    return images, _matching_pose(pixel_pose, images)
-
-
 def inflate_returns(record: FrameRecord, name: str, returns: Sequence[int]) -> dict[int, np.ndarray]:
     """Inflate and shape-check one laser's range images [H, W, 4], by return."""
     images = {ret: inflate_return(record, name, ret) for ret in returns}
@@ -77,11 +68,10 @@ def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
     return poses
 
 
-def _matching_pose(pixel_pose: "PixelPoses | None", images: dict[int, np.ndarray]) -> "PixelPoses | None":
-    if pixel_pose is not None:
-        shape = next(iter(images.values())).shape
-        if pixel_pose.image.shape[:2] != shape[:2]:
-            raise FrameDecodeError(f"TOP pixel pose is {pixel_pose.image.shape[:2]}, its range image is {shape[:2]}")
+def matching_pose(pixel_pose: "PixelPoses | None", image: np.ndarray) -> "PixelPoses | None":
+    """``pixel_pose``, after checking that it has the (H, W) of the inflated range image ``image``."""
+    if pixel_pose is not None and pixel_pose.image.shape[:2] != image.shape[:2]:
+        raise FrameDecodeError(f"TOP pixel pose is {pixel_pose.image.shape[:2]}, its range image is {image.shape[:2]}")
     return pixel_pose
 
 
@@ -103,7 +93,7 @@ def return_range_image(
     image = inflate_return(record, name, ret)
     poses = None
     if name == "TOP":
-        poses = _matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), {ret: image})
+        poses = matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), image)
     out = output_arrays(*image.shape[:2], slabs=slabs)
     return build_range_image(image, record.calibrations[name], poses, world_to_vehicle, out=out)
 

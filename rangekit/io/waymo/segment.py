@@ -25,7 +25,7 @@ from .frame import (
     label_difficulty,
     parse_frame,
 )
-from .images import check_same_shapes, inflate_laser, return_range_image, top_pixel_poses
+from .images import check_same_shapes, inflate_return, matching_pose, return_range_image, top_pixel_poses
 from .slabs import SlabPool
 from .tfrecord import TFRecordFile
 
@@ -225,14 +225,12 @@ class WaymoSegment:
             # the payload is done with when this returns: read it into the thread's reused buffer
             parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
             world_to_vehicle = f32math.inverse(parsed.pose) if "TOP" in self.lasers else None
-            # One job per image, the larger first returns first (TOP, the largest, leading), so that
-            # the threads finish close together.
-            jobs = [(name, ret) for ret in self.returns for name in self.lasers]
+            jobs = self._jobs()
             pool = self._executor()
             if pool is None:
+                boxes = frame_boxes(parsed.labels)  # first, as on the threaded path: errors come in one order
                 poses = functools.cache(lambda: top_pixel_poses(parsed))  # once, for both TOP returns
                 images = {job: return_range_image(parsed, *job, world_to_vehicle, poses, self._slabs) for job in jobs}
-                boxes = frame_boxes(parsed.labels)
             else:
                 # The TOP pixel poses inflate in a job of their own, submitted first, so started
                 # before a TOP job waits for them.
@@ -263,12 +261,28 @@ class WaymoSegment:
             record=record,
         )
 
+    def _jobs(self) -> list[tuple[str, int]]:
+        """A frame's images in decoding order: first returns first, TOP (the largest) leading, so that
+        threads working through them finish close together."""
+        return [(name, ret) for ret in self.returns for name in self.lasers]
+
     def check(self, record: int, payload: bytes | memoryview | None = None) -> None:
-        """Raise ``InputError`` if record ``record`` would not decode (inflates, no geometry)."""
+        """Raise ``InputError`` if record ``record`` would not decode (inflates, no geometry).
+
+        The checks run in ``decode``'s order, so that both report the same
+        problem of a record with several.
+        """
         try:
             parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
+            frame_boxes(parsed.labels)
+            poses = functools.cache(lambda: top_pixel_poses(parsed))
+            raw = {}
+            for name, ret in self._jobs():
+                raw[(name, ret)] = inflate_return(parsed, name, ret)
+                if name == "TOP":
+                    matching_pose(poses(), raw[(name, ret)])
             for name in self.lasers:
-                inflate_laser(parsed, name, self.returns)
+                check_same_shapes(name, {ret: raw[(name, ret)] for ret in self.returns})
         except FrameDecodeError as exc:
             raise self._error(record, exc) from None
 

@@ -39,10 +39,14 @@ class SlabPool:
         self._pid = os.getpid()
         self._idle = _references([np.empty(1, np.uint8)], 0)  # the count of a slab nothing else refers to
 
+    def _after_fork(self) -> None:
+        """In a forked child, start empty with a new lock: the old one may be held by a thread that is not here."""
+        if self._pid != os.getpid():
+            self._lock, self._slabs, self._pid = threading.Lock(), {}, os.getpid()
+
     def take(self, nbytes: int) -> np.ndarray:
         """A uint8 array of ``nbytes`` (uninitialised or stale bytes): an idle slab of that size, or new memory."""
-        if self._pid != os.getpid():  # a forked child: the lock may have been held by a thread that is not here
-            self._lock, self._slabs, self._pid = threading.Lock(), {}, os.getpid()
+        self._after_fork()
         with self._lock:
             slabs = self._slabs.setdefault(nbytes, [])
             for i in range(len(slabs)):
@@ -59,9 +63,12 @@ class SlabPool:
     @property
     def nbytes(self) -> int:
         """Bytes of the slabs the pool remembers (busy or idle)."""
-        return sum(size * len(slabs) for size, slabs in self._slabs.items())
+        self._after_fork()
+        with self._lock:
+            return sum(size * len(slabs) for size, slabs in self._slabs.items())
 
     def clear(self) -> None:
         """Forget every slab (memory is freed once the arrays viewing it are gone)."""
+        self._after_fork()
         with self._lock:
             self._slabs.clear()
