@@ -3,6 +3,8 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+import sys
+
 from . import conventions
 from .boxes import Boxes, points_in_boxes
 from .conventions import CHANNELS
@@ -10,6 +12,11 @@ from .errors import ConfigError, EstimationError, InputError, RangekitError
 from .frame import Frame
 from .io import kitti
 from .io import waymo
+
+# The readers under their short names as modules too: ``import rangekit.waymo``,
+# ``from rangekit.kitti import KittiDataset`` (the same module objects as rangekit.io.*).
+sys.modules[f"{__name__}.kitti"] = kitti
+sys.modules[f"{__name__}.waymo"] = waymo
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
 from .calibration import HoughConfig, estimate_intrinsics

@@ -9,7 +9,10 @@ Rules, so a skip is always visible and says why:
 * ``<!-- no-run: REASON -->`` on the line before a block skips it with REASON
   (e.g. it opens a window). ``<!-- requires: torch -->`` skips it when the
   module is not installed; a python block that imports torch gets that
-  requirement by itself.
+  requirement by itself. ``<!-- requires: wod-segment -->`` links the shared
+  Waymo conformance segment into the scratch folder as ``segment.tfrecord``
+  and ``segments/segment.tfrecord`` (skipped, or failed under
+  ``RANGEKIT_REQUIRE_SHARED=1``, where the shared data is missing).
 * In shell blocks, ``pip install ...`` steps are not run (these tests run in
   an environment where rangekit is installed already) and ``pytest`` steps
   are not run (they would run this suite inside itself); the other steps of
@@ -29,6 +32,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import require_shared
+
 REPO = Path(__file__).resolve().parents[1]
 DOC_FILES = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 PYTHON = ("python", "py", "python3")
@@ -37,6 +42,8 @@ FENCE = re.compile(r"^(\s*)```(\S*)\s*$")
 MARK = re.compile(r"<!--\s*(no-run|requires)\s*:\s*(.*?)\s*-->")
 NOT_RUN = (re.compile(r"^pip3?\s+install\b"), re.compile(r"^(python3?\s+-m\s+)?pytest\b"))
 COMMAND_TIMEOUT_S = 300
+WOD_SEGMENT = "wod-segment"
+"""A ``requires:`` value naming data, not a module: the shared Waymo segment."""
 
 
 @dataclass
@@ -123,10 +130,16 @@ def workdir_for(path: Path, factory: pytest.TempPathFactory) -> Path:
 def test_doc_block_runs(block: Block, tmp_path_factory, monkeypatch):
     if block.no_run:
         pytest.skip(f"{block.id} marked no-run: {block.no_run}")
-    missing = [m for m in block.requires if importlib.util.find_spec(m) is None]
+    missing = [m for m in block.requires if m != WOD_SEGMENT and importlib.util.find_spec(m) is None]
     if missing:
         pytest.skip(f"{block.id} needs {', '.join(missing)}, which is not installed")
     work = workdir_for(block.path, tmp_path_factory)
+    if WOD_SEGMENT in block.requires:
+        segment = require_shared("waymo/segment.tfrecord")
+        for link in (work / "segment.tfrecord", work / "segments" / "segment.tfrecord"):
+            link.parent.mkdir(exist_ok=True)
+            if not link.exists():
+                link.symlink_to(segment)
     monkeypatch.chdir(work)
     if block.lang == "python":
         exec(compile(block.code, block.id, "exec"), _NAMESPACES[block.path])

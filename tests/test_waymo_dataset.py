@@ -1,13 +1,16 @@
 """WaymoDataset over folders and lists of segments, and its box-target samples."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 import rangekit
 from rangekit import CHANNELS, InputError
 from rangekit.boxes import points_in_boxes
-from rangekit.io.waymo import WaymoDataset, WaymoSegment
+from rangekit.io.waymo import LASER_IDS, WaymoDataset, WaymoSegment
 from rangekit.targets import WAYMO_CLASS_MAP
 
 
@@ -19,6 +22,15 @@ def segment_path(waymo_dir):
 def test_public_names():
     assert rangekit.waymo.WaymoSegment is WaymoSegment
     assert rangekit.waymo.WaymoDataset is WaymoDataset
+
+
+def test_short_module_names_import():
+    """``rangekit.waymo`` / ``rangekit.kitti`` import as modules, as the docs write them (a fresh interpreter)."""
+    code = ("import rangekit.waymo, rangekit.kitti, rangekit.io.waymo, rangekit.io.kitti\n"
+            "from rangekit.waymo import WaymoDataset, WaymoSegment\n"
+            "from rangekit.kitti import KittiDataset\n"
+            "assert rangekit.waymo is rangekit.io.waymo and rangekit.kitti is rangekit.io.kitti\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_folder_and_list_sources(waymo_dir, segment_path):
@@ -49,6 +61,12 @@ def test_frames_have_images_points_and_boxes(segment_path):
     assert frame.points.shape[1] == len(frame.point_fields) and len(frame.points) > 500_000
     assert len(frame.boxes) == 75
     assert frame.boxes.params.shape == (75, 7)
+    column = {name: frame.points[:, frame.point_fields.index(name)] for name in ("laser", "return", "no_label_zone", "range")}
+    for (laser, ret), image in frame.range_images.items():  # each image's points, flagged as its pixels are
+        rows = (column["laser"] == LASER_IDS[laser]) & (column["return"] == ret)
+        assert np.array_equal(column["range"][rows], image.range[image.mask])
+        assert np.array_equal(column["no_label_zone"][rows], image.fields["no_label_zone"][image.mask])
+    assert 0 < column["no_label_zone"].sum() < len(frame.points) / 2
 
 
 def test_sample_targets_come_from_the_labels(segment_path):

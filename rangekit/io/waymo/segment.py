@@ -31,8 +31,8 @@ from .tfrecord import TFRecordFile
 
 RETURNS: tuple[int, int] = (1, 2)
 
-POINT_FIELDS: tuple[str, ...] = ("x", "y", "z", "intensity", "range", "elongation", "laser", "return")
-"""Columns of ``WaymoFrame.points``: vehicle frame metres, laser id 1..5, return 1 or 2."""
+POINT_FIELDS: tuple[str, ...] = ("x", "y", "z", "intensity", "range", "elongation", "laser", "return", "no_label_zone")
+"""Columns of ``WaymoFrame.points``: vehicle frame metres, laser id 1..5, return 1 or 2, 1.0 in a no label zone."""
 
 
 class WaymoFrame(Frame):
@@ -44,7 +44,7 @@ class WaymoFrame(Frame):
     ``fields["no_label_zone"]``). ``pose`` (4, 4) float64 vehicle to global;
     ``calibrations`` the context's ``LaserCalibration`` by laser name (also
     ``calib``); ``boxes`` the 3D laser labels in the vehicle frame.
-    ``points`` (N, 8) float32 with ``POINT_FIELDS``, all lasers and returns,
+    ``points`` (N, 9) float32 with ``POINT_FIELDS``, all lasers and returns,
     built on first access.
     """
 
@@ -85,6 +85,7 @@ class WaymoFrame(Frame):
                     part[:, j] = t[CHANNEL_INDEX[name]]
                 part[:, 6] = LASER_IDS[laser]
                 part[:, 7] = ret
+                part[:, 8] = image.fields["no_label_zone"][image.mask]
                 parts.append(part)
             self._points = np.concatenate(parts) if parts else np.zeros((0, len(POINT_FIELDS)), np.float32)
         return self._points
