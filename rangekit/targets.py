@@ -209,8 +209,20 @@ def _fov_edges(range_image: RangeImage) -> list[float] | None:
 def _difficulty(boxes: Boxes, box_points: np.ndarray, dataset: str) -> np.ndarray:
     if dataset != "waymo":
         return boxes.difficulty.astype(np.int8)
-    points = np.asarray(boxes.attrs.get("num_lidar_points_in_box", box_points))
-    return np.where((boxes.difficulty == 2) | (points <= WAYMO_LEVEL_2_MAX_POINTS), 2, 1).astype(np.int8)
+    return waymo_difficulty(boxes.difficulty, boxes.attrs.get("num_lidar_points_in_box", box_points))
+
+
+def waymo_difficulty(detection_level: np.ndarray, num_points: np.ndarray) -> np.ndarray:
+    """WOD detection difficulty per box: 2 (LEVEL_2) or 1 (LEVEL_1).
+
+    LEVEL_2 are the boxes annotated LEVEL_2 and every box with at most
+    ``WAYMO_LEVEL_2_MAX_POINTS`` lidar points (the WOD paper's definition);
+    the rest are LEVEL_1. WOD's metrics tool applies the point rule only to
+    boxes without an annotated level; the two differ only for a box
+    annotated LEVEL_1 with at most 5 points.
+    """
+    level2 = (np.asarray(detection_level) == 2) | (np.asarray(num_points) <= WAYMO_LEVEL_2_MAX_POINTS)
+    return np.where(level2, 2, 1).astype(np.int8)
 
 
 def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int) -> dict[str, np.ndarray]:

@@ -10,7 +10,7 @@ included. ``WaymoDataset`` spans a folder or list of segments.
 from __future__ import annotations
 
 from .dataset import WaymoDataset, segment_paths
-from .frame import LABEL_TYPES, LASER_IDS, LASER_NAMES, FrameRecord, LaserCalibration, label_difficulty, parse_frame
+from .frame import LABEL_TYPES, LASER_IDS, LASER_NAMES, FrameRecord, LaserCalibration, parse_frame
 from .images import build_range_image
 from .segment import POINT_FIELDS, RETURNS, WaymoFrame, WaymoSegment, frame_boxes
 from .tfrecord import TFRecordFile, masked_crc32c
@@ -29,7 +29,6 @@ __all__ = [
     "WaymoSegment",
     "build_range_image",
     "frame_boxes",
-    "label_difficulty",
     "masked_crc32c",
     "parse_frame",
     "segment_paths",

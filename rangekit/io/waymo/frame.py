@@ -34,10 +34,6 @@ LASER_IDS: dict[str, int] = {name: i for i, name in LASER_NAMES.items()}
 # Label.Type -> readable class name (TYPE_UNKNOWN stays "Unknown").
 LABEL_TYPES: dict[int, str] = {0: "Unknown", 1: "Vehicle", 2: "Pedestrian", 3: "Sign", 4: "Cyclist"}
 
-# A box with at most this many lidar points is LEVEL_2.
-LEVEL_2_MAX_POINTS = 5
-
-
 class FrameDecodeError(ValueError):
     """A record that is not a well-formed WOD Frame; the message says what is wrong."""
 
@@ -275,19 +271,6 @@ def decode_labels(messages: list[memoryview]) -> dict[str, np.ndarray]:
         "tracking_difficulty_level": tracking,
         "speed": speed,
     }
-
-
-def label_difficulty(detection_level: np.ndarray, num_points: np.ndarray) -> np.ndarray:
-    """WOD detection difficulty per box: 2 (LEVEL_2) or 1 (LEVEL_1).
-
-    LEVEL_2 are the boxes annotated LEVEL_2 and every box with at most 5
-    lidar points (the WOD paper's definition, and ``rangekit.targets``'); the
-    rest are LEVEL_1. WOD's metrics tool applies the point rule only to boxes
-    without an annotated level; the two differ only for a box annotated
-    LEVEL_1 with at most 5 points.
-    """
-    level2 = (np.asarray(detection_level) == 2) | (np.asarray(num_points) <= LEVEL_2_MAX_POINTS)
-    return np.where(level2, 2, 1).astype(np.int8)
 
 
 def inflate_matrix(blob: bytes | memoryview, channels: int, what: str) -> np.ndarray:

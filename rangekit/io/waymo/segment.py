@@ -14,6 +14,7 @@ from ...conventions import CHANNEL_INDEX
 from ...errors import ConfigError, InputError
 from ...frame import Frame
 from ...range_image import RangeImage
+from ...targets import build_sample, waymo_difficulty
 from . import f32math
 from .frame import (
     LABEL_TYPES,
@@ -22,7 +23,6 @@ from .frame import (
     FrameDecodeError,
     FrameRecord,
     LaserCalibration,
-    label_difficulty,
     parse_frame,
 )
 from .images import check_same_shapes, inflate_return, matching_pose, return_range_image, top_pixel_poses
@@ -96,8 +96,6 @@ class WaymoFrame(Frame):
         Goes through ``rangekit.targets.build_sample``, the same target code as
         KITTI, with the Waymo class map unless ``class_map`` is given.
         """
-        from ...targets import build_sample
-
         first = self.range_images[(laser, 1)]
         second = self.range_images.get((laser, 2))
         layers = [] if second is None or not second.mask.any() else [second]
@@ -127,7 +125,7 @@ def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:
     return Boxes(
         labels["box"],
         names if len(names) else np.zeros(0, dtype=str),
-        label_difficulty(labels["detection_difficulty_level"], labels["num_lidar_points_in_box"]),
+        waymo_difficulty(labels["detection_difficulty_level"], labels["num_lidar_points_in_box"]),
         {
             "id": labels["id"],
             "num_lidar_points_in_box": labels["num_lidar_points_in_box"],
