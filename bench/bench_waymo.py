@@ -9,6 +9,11 @@ that one is quoted, not measured, and also shown scaled by this run's zlib floor
 against the ~66 ms/frame measured with it). Prints wall ms/frame (best of
 ``--repeat``), single-thread CPU ms/frame, and ratios; asserts nothing.
 
+Where the protobuf runtime is installed, it also times parsing a record
+(structure and labels) with rangekit's wire decoder against protobuf's own
+parser, on a schema of the fields rangekit reads built here from
+``dataset.proto``'s field numbers (the issue asks for whichever is faster).
+
     python bench/bench_waymo.py [SEGMENT] [--repeat 5]
 """
 from __future__ import annotations
@@ -44,12 +49,71 @@ def payloads(segment: WaymoSegment, record: int) -> list:
     return blobs
 
 
+def protobuf_frame_class():
+    """A protobuf message class for the part of WOD's ``Frame`` rangekit reads (field numbers of dataset.proto)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+    f = descriptor_pb2.FieldDescriptorProto
+    one, many = f.LABEL_OPTIONAL, f.LABEL_REPEATED
+    double, int32, int64, string, bytes_, message = (f.TYPE_DOUBLE, f.TYPE_INT32, f.TYPE_INT64, f.TYPE_STRING,
+                                                     f.TYPE_BYTES, f.TYPE_MESSAGE)
+    schema = {
+        "Transform": [("transform", 1, double, many, "")],
+        "LaserCalibration": [("name", 1, int32, one, ""), ("beam_inclinations", 2, double, many, ""),
+                             ("beam_inclination_min", 3, double, one, ""), ("beam_inclination_max", 4, double, one, ""),
+                             ("extrinsic", 5, message, one, "Transform")],
+        "Context": [("name", 1, string, one, ""), ("laser_calibrations", 3, message, many, "LaserCalibration")],
+        "RangeImage": [("range_image_compressed", 2, bytes_, one, ""), ("range_image_pose_compressed", 4, bytes_, one, "")],
+        "Laser": [("name", 1, int32, one, ""), ("ri_return1", 2, message, one, "RangeImage"),
+                  ("ri_return2", 3, message, one, "RangeImage")],
+        "Box": [(name, number, double, one, "") for number, name in enumerate(
+            ("center_x", "center_y", "center_z", "width", "length", "height", "heading"), start=1)],
+        "Label": [("box", 1, message, one, "Box"), ("type", 3, int32, one, ""), ("id", 4, string, one, ""),
+                  ("detection_difficulty_level", 5, int32, one, ""), ("num_lidar_points_in_box", 7, int32, one, "")],
+        "Frame": [("context", 1, message, one, "Context"), ("timestamp_micros", 2, int64, one, ""),
+                  ("pose", 3, message, one, "Transform"), ("lasers", 5, message, many, "Laser"),
+                  ("laser_labels", 6, message, many, "Label")],
+    }
+    file = descriptor_pb2.FileDescriptorProto(name="wod_subset.proto", package="wod_subset", syntax="proto2")
+    for name, fields in schema.items():
+        described = file.message_type.add(name=name)
+        for field_name, number, kind, label, type_name in fields:
+            entry = described.field.add(name=field_name, number=number, type=kind, label=label)
+            if type_name:
+                entry.type_name = f".wod_subset.{type_name}"
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(file)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName("wod_subset.Frame"))
+
+
+def parse_with_protobuf(frame_class, payload: bytes):
+    """What the reader takes from a record, through protobuf: the compressed blobs and the label boxes."""
+    frame = frame_class()
+    frame.ParseFromString(payload)
+    blobs = [r.range_image_compressed for laser in frame.lasers for r in (laser.ri_return1, laser.ri_return2)]
+    boxes = [(b.center_x, b.center_y, b.center_z, b.length, b.width, b.height, b.heading)
+             for b in (label.box for label in frame.laser_labels)]
+    return blobs, boxes
+
+
+def parse_with_rangekit(payload: bytes):
+    record = parse_frame(payload)
+    return record, record.labels
+
+
 def per_frame_ms(frames: int, fn, clock=time.perf_counter) -> float:
     """One pass over all frames, in ms per frame of ``clock``."""
     start = clock()
     for record in range(frames):
         fn(record)
     return (clock() - start) / frames * 1e3
+
+
+def protobuf_version() -> str:
+    from google.protobuf import __version__
+    from google.protobuf.internal import api_implementation
+
+    return f"{__version__} ({api_implementation.Type()})"
 
 
 def main() -> None:
@@ -116,6 +180,18 @@ def main() -> None:
         f"zlib floor {ms['zlib_cpu']:.1f} ms/frame -> {ms['rangekit_serial_cpu'] / ms['isal_cpu']:.2f}x isal, "
         f"{ms['rangekit_serial_cpu'] / ms['zlib_cpu']:.2f}x zlib"
     )
+    try:
+        frame_class = protobuf_frame_class()
+    except ImportError:
+        print("record parsing: protobuf is not installed here, so the wire decoder is not compared with it")
+    else:
+        records = [bytes(segment.records.read(r)) for r in range(frames)]
+        ours = theirs = float("inf")
+        for _ in range(args.repeat * 4):  # alternate, best of each
+            ours = min(ours, per_frame_ms(frames, lambda r: parse_with_rangekit(records[r])))
+            theirs = min(theirs, per_frame_ms(frames, lambda r: parse_with_protobuf(frame_class, records[r])))
+        print(f"record parsing (structure + labels): rangekit wire decoder {ours:.2f} ms/frame, "
+              f"protobuf {protobuf_version()} runtime {theirs:.2f} ms/frame ({theirs / ours:.2f}x)")
     best = min(ms["rangekit"], ms["rangekit_serial"])
     print(
         f"speed-up vs official utilities (~{OFFICIAL_MS_RETURN1:.0f} ms/frame, return 1 only, quoted): "
