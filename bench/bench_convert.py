@@ -9,7 +9,7 @@ estimated once beforehand and passed as a file, so no timing includes them.
    timed interleaved (so load from other work hits both alike); and the
    end-to-end ``convert()`` on one core.
 2. Scaling: 2 worker processes against 1 on the same frames (best of 2).
-3. Linearity: 10 frames against 100 frames (seconds per frame, best of 2).
+3. Linearity: 10 frames against 100 frames (best of 2), and the start-up + per-frame line through them.
 4. ``ShardDataset`` random access of 64 x 2048 frames on one core, next to
    ``np.load`` of the same arrays from .npy files (one file per tensor), in the
    same random order, alternating, best of 3; float32 and float16 storage.
@@ -183,6 +183,9 @@ def main() -> None:
         print(f"   10 frames : {small:6.2f} s ({small / 10 * 1e3:.0f} ms/frame)")
         print(f"   {args.frames} frames: {large:6.2f} s ({large / args.frames * 1e3:.0f} ms/frame)"
               f"   time ratio {large / small:.1f} for {args.frames / 10:.0f}x the frames")
+        per_frame = (large - small) / (args.frames - 10)
+        print(f"   as a line through both: {small - 10 * per_frame:.2f} s to start + {per_frame * 1e3:.0f} ms per frame "
+              "(start: worker processes, the sensor, the manifest)")
 
         # 4. random access reads vs np.load of the same arrays
         print("\n4. random-access reads on one core (64 x 2048 frames)")
