@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor, wait
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -137,6 +138,14 @@ def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:
     )
 
 
+def _inflate_checked(record: FrameRecord, name: str, ret: int, pixel_pose: Callable) -> np.ndarray:
+    """One image inflated and checked as ``return_range_image`` checks it, without building it."""
+    image = inflate_return(record, name, ret)
+    if name == "TOP":
+        matching_pose(pixel_pose(), image)
+    return image
+
+
 class WaymoSegment:
     """A WOD perception segment (``.tfrecord`` of ``Frame`` protos): ``len(seg)``, ``seg[i]``, iteration.
 
@@ -218,36 +227,52 @@ class WaymoSegment:
         except FrameDecodeError as exc:
             raise self._error(record, exc) from None
 
+    def _images(self, parsed: FrameRecord, job: Callable) -> tuple[dict[tuple[str, int], Any], Boxes]:
+        """``job(parsed, laser, return, pixel_pose)`` for every image of the frame, and the frame's boxes.
+
+        ``pixel_pose`` is a function giving the TOP pixel poses (inflated
+        once). On the thread pool the poses inflate in a job of their own,
+        submitted first so that it has started before a TOP job waits for it,
+        and the boxes are decoded meanwhile in this thread. Errors come in one
+        order on every path: the labels', then the images' in job order, then
+        a laser's returns of different shapes.
+        """
+        jobs = self._jobs()
+        pool = self._executor()
+        if pool is None:
+            boxes = frame_boxes(parsed.labels)
+            poses = functools.cache(lambda: top_pixel_poses(parsed))  # once, for both TOP returns
+            results = {key: job(parsed, *key, poses) for key in jobs}
+        else:
+            poses = pool.submit(top_pixel_poses, parsed) if "TOP" in self.lasers else None
+            futures = {key: pool.submit(job, parsed, *key, poses and poses.result) for key in jobs}
+            try:
+                boxes = frame_boxes(parsed.labels)
+            finally:
+                wait([*futures.values(), *([poses] if poses else [])])  # no job may still read the payload
+            results = {key: future.result() for key, future in futures.items()}
+        for name in self.lasers:
+            check_same_shapes(name, {ret: results[(name, ret)] for ret in self.returns})
+        return {(name, ret): results[(name, ret)] for name in self.lasers for ret in self.returns}, boxes
+
+    def _jobs(self) -> list[tuple[str, int]]:
+        """A frame's images in decoding order: first returns first, TOP (the largest) leading, so that
+        threads working through them finish close together."""
+        return [(name, ret) for ret in self.returns for name in self.lasers]
+
     def decode(self, record: int, payload: bytes | memoryview | None = None) -> WaymoFrame:
         """Fully decode record ``record`` (file order) into a ``WaymoFrame``."""
         try:
             # the payload is done with when this returns: read it into the thread's reused buffer
             parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
             world_to_vehicle = f32math.inverse(parsed.pose) if "TOP" in self.lasers else None
-            jobs = self._jobs()
-            pool = self._executor()
-            if pool is None:
-                boxes = frame_boxes(parsed.labels)  # first, as on the threaded path: errors come in one order
-                poses = functools.cache(lambda: top_pixel_poses(parsed))  # once, for both TOP returns
-                images = {job: return_range_image(parsed, *job, world_to_vehicle, poses, self._slabs) for job in jobs}
-            else:
-                # The TOP pixel poses inflate in a job of their own, submitted first, so started
-                # before a TOP job waits for them.
-                poses = pool.submit(top_pixel_poses, parsed) if "TOP" in self.lasers else None
-                futures = {
-                    job: pool.submit(return_range_image, parsed, *job, world_to_vehicle, poses and poses.result, self._slabs)
-                    for job in jobs
-                }
-                try:
-                    boxes = frame_boxes(parsed.labels)  # meanwhile, in this thread
-                finally:
-                    wait([*futures.values(), *([poses] if poses else [])])  # no job may still read the payload
-                images = {job: future.result() for job, future in futures.items()}
-            for name in self.lasers:
-                check_same_shapes(name, {ret: images[(name, ret)] for ret in self.returns})
+
+            def build(frame_record, name, ret, poses):
+                return return_range_image(frame_record, name, ret, world_to_vehicle, poses, self._slabs)
+
+            images, boxes = self._images(parsed, build)
         except (FrameDecodeError, np.linalg.LinAlgError) as exc:
             raise self._error(record, exc) from None
-        images = {(name, ret): images[(name, ret)] for name in self.lasers for ret in self.returns}
         return WaymoFrame(
             frame_id=f"{parsed.context_name}_{parsed.timestamp_micros}",
             range_images=images,
@@ -260,28 +285,15 @@ class WaymoSegment:
             record=record,
         )
 
-    def _jobs(self) -> list[tuple[str, int]]:
-        """A frame's images in decoding order: first returns first, TOP (the largest) leading, so that
-        threads working through them finish close together."""
-        return [(name, ret) for ret in self.returns for name in self.lasers]
-
     def check(self, record: int, payload: bytes | memoryview | None = None) -> None:
-        """Raise ``InputError`` if record ``record`` would not decode (inflates, no geometry).
+        """Raise ``InputError`` if record ``record`` would not decode: everything ``decode`` checks, no geometry.
 
-        The checks run in ``decode``'s order, so that both report the same
-        problem of a record with several.
+        Inflates on the same threads and in the same order as ``decode``, so
+        that both report the same problem of a record with several.
         """
         try:
             parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
-            frame_boxes(parsed.labels)
-            poses = functools.cache(lambda: top_pixel_poses(parsed))
-            raw = {}
-            for name, ret in self._jobs():
-                raw[(name, ret)] = inflate_return(parsed, name, ret)
-                if name == "TOP":
-                    matching_pose(poses(), raw[(name, ret)])
-            for name in self.lasers:
-                check_same_shapes(name, {ret: raw[(name, ret)] for ret in self.returns})
+            self._images(parsed, _inflate_checked)
         except FrameDecodeError as exc:
             raise self._error(record, exc) from None
 
