@@ -14,7 +14,9 @@ estimated once beforehand and passed as a file, so no timing includes them.
    ``np.load`` of the same arrays from .npy files (one file per tensor), in the
    same random order, alternating, best of 3; float32 and float16 storage.
 5. What one frame stores: bytes per stored tensor, raw and zstd-compressed
-   alone, and the zstd time of the whole payload (best of 5).
+   alone; the zstd time of the whole payload (best of 5); the storing cost step
+   by step, and what it would be without zstd and / or with crc32c instead of
+   sha256, against the pipeline time of section 1.
 
 Prints figures and ratios; asserts nothing.
 
@@ -30,6 +32,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import crc32c
 import numpy as np
 import zstandard
 
@@ -77,8 +80,9 @@ def best_ms(fn, repeat: int = 5) -> float:
     return best * 1e3
 
 
-def stored_form(sample, work: Path) -> None:
-    """Section 5: bytes per stored tensor of one frame, and what storing it costs, step by step."""
+def stored_form(sample, work: Path, pipeline_ms: float) -> None:
+    """Section 5: bytes per stored tensor of one frame, what storing it costs step by step, and what
+    the storing would cost without zstd or with a cheaper checksum than sha256 (for the ≤ 30 % question)."""
     zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True, write_content_size=True)
     stored = cast_for_storage(sample, "float32")
     print(f"\n5. one stored frame (float32, zstd level {ZSTD_LEVEL}; tensors over 10 kB, largest first)")
@@ -93,15 +97,28 @@ def stored_form(sample, work: Path) -> None:
           f"decompress {best_ms(lambda: unpack.decompress(packed)):.1f} ms")
     target = work / "one_frame.bin"
 
-    def write_and_sync() -> None:
+    def write_and_sync(data: bytes) -> None:
         with open(target, "wb") as f:
-            f.write(packed)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
 
-    print(f"   storing it, step by step (best of 5): cast + encode {best_ms(lambda: encode_sample(sample)):.1f} ms, "
-          f"zstd {best_ms(lambda: zstd.compress(blob)):.1f} ms, sha256 of the compressed bytes "
-          f"{best_ms(lambda: hashlib.sha256(packed).digest()):.1f} ms, write + fsync {best_ms(write_and_sync):.1f} ms")
+    encode = best_ms(lambda: encode_sample(sample))
+    compress = best_ms(lambda: zstd.compress(blob))
+    steps = {
+        ("zstd", "sha256"): (compress, best_ms(lambda: hashlib.sha256(packed).digest()), best_ms(lambda: write_and_sync(packed))),
+        ("zstd", "crc32c"): (compress, best_ms(lambda: crc32c.crc32c(packed)), best_ms(lambda: write_and_sync(packed))),
+        ("none", "sha256"): (0.0, best_ms(lambda: hashlib.sha256(blob).digest()), best_ms(lambda: write_and_sync(blob))),
+        ("none", "crc32c"): (0.0, best_ms(lambda: crc32c.crc32c(blob)), best_ms(lambda: write_and_sync(blob))),
+    }
+    packing, checksum, writing = steps[("zstd", "sha256")]
+    print(f"   storing it, step by step (best of 5): cast + encode {encode:.1f} ms, zstd {packing:.1f} ms, "
+          f"sha256 of the compressed bytes {checksum:.1f} ms, write + fsync {writing:.1f} ms")
+    print(f"   the same sum for other choices, against this run's {pipeline_ms:.1f} ms/frame pipeline (rangekit stores zstd + sha256;"
+          " each sum syncs one frame, a shard syncs once):")
+    for (compression, digest), parts in steps.items():
+        total = encode + sum(parts)
+        print(f"     compression {compression:4s} + {digest:6s}: {total:5.1f} ms/frame = {100 * total / pipeline_ms:+4.0f} %")
 
 
 def main() -> None:
@@ -219,7 +236,7 @@ def main() -> None:
             size = sum(a.nbytes for k, a in ds[0].items() if k != "meta") / 2**20
             print(f"   {dtype}: ShardDataset {args.reads / shards:6.1f} frames/s   np.load {args.reads / loads:6.1f} frames/s"
                   f"   ratio {loads / shards:.2f}   ({size:.1f} MiB of arrays per frame; target >= 200 frames/s)")
-        stored_form(first_sample, work)
+        stored_form(first_sample, work, pipeline_s / n * 1e3)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
