@@ -8,7 +8,7 @@ estimated once beforehand and passed as a file, so no timing includes them.
    read + assemble + targets, then encode + zstd + write of the same frame,
    timed interleaved (so load from other work hits both alike); and the
    end-to-end ``convert()`` on one core.
-2. Scaling: 2 worker processes against 1 on the same frames (best of 2).
+2. Scaling: 2 worker processes against 1 on the same frames (best of 3).
 3. Linearity: 10 frames against 100 frames (best of 2), and the start-up + per-frame line through them.
 4. ``ShardDataset`` random access of 64 x 2048 frames on one core, next to
    ``np.load`` of the same arrays from .npy files (one file per tensor), in the
@@ -178,16 +178,16 @@ def main() -> None:
               f"{100 * write_cpu / pipeline_cpu:+5.1f} %  (without waits for the disk: fsync, writeback throttling)")
         print(f"   end-to-end convert()     : {whole / n * 1e3:5.0f} ms/frame   ({n / whole:5.2f} frames/s per core, best of 2)")
 
-        # 2. scaling: 2 workers vs 1 on the same frames (8 shards)
-        per_shard = max(1, n // 8)
+        # 2. scaling: 2 workers vs 1 on the same frames (all of them, 5 a shard: runs of seconds, which
+        # other load disturbs less than runs of one)
         runs = {}
-        for k in range(2):  # alternate, keep the best of each
+        for k in range(3):  # alternate, keep the best of each
             for workers in (1, 2):
-                wall = run(n, workers, f"scale_{workers}_{k}", frames_per_shard=per_shard)
+                wall = run(args.frames, workers, f"scale_{workers}_{k}", frames_per_shard=5)
                 if wall < runs.get(workers, (float("inf"),))[0]:
                     runs[workers] = (wall, LAST_CPU[0])
         (one, one_cpu), (two, two_cpu) = runs[1], runs[2]
-        print("\n2. scaling on this machine (best of 2 each; cores = CPU seconds / wall seconds)")
+        print(f"\n2. scaling on this machine ({args.frames} frames, best of 3 each; cores = CPU seconds / wall seconds)")
         print(f"   1 worker : {one:6.2f} s ({one_cpu / one:.2f} cores)   2 workers: {two:6.2f} s ({two_cpu / two:.2f} cores)"
               f"   speed-up {one / two:.2f}x  (target >= 1.7x)")
         print(f"   CPU seconds 2 workers / 1 worker: {two_cpu / one_cpu:.2f} (1.00 = no parallel overhead; "
