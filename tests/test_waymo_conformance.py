@@ -206,7 +206,7 @@ def test_dense_and_sparse_paths_agree(decoded, laser):
 
     segment, frames, _ = decoded
     record = segment.read_record(0)
-    raw = images.inflate_returns(record, laser, (1, 2))
+    raw = {ret: images.inflate_return(record, laser, ret) for ret in (1, 2)}
     pixel_pose = images.top_pixel_poses(record) if laser == "TOP" else None
     calibration = record.calibrations[laser]
     world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
@@ -228,7 +228,7 @@ def test_no_label_zone_is_channel_3_equal_to_one(decoded):
 
     segment, frames, _ = decoded
     record = segment.read_record(0)
-    raw = images.inflate_returns(record, "FRONT", (1, 2))
+    raw = {ret: images.inflate_return(record, "FRONT", ret) for ret in (1, 2)}
     for ret, image in raw.items():
         flag = image[..., 3]
         assert set(np.unique(flag).tolist()) <= {-1.0, 1.0}
@@ -260,7 +260,7 @@ def test_stale_output_memory_is_fully_overwritten(decoded, laser, dense):
 
     segment, frames, _ = decoded
     record = segment.read_record(0)
-    raw = images.inflate_returns(record, laser, (1, 2))
+    raw = {ret: images.inflate_return(record, laser, ret) for ret in (1, 2)}
     pixel_pose = images.top_pixel_poses(record) if laser == "TOP" else None
     world_to_vehicle = f32math.inverse(record.pose) if laser == "TOP" else None
     for ret, image in raw.items():

@@ -360,9 +360,9 @@ def test_label_fields_follow_label_proto():
     calib = record.calibrations["TOP"]
     assert calib.beam_inclinations is None and (calib.beam_inclination_min, calib.beam_inclination_max) == (-0.3, 0.04)
     with pytest.raises(FrameDecodeError, match="range image"):
-        from rangekit.io.waymo.images import inflate_returns
+        from rangekit.io.waymo.images import inflate_return
 
-        inflate_returns(record, "TOP", (1,))
+        inflate_return(record, "TOP", 1)
 
 
 def test_real_labels(waymo_dir):

@@ -9,7 +9,7 @@ the calibration, and turn it into points with ``geometry``;
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,13 +18,6 @@ from ...range_image import RangeImage
 from . import f32math, geometry
 from .frame import FrameDecodeError, FrameRecord, LaserCalibration, inflate_matrix
 from .slabs import SlabPool
-
-
-def inflate_returns(record: FrameRecord, name: str, returns: Sequence[int]) -> dict[int, np.ndarray]:
-    """Inflate and shape-check one laser's range images [H, W, 4], by return."""
-    images = {ret: inflate_return(record, name, ret) for ret in returns}
-    check_same_shapes(name, images)
-    return images
 
 
 def inflate_return(record: FrameRecord, name: str, ret: int) -> np.ndarray:
@@ -59,7 +52,7 @@ def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
     """Inflate the TOP lidar's per-pixel poses, with their per-column rotations; None without a TOP laser."""
     laser = record.lasers.get("TOP")
     if laser is None:
-        return None  # inflate_returns says so
+        return None  # inflate_return says so
     if laser.pixel_pose is None:
         raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
     poses = PixelPoses(inflate_matrix(laser.pixel_pose, 6, "TOP range image pose"))
