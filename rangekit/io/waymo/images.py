@@ -41,7 +41,7 @@ def inflate_return(record: FrameRecord, name: str, ret: int) -> np.ndarray:
 
 def check_same_shapes(name: str, images: dict[int, np.ndarray | RangeImage]) -> None:
     """Raise ``FrameDecodeError`` unless all of a laser's returns (raw or built) have one (H, W)."""
-    shapes = {ret: tuple(image.shape[:2]) if isinstance(image, np.ndarray) else image.shape for ret, image in images.items()}
+    shapes = {ret: tuple(image.shape[:2]) for ret, image in images.items()}  # RangeImage.shape is (H, W)
     first_ret, first = next(iter(shapes.items()))
     for ret, shape in shapes.items():
         if shape != first:
@@ -61,11 +61,16 @@ def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
     return poses
 
 
-def matching_pose(pixel_pose: "PixelPoses | None", image: np.ndarray) -> "PixelPoses | None":
-    """``pixel_pose``, after checking that it has the (H, W) of the inflated range image ``image``."""
-    if pixel_pose is not None and pixel_pose.image.shape[:2] != image.shape[:2]:
-        raise FrameDecodeError(f"TOP pixel pose is {pixel_pose.image.shape[:2]}, its range image is {image.shape[:2]}")
-    return pixel_pose
+def inflate_checked(
+    record: FrameRecord, name: str, ret: int, pixel_pose: "Callable[[], PixelPoses | None]"
+) -> np.ndarray:
+    """``inflate_return``, and for TOP the check that ``pixel_pose()`` has the image's (H, W)."""
+    image = inflate_return(record, name, ret)
+    if name == "TOP":
+        poses = pixel_pose()
+        if poses is not None and poses.image.shape[:2] != image.shape[:2]:
+            raise FrameDecodeError(f"TOP pixel pose is {poses.image.shape[:2]}, its range image is {image.shape[:2]}")
+    return image
 
 
 def return_range_image(
@@ -73,20 +78,17 @@ def return_range_image(
     name: str,
     ret: int,
     world_to_vehicle: np.ndarray | None,
-    pixel_pose: "Callable[[], PixelPoses | None] | None" = None,
+    pixel_pose: "Callable[[], PixelPoses | None]",
     slabs: SlabPool | None = None,
 ) -> RangeImage:
     """Decode laser ``name``'s return ``ret`` of ``record`` into a ``RangeImage``.
 
-    ``pixel_pose`` (TOP): a function giving ``top_pixel_poses(record)``, e.g.
-    the ``result`` of a job inflating them alongside; by default they are
-    inflated here, after the range image. The arrays are views of one
-    allocation (``output_arrays``), from ``slabs`` when given.
+    ``pixel_pose`` (used for TOP): a function giving ``top_pixel_poses(record)``,
+    e.g. the ``result`` of a job inflating them alongside. The arrays are
+    views of one allocation (``output_arrays``), from ``slabs`` when given.
     """
-    image = inflate_return(record, name, ret)
-    poses = None
-    if name == "TOP":
-        poses = matching_pose(top_pixel_poses(record) if pixel_pose is None else pixel_pose(), image)
+    image = inflate_checked(record, name, ret, pixel_pose)
+    poses = pixel_pose() if name == "TOP" else None
     out = output_arrays(*image.shape[:2], slabs=slabs)
     return build_range_image(image, record.calibrations[name], poses, world_to_vehicle, out=out)
 

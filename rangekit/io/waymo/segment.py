@@ -26,7 +26,7 @@ from .frame import (
     LaserCalibration,
     parse_frame,
 )
-from .images import check_same_shapes, inflate_return, matching_pose, return_range_image, top_pixel_poses
+from .images import check_same_shapes, inflate_checked, return_range_image, top_pixel_poses
 from .slabs import SlabPool
 from .tfrecord import TFRecordFile
 
@@ -136,14 +136,6 @@ def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:
             "speed": labels["speed"],
         },
     )
-
-
-def _inflate_checked(record: FrameRecord, name: str, ret: int, pixel_pose: Callable) -> np.ndarray:
-    """One image inflated and checked as ``return_range_image`` checks it, without building it."""
-    image = inflate_return(record, name, ret)
-    if name == "TOP":
-        matching_pose(pixel_pose(), image)
-    return image
 
 
 class WaymoSegment:
@@ -293,7 +285,7 @@ class WaymoSegment:
         """
         try:
             parsed = parse_frame(self.records.read(record, reuse=True) if payload is None else payload)
-            self._images(parsed, _inflate_checked)
+            self._images(parsed, inflate_checked)
         except FrameDecodeError as exc:
             raise self._error(record, exc) from None
 

@@ -3,7 +3,7 @@
 A decoded WOD frame is some 50 MB of new arrays. Fresh memory costs a page
 fault and a kernel zero-fill per page on first write, about a tenth of a
 frame's decode time; a data loader drops each frame before long, so the next
-frame can fill the same memory instead. Every output array of a laser is a
+frame can fill the same memory instead. Every output array of an image is a
 view of one slab (``images.output_arrays``); the views keep the slab's
 reference count up for as long as any of them, or any array derived from
 them, lives. Once the caller has let go of all of them the count is back to
