@@ -358,18 +358,24 @@ def _box_columns(middle: np.ndarray, half: np.ndarray, span_middle: np.ndarray, 
     ordered, columns = wrapped[order], valid[order]
     reach = float(half[valid].max())
     visits = []
-    for centre, width in zip(wrap_angle(span_middle), span_half):
+    for m, (centre, width) in enumerate(zip(wrap_angle(span_middle), span_half)):
         if width + reach + _SEARCH_SLACK >= math.pi:  # the window would meet itself across the wrap
             candidates = valid
         else:
-            lo, hi = centre - width - reach - _SEARCH_SLACK, centre + width + reach + _SEARCH_SLACK
-            candidates = np.sort(np.concatenate([
-                columns[np.searchsorted(ordered, lo + shift) : np.searchsorted(ordered, hi + shift, side="right")]
-                for shift in (-TWO_PI, 0.0, TWO_PI)
-            ]))
-        hit = np.abs(wrap_angle(middle[candidates] - span_middle[len(visits)])) <= half[candidates] + span_half[len(visits)]
+            margin = width + reach + _SEARCH_SLACK
+            candidates = np.sort(_in_window(columns, ordered, centre - margin, centre + margin))
+        hit = np.abs(wrap_angle(middle[candidates] - span_middle[m])) <= half[candidates] + span_half[m]
         visits.append(candidates[hit])
     return visits
+
+
+def _in_window(items: np.ndarray, ordered: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """The ``items`` whose angle in ``ordered`` (ascending, radians, aligned with ``items``) lies in [lo, hi]
+    or in that window shifted a full turn either way (a window that crosses +-pi)."""
+    return np.concatenate([
+        items[np.searchsorted(ordered, lo + shift) : np.searchsorted(ordered, hi + shift, side="right")]
+        for shift in (-TWO_PI, 0.0, TWO_PI)
+    ])
 
 
 _SEARCH_SLACK = 1e-9
@@ -451,11 +457,7 @@ def point_owners(xyz: np.ndarray, params: np.ndarray) -> np.ndarray:
         if span_half[m] >= math.pi:
             candidates = order
         else:
-            pieces = []
-            for shift in (-TWO_PI, 0.0, TWO_PI):  # the span may cross +-pi
-                lo, hi = span_middle[m] - span_half[m] + shift, span_middle[m] + span_half[m] + shift
-                pieces.append(order[np.searchsorted(ordered, lo) : np.searchsorted(ordered, hi, side="right")])
-            candidates = np.concatenate(pieces)
+            candidates = _in_window(order, ordered, span_middle[m] - span_half[m], span_middle[m] + span_half[m])
         inside = _inside(xyz[:, candidates], params[m])
         owner[candidates[inside]] = m
     return owner
