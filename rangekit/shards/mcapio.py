@@ -1,4 +1,4 @@
-"""A minimal MCAP writer for shards: one schema, one channel, one zstd chunk per message.
+"""A minimal MCAP writer for shards: one schema, one channel, one compressed chunk per message.
 
 The record layouts are those of the MCAP specification (https://mcap.dev/spec);
 small records are serialised by the ``mcap`` package's record classes. What
@@ -9,7 +9,8 @@ gathered into one buffer reused between frames and compressed in one call
 through the compressor). Summary: schema, channel,
 statistics, chunk indexes and metadata indexes, each group with a summary
 offset, and the footer's summary CRC; each chunk's integrity is the zstd
-frame checksum; no timestamps beyond the caller's log times.
+frame checksum (lz4: the LZ4 frame's content checksum; uncompressed: the
+chunk's CRC-32 field); no timestamps beyond the caller's log times.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import struct
 import zlib
 from typing import BinaryIO, Sequence
 
+import lz4.frame
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
@@ -36,6 +38,8 @@ from mcap.records import (
 )
 
 MAGIC = b"\x89MCAP0\r\n"
+COMPRESSIONS = ("zstd", "lz4", "none")
+"""Chunk compressions a shard may use (``--compression``); MCAP spells ``none`` as an empty name."""
 ZSTD_LEVEL = -5
 """zstd level of every chunk, a fast one. On a KITTI 64 x 2048 frame (a 6.7 MB blob), single shot:
 level -5 compresses in 5.5 ms to 3.43 MB; -3: 6.1 ms, 3.39 MB; -1: 8.2 ms, 3.25 MB; 1: 10.8 ms, 2.85 MB;
@@ -79,8 +83,11 @@ def _serialise(record: McapRecord) -> bytes:
 class McapChunkWriter:
     """Write an MCAP file to ``stream``: ``start`` once, ``add_message`` per frame, ``finish`` once."""
 
-    def __init__(self, stream: BinaryIO, profile: str, library: str):
+    def __init__(self, stream: BinaryIO, profile: str, library: str, compression: str = "zstd"):
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
         self.stream = stream
+        self.compression = "" if compression == "none" else compression
         self.profile = profile
         self.library = library
         self.schemas: list[Schema] = []
@@ -115,20 +122,29 @@ class McapChunkWriter:
         self._write(_serialise(channel))
         return channel.id
 
-    def add_message(self, channel_id: int, log_time: int, pieces: Sequence[bytes | memoryview], sequence: int = 0) -> None:
-        """One message (payload: ``pieces`` joined) in its own zstd chunk, then the chunk's message index.
+    def _compress(self, message: memoryview) -> tuple[bytes | memoryview, int]:
+        """The chunk's stored bytes and its CRC field for one gathered message.
 
-        The chunk's CRC field is 0 ("not available" in the MCAP spec): the zstd
-        frame carries its own content checksum (XXH64), which every zstd
-        decompressor verifies, at a fraction of the cost of a CRC32 pass.
+        Compressed chunks leave the CRC field 0 ("not available" in the MCAP
+        spec): the zstd frame carries its own content checksum (XXH64) and the
+        LZ4 frame its XXH32, which their decompressors verify, at a fraction
+        of the cost of a CRC32 pass. An uncompressed chunk carries its CRC-32.
         """
+        if self.compression == "zstd":
+            return self._zstd.compress(message), 0
+        if self.compression == "lz4":
+            return lz4.frame.compress(message, compression_level=0, content_checksum=True, store_size=True), 0
+        return bytes(message), zlib.crc32(message)
+
+    def add_message(self, channel_id: int, log_time: int, pieces: Sequence[bytes | memoryview], sequence: int = 0) -> None:
+        """One message (payload: ``pieces`` joined) in its own chunk, then the chunk's message index."""
         length = sum(len(p) for p in pieces)
         head = struct.pack("<BQHIQQ", Opcode.MESSAGE, 2 + 4 + 8 + 8 + length, channel_id, sequence, log_time, log_time)
         size = len(head) + length
-        crc = 0
         with self._message.gather((head, *pieces)) as message:
-            compressed = self._zstd.compress(message)
-        body = struct.pack("<QQQI", log_time, log_time, size, crc) + struct.pack("<I", 4) + b"zstd"
+            compressed, crc = self._compress(message)
+        name = self.compression.encode()
+        body = struct.pack("<QQQI", log_time, log_time, size, crc) + struct.pack("<I", len(name)) + name
         body += struct.pack("<Q", len(compressed))
         chunk_start = self._write(struct.pack("<BQ", Opcode.CHUNK, len(body) + len(compressed)) + body)
         self.stream.write(compressed)
@@ -138,7 +154,7 @@ class McapChunkWriter:
         self.chunk_indexes.append(ChunkIndex(
             message_start_time=log_time, message_end_time=log_time, chunk_start_offset=chunk_start,
             chunk_length=chunk_length, message_index_offsets={channel_id: index_offset},
-            message_index_length=self.stream.tell() - index_offset, compression="zstd",
+            message_index_length=self.stream.tell() - index_offset, compression=self.compression,
             compressed_size=compressed_size, uncompressed_size=size,
         ))
         self.message_count += 1

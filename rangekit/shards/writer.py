@@ -1,8 +1,8 @@
-"""Write one shard: an MCAP file, one zstd-compressed chunk per frame, atomically.
+"""Write one shard: an MCAP file, one compressed chunk per frame, atomically.
 
 Each frame is one message on the ``/rangekit/frame`` channel whose payload is
-a safetensors blob (:mod:`rangekit.shards.codec`), in its own zstd chunk
-(:mod:`rangekit.shards.mcapio`). A message's log and
+a safetensors blob (:mod:`rangekit.shards.codec`), in its own chunk
+(:mod:`rangekit.shards.mcapio`: zstd by default, or lz4 or none). A message's log and
 publish time are the frame's index in the whole dataset, so nothing in a
 shard depends on the wall clock. The file is written under a ``.partial``
 name, flushed to disk and renamed only when complete.
@@ -116,11 +116,14 @@ class ShardWriter:
     ``size`` are then set); an exception, or no frame at all, removes the
     partial file and writes nothing.
     ``dtype`` is the storage dtype of per-pixel float tensors (``codec``).
-    ``channel_metadata`` is extra key/value text stored on the channel.
+    ``channel_metadata`` is extra key/value text stored on the channel;
+    ``compression`` each chunk's (``mcapio.COMPRESSIONS``).
     """
 
-    def __init__(self, path: str | Path, dtype: str = "float32", channel_metadata: dict[str, str] | None = None):
+    def __init__(self, path: str | Path, dtype: str = "float32", channel_metadata: dict[str, str] | None = None,
+                 compression: str = "zstd"):
         self.path = Path(path)
+        self.compression = compression
         self.partial = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
         self.dtype = dtype
         self.channel_metadata = dict(channel_metadata or {})
@@ -136,8 +139,14 @@ class ShardWriter:
     def __enter__(self) -> "ShardWriter":
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = _HashingFile(self.partial)
-        self._writer = McapChunkWriter(self._file, profile="rangekit", library=f"rangekit/{__version__}")
-        self._writer.start()
+        try:
+            self._writer = McapChunkWriter(self._file, profile="rangekit", library=f"rangekit/{__version__}",
+                                           compression=self.compression)
+            self._writer.start()
+        except BaseException:  # e.g. a full disk: leave no empty partial file behind
+            self._file.file.close()
+            self.partial.unlink(missing_ok=True)
+            raise
         return self
 
     def _register(self, spec: dict[str, dict]) -> None:
