@@ -7,7 +7,9 @@ KeyboardInterrupt) stops the remaining work.
 """
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
+import os
 import signal
 import sys
 import threading
@@ -20,6 +22,8 @@ TaskFn = Callable[[Task], dict]
 _fn: TaskFn | None = None
 
 
+_PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal this process gets when its parent thread exits."""
 _tick: Callable[[], None] | None = None
 _counts = None  # in pool workers: a shared array of frames done per task
 _slot = 0
@@ -35,9 +39,25 @@ def _count_frame() -> None:
     _counts[_slot] += 1  # each task owns its slot: no lock, so a killed worker cannot block anyone
 
 
-def _init_worker(fn: TaskFn, counts) -> None:
-    """Pool workers leave Ctrl-C to the parent, which stops them (their partial shards stay ``.partial``)."""
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel kill this worker when its parent dies (Linux ``PR_SET_PDEATHSIG``).
+
+    Without it a killed driver leaves workers writing and renaming shards.
+    The parent may already be gone between the fork and this call, so that
+    is checked once afterwards.
+    """
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _init_worker(fn: TaskFn, counts, parent: int) -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops them (their partial shards stay ``.partial``),
+    and die with it."""
     global _fn, _counts, _tick
+    _die_with_parent(parent)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _fn, _counts = fn, counts
     _tick = None if counts is None else _count_frame
@@ -80,7 +100,7 @@ def run_local(fn: TaskFn, tasks: Sequence[Task], workers: int,
     # fork on Linux: workers start in milliseconds with everything imported; elsewhere spawn.
     context = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
     counts = context.RawArray("q", len(tasks)) if on_frame else None
-    pool = context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(fn, counts))
+    pool = context.Pool(min(workers, len(tasks)), initializer=_init_worker, initargs=(fn, counts, os.getpid()))
     stop = threading.Event()
     relay = threading.Thread(target=_relay, args=(counts, on_frame, stop), daemon=True) if on_frame else None
     if relay:
