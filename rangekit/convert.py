@@ -1,34 +1,52 @@
 """Convert a dataset split into shards: plan, resume, run tasks on an engine, write the manifest.
 
 A task is ``(shard number, frame range)``: it reads, assembles and targets
-those frames and writes one shard (atomically), then a small record of what
-it wrote under ``OUT/.rangekit/``. Tasks are pure functions of the config,
-the sensor description and the frame range, so a local pool and Ray give the
-same bytes, and a re-run skips every shard whose record matches the task and
-whose file's sha256 matches the record. ``manifest.json`` is written last.
+those frames, checks each against the frame quality gates
+(:mod:`rangekit.quality`), writes one shard (atomically), then a small record
+of what it wrote, with the fingerprints of the inputs it read
+(:mod:`rangekit.fingerprints`), under ``OUT/.rangekit/``. Tasks are pure
+functions of the config, the sensor description and the frame range, so a
+local pool and Ray give the same bytes, and a re-run skips every shard whose
+record matches the task, whose inputs are unchanged and whose file's sha256
+matches the record. ``manifest.json`` is written last.
+
+One run at a time holds ``OUT/.rangekit/lock``; a second fails at once.
+Only files rangekit's own records name are ever deleted or replaced.
 """
 from __future__ import annotations
 
+import errno
+import fcntl
 import hashlib
 import json
 import os
+import re
+import shutil
 import time
-from dataclasses import asdict, dataclass, field, replace
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from . import __version__
 from .conventions import CHANNELS
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, OutputError
+from .fingerprints import InputSpan, all_unchanged, fingerprint
+from .quality import QualityError, QualityGates, check_estimate, check_frame
+from .sensor import LaserIntrinsics
 from .shards.codec import STORE_DTYPES
 from .shards.engines import frame_done, run_local, run_ray
-from .shards.manifest import FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
+from .shards.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
+from .shards.mcapio import COMPRESSIONS
 from .shards.sources import class_map, open_source, read_sample
 from .shards.writer import PARTIAL_SUFFIX, ShardWriter, merge_specs, sha256_file
 
 STATE_DIR = ".rangekit"
+LOCK_NAME = "lock"
 FOVS = ("full", "front90")
 ENGINES = ("local", "ray")
+_SHARD_FILE = re.compile(r"shard-\d{5}\.mcap")
+_RECORD_FILE = re.compile(r"shard-\d{5}\.json")
 
 
 @dataclass
@@ -43,7 +61,15 @@ class ConvertConfig:
     tensors; ``layers``: cap on collision layers per pixel (None: all);
     ``limit``: convert at most this many frames (0: all);
     ``class_map``: ``{"ids": {name: id}, "unknown": id}`` as
-    ``rangekit.targets.ClassMap.to_dict`` writes it (None: the dataset's default).
+    ``rangekit.targets.ClassMap.to_dict`` writes it (None: the dataset's default);
+    ``num_lasers``: the lasers the sensor has (None: the estimate finds the
+    count), estimated for and checked by the quality gates; ``gates``:
+    ``QualityGates`` thresholds to change (None: the defaults);
+    ``accept_low_quality``: write frames and estimates that fail a gate
+    (their failures are recorded in the manifest) instead of failing;
+    ``compression``: each shard chunk's compression (``zstd``, ``lz4`` or
+    ``none``). Input paths are stored absolute and resolved, so two
+    spellings of one folder are one config.
     """
 
     dataset: str
@@ -59,9 +85,18 @@ class ConvertConfig:
     skip_bad: bool = False
     limit: int = 0
     class_map: dict[str, Any] | None = None
+    num_lasers: int | None = None
+    gates: dict[str, Any] | None = None
+    accept_low_quality: bool = False
+    compression: str = "zstd"
 
     def __post_init__(self) -> None:
-        self.inputs = [str(p) for p in self.inputs]
+        self.inputs = [str(Path(p).expanduser().resolve()) for p in self.inputs]
+        if self.intrinsics != "auto":
+            self.intrinsics = str(Path(self.intrinsics).expanduser().resolve())
+        if self.compression not in COMPRESSIONS:
+            raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
+        self.quality_gates()  # refuses bad thresholds now, not in the first task
         if isinstance(self.width, str) and self.width != "native":
             if not self.width.isdigit():
                 raise ConfigError(f"width must be a positive number of columns or 'native', got {self.width!r}")
@@ -81,12 +116,34 @@ class ConvertConfig:
         if not self.inputs:
             raise ConfigError("no inputs given")
 
+    def quality_gates(self) -> QualityGates:
+        """The gates this conversion applies: ``gates`` over the defaults, with ``num_lasers`` expected."""
+        gates = dict(self.gates or {})
+        known = {f.name for f in fields(QualityGates)} - {"num_lasers"}
+        unknown = sorted(set(gates) - known)
+        if unknown:
+            raise ConfigError(f"unknown quality gates {unknown} (known: {', '.join(sorted(known))}; "
+                              "the expected laser count is num_lasers)")
+        return QualityGates(**{**gates, "num_lasers": self.num_lasers})
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ConvertConfig":
         return cls(**data)
+
+
+def config_differences(stored: dict[str, Any], config: dict[str, Any]) -> list[str]:
+    """``key: stored -> now`` for every config key whose value differs (missing keys count as differing)."""
+    missing = object()
+    out = []
+    for key in sorted(set(stored) | set(config)):
+        before, now = stored.get(key, missing), config.get(key, missing)
+        if before != now:
+            show = lambda v: "(absent)" if v is missing else json.dumps(v)  # noqa: E731
+            out.append(f"{key}: {show(before)} -> {show(now)}")
+    return out
 
 
 @dataclass
@@ -101,7 +158,9 @@ class RunOptions:
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
             raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
-        if self.workers <= 0:
+        if not isinstance(self.workers, int) or self.workers < 0:
+            raise ConfigError(f"workers must be a positive number of processes, or 0 for one per core; got {self.workers!r}")
+        if self.workers == 0:
             self.workers = os.cpu_count() or 1
 
 
@@ -134,7 +193,11 @@ class ShardTask:
 
 @dataclass
 class ConvertResult:
-    """What a run did: the manifest, shards written and reused, frames written, seconds."""
+    """What a run did: the manifest, shards written and reused, frames written, seconds.
+
+    ``sensor_seconds``: of ``seconds``, the time spent estimating (or
+    loading) the sensor description.
+    """
 
     manifest: Manifest
     out: Path
@@ -143,6 +206,7 @@ class ConvertResult:
     frames_written: int
     seconds: float
     shard_records: list[dict] = field(default_factory=list)
+    sensor_seconds: float = 0.0
 
 
 def _canonical(obj: Any) -> str:
@@ -153,13 +217,36 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(_canonical(obj).encode()).hexdigest()
 
 
+def _json_text(obj: Any) -> str:
+    return json.dumps(obj, indent=1, sort_keys=True, allow_nan=False) + "\n"
+
+
 def _write_json(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON atomically; an existing file with the same text is left alone (no write)."""
+    text = _json_text(obj)
+    try:
+        if path.read_text() == text:
+            return
+    except (OSError, UnicodeDecodeError):
+        pass
     partial = path.with_name(path.name + PARTIAL_SUFFIX)
-    with open(partial, "w") as f:
-        f.write(json.dumps(obj, indent=1, sort_keys=True, allow_nan=False) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(partial, path)
+    try:
+        with open(partial, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(partial, path)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+
+
+def _frame_gate(source, index: int, stats: dict[str, int], gates: QualityGates, sensor: dict[str, Any]) -> list[dict]:
+    """The frame's gate failures as dicts; a ``QualityError`` unless the config accepts low quality."""
+    failures = check_frame(stats, gates, source.shots_per_revolution(sensor))
+    if failures and not source.config.accept_low_quality:
+        raise QualityError("frame", failures, source.source_path(index), source.frame_id(index))
+    return [f.to_dict() for f in failures]
 
 
 def run_task(task: ShardTask) -> dict:
@@ -170,26 +257,30 @@ def run_task(task: ShardTask) -> dict:
     ``skip_bad`` is off.
     """
     config = ConvertConfig.from_dict(task.config)
+    gates = config.quality_gates()
     source = open_source(config, task.sensor, task.threads)
     out = Path(task.out)
     frames, skipped = [], []
-    writer = ShardWriter(out / task.file, dtype=config.dtype,
+    writer = ShardWriter(out / task.file, dtype=config.dtype, compression=config.compression,
                          channel_metadata={"dataset": config.dataset, "channels": _canonical(list(CHANNELS))})
     try:
         with writer:  # an exception leaving the block discards the partial shard
             for index in range(task.start, task.stop):
+                inputs = [fingerprint(span) for span in source.frame_inputs(index)]
                 try:
                     sample, stats = read_sample(source, index, task.sensor)
+                    failed = _frame_gate(source, index, stats, gates, task.sensor)
                 except InputError as exc:
                     if not config.skip_bad:
                         raise
-                    skipped.append({"frame_id": source.frame_id(index), "source": source.source_path(index),
-                                    "reason": exc.reason})
+                    skipped.append({"index": index, "frame_id": source.frame_id(index),
+                                    "source": source.source_path(index), "reason": exc.reason, "inputs": inputs})
                     frame_done()
                     continue
                 writer.add(sample, index)
                 frame_id = str(sample.meta.get("frame_id") or source.frame_id(index))
-                frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats})
+                frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats,
+                               "inputs": inputs, "gate_failures": failed})
                 frame_done()
     except InputError as exc:
         return {"error": {"message": exc.reason, "path": exc.path, "record": exc.record}, "shard": task.shard}
@@ -207,55 +298,152 @@ def run_task(task: ShardTask) -> dict:
     return record
 
 
-def _reusable(task: ShardTask, out: Path) -> dict | None:
-    """The stored record of ``task`` when it matches the task and the shard's bytes, else None."""
+def _reusable(task: ShardTask, out: Path, source) -> dict | None:
+    """The stored record of ``task`` when it matches the task, its inputs and the shard's bytes, else None."""
     path = out / STATE_DIR / f"shard-{task.shard:05d}.json"
     try:
         record = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
-    if record.get("fingerprint") != task.fingerprint:
+    if not isinstance(record, dict) or record.get("fingerprint") != task.fingerprint:
         return None
-    if record["file"] is None:
+    if not _inputs_unchanged(record, source, task):
+        return None
+    if record.get("file") is None:
         return record
-    shard = out / record["file"]
-    if not shard.is_file() or shard.stat().st_size != record["bytes"] or sha256_file(shard) != record["sha256"]:
+    if record["file"] != task.file:  # a record names only its own shard: nothing outside OUT is ever read
+        return None
+    shard = out / task.file
+    if not shard.is_file() or shard.stat().st_size != record.get("bytes") or sha256_file(shard) != record.get("sha256"):
         return None
     return record
 
 
+def _inputs_unchanged(record: dict, source, task: ShardTask) -> bool:
+    """Whether every frame's inputs still hold the bytes the record's fingerprints describe."""
+    entries = [e for e in record.get("frames", []) + record.get("skipped", []) if isinstance(e, dict)]
+    by_frame = {entry.get("index"): entry.get("inputs") for entry in entries}
+    frames = range(task.start, task.stop)
+    if sorted(by_frame, key=str) != sorted(frames, key=str) or len(entries) != len(frames):
+        return False
+    return all(all_unchanged(by_frame[index], source.frame_inputs(index)) for index in frames)
+
+
+def _ours(out: Path) -> list[Path]:
+    """The files a conversion in ``out`` wrote, by name: shard records, the shards they name, the state."""
+    state = out / STATE_DIR
+    found = [p for p in state.glob("shard-*.json") if _RECORD_FILE.fullmatch(p.name)]
+    named = set()
+    for record in found:
+        try:
+            name = json.loads(record.read_text()).get("file")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            continue
+        if isinstance(name, str) and _SHARD_FILE.fullmatch(name):
+            named.add(name)
+    manifest = _read_manifest(out)
+    if manifest is not None:
+        named.update(s["file"] for s in manifest.get("shards", [])
+                     if isinstance(s, dict) and isinstance(s.get("file"), str) and _SHARD_FILE.fullmatch(s["file"]))
+    shards = [out / name for name in sorted(named) if (out / name).is_file()]
+    state_files = [p for p in (state / "config.json", state / "sensor.json") if p.is_file()]
+    return found + shards + state_files + ([out / MANIFEST_NAME] if manifest is not None else [])
+
+
+def _read_manifest(out: Path) -> dict | None:
+    """``out/manifest.json`` when it is a rangekit manifest, None when there is none; foreign ones raise."""
+    path = out / MANIFEST_NAME
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        data = None
+    if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
+        raise ConfigError(f"{path} is not a rangekit shard manifest: this folder holds another tool's data; "
+                          "choose an empty --out folder (rangekit replaces only files it wrote)")
+    return data
+
+
+def _partials(out: Path) -> list[Path]:
+    """Leftover temporary files of rangekit's own writes (a killed run's), by their exact names."""
+    names = [(out, _SHARD_FILE), (out, re.compile(re.escape(MANIFEST_NAME))),
+             (out / STATE_DIR, re.compile(r"(config|sensor|shard-\d{5})\.json"))]
+    return [p for folder, pattern in names for p in folder.glob(f"*{PARTIAL_SUFFIX}")
+            if pattern.fullmatch(p.name[: -len(PARTIAL_SUFFIX)])]
+
+
 def _prepare_out(out: Path, config: ConvertConfig, overwrite: bool) -> None:
-    """Create ``out`` and its state folder; refuse a folder holding work of another config.
+    """Check ``out`` and its state folder; refuse work of another config and files rangekit did not write.
 
     A stored config without any shard or manifest (a run that failed before
-    converting anything) is simply replaced.
+    converting anything) is simply replaced. Nothing is written when the
+    folder already holds this config (a finished run re-runs read-only).
     """
     state = out / STATE_DIR
-    stored = state / "config.json"
-    work = list(out.glob("shard-*.mcap")) + list(state.glob("shard-*.json")) + [p for p in [out / MANIFEST_NAME] if p.is_file()]
-    same = stored.is_file() and json.loads(stored.read_text()) == config.to_dict()
-    if work and not same:
+    stored_path = state / "config.json"
+    work = _ours(out)
+    stored = _load_json(stored_path)
+    same = stored == config.to_dict()
+    shards_or_manifest = [p for p in work if p.parent == out or _RECORD_FILE.fullmatch(p.name)]
+    if shards_or_manifest and not same:
         if not overwrite:
-            raise ConfigError(f"{out} holds a conversion with a different config; "
-                              "choose a new --out folder or pass --overwrite")
+            if isinstance(stored, dict):
+                listed = "; ".join(config_differences(stored, config.to_dict()))
+                raise ConfigError(f"{out} holds a conversion with a different config ({listed}); "
+                                  "choose a new --out folder or pass --overwrite")
+            raise ConfigError(f"{out} holds a conversion whose config is lost ({STATE_DIR}/config.json is missing "
+                              "or unreadable); choose a new --out folder or pass --overwrite")
         for path in work:
             path.unlink()
+    stray = sorted(p.name for p in out.glob("shard-*.mcap") if p not in work) if not same else []
+    if stray and not overwrite:
+        shown = ", ".join(stray[:4]) + (", ..." if len(stray) > 4 else "")
+        raise ConfigError(f"{out} holds shard files that no rangekit record names ({shown}): another tool's or a "
+                          "copy; choose an empty --out folder, or pass --overwrite to replace those this run writes")
+    for leftover in _partials(out):
+        leftover.unlink()
     if not same:
         (state / "sensor.json").unlink(missing_ok=True)
-    state.mkdir(parents=True, exist_ok=True)
-    for leftover in list(out.glob(f"*{PARTIAL_SUFFIX}")) + list(state.glob(f"*{PARTIAL_SUFFIX}")):
-        leftover.unlink()
-    _write_json(stored, config.to_dict())
+        _write_json(stored_path, config.to_dict())
 
 
-def _sensor(source, out: Path) -> dict[str, Any]:
-    """The sensor description, computed once per output folder and config."""
-    path = out / STATE_DIR / "sensor.json"
-    if path.is_file():
+def _load_json(path: Path) -> Any:
+    try:
         return json.loads(path.read_text())
-    sensor = source.sensor()
-    _write_json(path, sensor)
-    return json.loads(path.read_text())  # exactly what a resumed run reads back
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+
+
+def _sensor(source, out: Path, config: ConvertConfig) -> tuple[dict[str, Any], list[dict], list[dict]]:
+    """The sensor description, its inputs' fingerprints and its estimate's gate failures.
+
+    Computed once per output folder and config, and again whenever one of
+    the inputs it was made from changed. An estimate that fails a gate
+    raises a ``QualityError`` unless the config accepts low quality.
+    """
+    path = out / STATE_DIR / "sensor.json"
+    stored = _load_json(path)
+    if isinstance(stored, dict) and {"sensor", "inputs", "gate_failures"} <= set(stored):
+        spans = [_span_of(fp) for fp in stored["inputs"]]
+        if all_unchanged(stored["inputs"], spans):
+            return stored["sensor"], stored["inputs"], stored["gate_failures"]
+    sensor, spans = source.sensor()
+    failures = []
+    if "intrinsics" in sensor:
+        found = check_estimate(LaserIntrinsics.from_dict(sensor["intrinsics"]), config.quality_gates())
+        if found and not config.accept_low_quality:
+            subject = f"the laser intrinsics ({sensor.get('origin', 'estimated')})"
+            raise QualityError(subject, found, config.inputs[0])
+        failures = [f.to_dict() for f in found]
+    stored = {"sensor": sensor, "inputs": [fingerprint(span) for span in spans], "gate_failures": failures}
+    _write_json(path, stored)
+    stored = json.loads(path.read_text())  # exactly what a resumed run reads back
+    return stored["sensor"], stored["inputs"], stored["gate_failures"]
+
+
+def _span_of(stored: dict) -> InputSpan:
+    return InputSpan(str(stored.get("path")), int(stored.get("offset") or 0), stored.get("length"))
 
 
 def plan(config: ConvertConfig, sensor: dict[str, Any], out: Path, count: int) -> list[ShardTask]:
@@ -276,22 +464,30 @@ def decode_threads(options: RunOptions, tasks: int) -> int:
     return max(1, (os.cpu_count() or 1) // side_by_side)
 
 
-def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], records: list[dict]) -> Manifest:
+def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], records: list[dict],
+                   sensor_inputs: list[dict] | None = None, estimate_failures: list[dict] | None = None) -> Manifest:
     """The manifest of a finished conversion from its shard records (in shard order)."""
     shards, frames, tensors = [], [], {}
     skipped = [SkippedFrame(**s) for s in source.skipped()]
+    frame_failures = {}
     for record in records:
-        skipped += [SkippedFrame(**s) for s in record["skipped"]]
+        skipped += [SkippedFrame(s["frame_id"], s["source"], s["reason"]) for s in record["skipped"]]
         if record["file"] is None:
             continue
         first = record["frames"][0]["index"]
         shards.append(ShardEntry(record["file"], len(record["frames"]), record["bytes"], record["sha256"], first))
         for position, frame in enumerate(record["frames"]):
-            frames.append(FrameEntry(frame["frame_id"], frame["source"], len(shards) - 1, position, frame["stats"]))
+            frames.append(FrameEntry(frame["frame_id"], frame["source"], len(shards) - 1, position, frame["stats"],
+                                     frame.get("inputs", [])))
+            if frame.get("gate_failures"):
+                frame_failures[frame["frame_id"]] = frame["gate_failures"]
         tensors = merge_specs(tensors, record["tensors"]) if tensors else record["tensors"]
+    quality = {"gates": config.quality_gates().to_dict(), "accept_low_quality": config.accept_low_quality,
+               "estimate_failures": list(estimate_failures or []), "frame_failures": frame_failures}
     return Manifest(
         rangekit_version=__version__,
-        source={"dataset": config.dataset, "split": source.split, "inputs": config.inputs, "frames": len(source)},
+        source={"dataset": config.dataset, "split": source.split, "inputs": config.inputs, "frames": len(source),
+                "sensor_inputs": list(sensor_inputs or [])},
         sensor=sensor,
         channels=list(CHANNELS),
         class_map=class_map(config).to_dict(),
@@ -300,35 +496,119 @@ def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], record
         shards=shards,
         frames=frames,
         skipped=skipped,
+        quality=quality,
     )
+
+
+@contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Hold ``OUT/.rangekit/lock`` exclusively for the block; another run holding it fails at once.
+
+    On a read-only file system where the lock cannot be created, nobody can
+    write either, so the run goes on unlocked (and will only read).
+    """
+    lock = out / STATE_DIR / LOCK_NAME
+    try:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        if exc.errno != errno.EROFS or not lock.parent.is_dir():
+            raise
+        fd = os.open(lock, os.O_RDONLY) if lock.exists() else None
+    try:
+        if fd is not None:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ConfigError(f"{out} is in use by another rangekit conversion (it holds {lock}); wait for it "
+                                  "to finish, or choose another --out folder") from None
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)
+
+
+_OS_ADVICE = {
+    errno.ENOSPC: "the disk is full: free some space (finished shards are kept; run again to resume) or choose "
+                  "another --out",
+    errno.EDQUOT: "the disk quota is exhausted: free some space (finished shards are kept; run again to resume)",
+    errno.EROFS: "the file system is read-only: choose a writable --out folder",
+    errno.EACCES: "permission denied: choose an --out folder you can write",
+    errno.EPERM: "permission denied: choose an --out folder you can write",
+    errno.ENOTDIR: "a path component is a file, not a folder: --out must name a folder",
+    errno.EEXIST: "a path component is a file, not a folder: --out must name a folder",
+}
+
+
+def _output_error(exc: OSError, out: Path) -> OutputError:
+    advice = _OS_ADVICE.get(exc.errno, "the output folder cannot be written")
+    where = exc.filename or out
+    return OutputError(f"cannot write {where}: {exc.strerror or exc}; {advice}")
 
 
 def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None = None,
             on_plan: Callable[[int], None] | None = None,
-            on_progress: Callable[[int, bool], None] | None = None) -> ConvertResult:
+            on_progress: Callable[[int, bool], None] | None = None,
+            on_stage: Callable[[str], None] | None = None,
+            on_sensor: Callable[[dict[str, Any], list[dict]], None] | None = None) -> ConvertResult:
     """Convert ``config``'s dataset into shards under ``out``, resuming whatever is already done.
 
-    For progress displays: ``on_plan(frames)`` gets the number of frames to
-    convert, then ``on_progress(n, converted)`` reports ``n`` more frames
-    done: ``converted=False`` for frames of shards kept from an earlier run
-    (reported first), True for frames converted now (one by one on the
-    local engine, per shard on Ray). A bad frame raises ``InputError``
-    naming its file and frame unless ``config.skip_bad``.
+    For progress displays: ``on_stage(text)`` names a step before the frames
+    (estimating the laser intrinsics); ``on_sensor(sensor, gate_failures)``
+    gets the sensor description once known (the estimate's warnings and
+    flagged lasers are in its diagnostics); ``on_plan(frames)`` gets the
+    number of frames to convert, then ``on_progress(n, converted)`` reports
+    ``n`` more frames done: ``converted=False`` for frames of shards kept
+    from an earlier run (reported first), True for frames converted now (one
+    by one on the local engine, per shard on Ray). A bad frame raises
+    ``InputError`` naming its file and frame unless ``config.skip_bad``; a
+    frame or estimate below a quality gate raises ``QualityError`` unless
+    ``config.accept_low_quality``. A failure of the output folder (disk full,
+    read-only) raises ``OutputError`` saying what to do. A run that fails
+    before writing any shard leaves nothing of itself behind in ``out``.
     """
     options = options or RunOptions()
     began = time.perf_counter()
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; name a folder (it is created when missing)")
     source = open_source(config)
     if len(source) == 0:
         raise InputError("no frames to convert", config.inputs[0])
+    created = [p for p in (out, out / STATE_DIR) if not p.exists()]
+    try:
+        with _locked(out):
+            return _convert_locked(config, out, options, source, began, on_plan, on_progress, on_stage, on_sensor)
+    except OSError as exc:
+        _remove_if_empty_run(out, created)
+        raise _output_error(exc, out) from None
+    except BaseException:
+        _remove_if_empty_run(out, created)
+        raise
+
+
+def _remove_if_empty_run(out: Path, created: list[Path]) -> None:
+    """After a failed run: remove the folders it created, when it wrote no shard into them."""
+    if not created or any(out.glob("shard-*.mcap")):
+        return
+    shutil.rmtree(created[0], ignore_errors=True)
+
+
+def _convert_locked(config, out, options, source, began, on_plan, on_progress, on_stage, on_sensor) -> ConvertResult:
     _prepare_out(out, config, options.overwrite)
-    sensor = _sensor(source, out)
+    if on_stage and config.dataset == "kitti" and config.intrinsics == "auto":
+        on_stage(f"estimating the laser intrinsics from the first {min(config.intrinsics_frames, len(source))} frames")
+    sensor, sensor_inputs, estimate_failures = _sensor(source, out, config)
+    sensor_seconds = time.perf_counter() - began
+    if on_sensor:
+        on_sensor(sensor, estimate_failures)
     tasks = plan(config, sensor, out, len(source))
+    _drop_unplanned(out, len(tasks))
     if on_plan:
         on_plan(len(source))
     records, pending = [], []
     for task in tasks:
-        record = _reusable(task, out)
+        record = _reusable(task, out, source)
         if record is None:
             pending.append(task)
         else:
@@ -356,6 +636,21 @@ def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None =
     finally:
         results.close()
     records.sort(key=lambda r: r["shard"])
-    manifest = build_manifest(config, source, sensor, records)
-    manifest.write(out)
-    return ConvertResult(manifest, out, len(pending), reused, written_frames, time.perf_counter() - began, records)
+    manifest = build_manifest(config, source, sensor, records, sensor_inputs, estimate_failures)
+    path = out / MANIFEST_NAME
+    if not (path.is_file() and path.read_text() == manifest.to_json()):
+        manifest.write(out)
+    return ConvertResult(manifest, out, len(pending), reused, written_frames, time.perf_counter() - began, records,
+                         sensor_seconds)
+
+
+def _drop_unplanned(out: Path, planned: int) -> None:
+    """Remove the records, and the shards they name, of shard numbers past this run's plan (fewer frames now)."""
+    for record in (out / STATE_DIR).glob("shard-*.json"):
+        if not _RECORD_FILE.fullmatch(record.name) or int(record.stem[6:]) < planned:
+            continue
+        stored = _load_json(record)
+        name = stored.get("file") if isinstance(stored, dict) else None
+        if isinstance(name, str) and _SHARD_FILE.fullmatch(name):
+            (out / name).unlink(missing_ok=True)
+        record.unlink()

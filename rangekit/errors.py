@@ -38,3 +38,7 @@ class EstimationError(RangekitError):
 
 class ConfigError(RangekitError, ValueError):
     """An option or configuration value is invalid."""
+
+
+class OutputError(RangekitError):
+    """The output cannot be written (disk full, read-only, not a folder); the message says what to do."""

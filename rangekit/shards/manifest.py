@@ -34,13 +34,15 @@ class ShardEntry:
 
 @dataclass
 class FrameEntry:
-    """One stored frame: id, source file, shard number, position in the shard, point stats."""
+    """One stored frame: id, source file, shard number, position in the shard, point stats, and the
+    fingerprints of the inputs it was made from (``rangekit.fingerprints``)."""
 
     frame_id: str
     source: str
     shard: int
     position: int
     stats: dict[str, int] = field(default_factory=dict)
+    inputs: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass
@@ -66,6 +68,7 @@ class Manifest:
     shards: list[ShardEntry]
     frames: list[FrameEntry]
     skipped: list[SkippedFrame] = field(default_factory=list)
+    quality: dict[str, Any] = field(default_factory=dict)
     format: str = FORMAT_NAME
     format_version: int = FORMAT_VERSION
 
@@ -74,10 +77,12 @@ class Manifest:
         return len(self.frames)
 
     def totals(self) -> dict[str, int]:
-        """Sum of every per-frame statistic over the frames."""
+        """Sum of every per-frame count over the frames (per-frame maxima such as ``max_row_points`` are not summed)."""
         out: dict[str, int] = {}
         for frame in self.frames:
             for key, value in frame.stats.items():
+                if key.startswith("max_"):
+                    continue
                 out[key] = out.get(key, 0) + int(value)
         return dict(sorted(out.items()))
 
@@ -129,6 +134,7 @@ class Manifest:
                 shards=[ShardEntry(**s) for s in data["shards"]],
                 frames=[FrameEntry(**f) for f in data["frames"]],
                 skipped=[SkippedFrame(**s) for s in data.get("skipped", [])],
+                quality=dict(data.get("quality", {})),
             )
         except (KeyError, TypeError) as exc:
             raise InputError(f"manifest is missing or has a malformed field: {exc}", where) from None

@@ -4,7 +4,10 @@ A source is rebuilt from the (plain-data) conversion config in every worker,
 so a task is a pure function of (config, sensor description, frame indices).
 ``sensor()`` runs once in the driver (KITTI: estimate or load the
 ``LaserIntrinsics``; Waymo: the segments' calibrations) and its result is
-passed to every task and stored in the manifest. ``threads`` is how many
+passed to every task and stored in the manifest, with the inputs it was
+made from (``InputSpan``s, fingerprinted by the conversion).
+``frame_inputs(index)`` names the bytes a frame is made from, so a resumed
+conversion can tell which shards' inputs changed. ``threads`` is how many
 threads one frame's decoding may use (0: as many as there are cores); it
 never changes the output.
 """
@@ -16,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..fingerprints import InputSpan
+from ..quality import max_row_points, measured_shot_grid
 from ..range_image import RangeImage
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
@@ -61,18 +66,28 @@ class KittiSource:
     def skipped(self) -> list[dict[str, str]]:
         return []
 
-    def sensor(self) -> dict[str, Any]:
-        """``{"intrinsics": LaserIntrinsics dict}``: loaded from a file or estimated from the first frames."""
+    def frame_inputs(self, index: int) -> list[InputSpan]:
+        """The scan, and the calibration and label files (present or not) of frame ``index``."""
+        frame_id = self.ds.frame_ids[index]
+        spans = [InputSpan(str(self.ds.velodyne_path(index))), InputSpan(str(self.ds.root / "calib" / f"{frame_id}.txt"))]
+        if self.ds.has_labels:
+            spans.append(InputSpan(str(self.ds.root / "label_2" / f"{frame_id}.txt")))
+        return spans
+
+    def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
+        """``{"intrinsics": LaserIntrinsics dict}`` loaded from a file or estimated from the first frames,
+        and the files it came from (the intrinsics file, or every scan tried for the estimate)."""
         choice = self.config.intrinsics
         if choice != "auto":
-            return {"intrinsics": LaserIntrinsics.from_json(Path(choice)).to_dict(), "origin": str(choice)}
+            return {"intrinsics": LaserIntrinsics.from_json(Path(choice)).to_dict(), "origin": str(choice)}, [InputSpan(choice)]
         from ..calibration.hough import estimate_intrinsics
         from ..io.kitti import read_velodyne
 
-        clouds = []
+        clouds, tried = [], []
         for i in range(len(self)):
             if len(clouds) == self.config.intrinsics_frames:
                 break
+            tried.append(InputSpan(str(self.ds.velodyne_path(i))))
             try:
                 clouds.append(read_velodyne(self.ds.velodyne_path(i)))
             except InputError:
@@ -80,8 +95,12 @@ class KittiSource:
                     raise
         if not clouds:
             raise InputError("no readable frame to estimate the laser intrinsics from", self.ds.root)
-        intrinsics = estimate_intrinsics(clouds)
-        return {"intrinsics": intrinsics.to_dict(), "origin": f"estimated from the first {len(clouds)} frames"}
+        intrinsics = estimate_intrinsics(clouds, num_lasers=self.config.num_lasers)
+        return {"intrinsics": intrinsics.to_dict(), "origin": f"estimated from the first {len(clouds)} frames"}, tried
+
+    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
+        """The intrinsics' measured shots per revolution (None where the estimate found no shot grid)."""
+        return measured_shot_grid(self.intrinsics(sensor))
 
     def intrinsics(self, sensor: dict[str, Any]) -> LaserIntrinsics:
         """``sensor``'s LaserIntrinsics, kept between frames (its row lookup table costs more than a frame)."""
@@ -97,9 +116,10 @@ class KittiSource:
         frame = self.ds[index]
         intrinsics = self.intrinsics(sensor)
         image = assemble(frame.points, intrinsics, width=self.config.width, fov=self.config.fov, layers=self.config.layers)
-        meta = {"frame_id": frame.frame_id, "dataset": "kitti", "split": self.split, "source": frame.source}
+        source = Path(frame.source).relative_to(self.ds.root.parent).as_posix()  # where the data sits never changes a shard
+        meta = {"frame_id": frame.frame_id, "dataset": "kitti", "split": self.split, "source": source}
         sample = build_sample(image, frame.boxes, class_map(self.config), meta)
-        return sample, frame_stats(image, frame.boxes.class_names)
+        return sample, {**frame_stats(image, frame.boxes.class_names), "max_row_points": max_row_points(image)}
 
 
 def class_map(config: "ConvertConfig"):
@@ -186,9 +206,23 @@ class WaymoSource:
                             "reason": error.reason + " (the rest of the segment is unreadable)"})
         return out
 
-    def sensor(self) -> dict[str, Any]:
-        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first frame."""
-        out = []
+    def record_span(self, s: int, r: int) -> InputSpan:
+        """The bytes of record ``r`` of segment ``s`` (its payload, inside the TFRecord framing)."""
+        offset, length = self.segment(s).records.offsets()[r]
+        return InputSpan(self.config.inputs[s], offset, length)
+
+    def frame_inputs(self, index: int) -> list[InputSpan]:
+        """The frame's own record in its segment."""
+        return [self.record_span(*self.frames[index])]
+
+    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
+        """None: Waymo range images come as the lidar's own grid, one row per beam."""
+        return None
+
+    def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
+        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first frame,
+        and those first records."""
+        out, spans = [], []
         for s, path in enumerate(self.config.inputs):
             seg = self.segment(s)
             entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
@@ -196,8 +230,9 @@ class WaymoSource:
                 record = seg.read_record(0)
                 entry["context_name"] = record.context_name
                 entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(record.calibrations.items())}
+                spans.append(self.record_span(s, 0))
             out.append(entry)
-        return {"laser": self.laser, "segments": out}
+        return {"laser": self.laser, "segments": out}, spans
 
     def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
         """Frame ``index``: TOP returns 1 (image) and 2 (layer), cropped to the fov, with targets."""
@@ -220,7 +255,8 @@ class WaymoSource:
         total = int(first.mask.sum()) + (0 if second is None else int(second.mask.sum()))
         cropped.stats = {"input": total, "layer0": layer0, "extra_layers": extra, "outside_crop": total - layer0 - extra,
                          "layers": 1 + len(cropped.layers)}
-        meta = {"frame_id": frame.frame_id, "dataset": "waymo", "split": self.split, "source": self.source_path(index),
+        meta = {"frame_id": frame.frame_id, "dataset": "waymo", "split": self.split,
+                "source": Path(self.source_path(index)).name,
                 "record": r, "context_name": frame.context_name, "timestamp_micros": int(frame.timestamp_micros),
                 "pose": np.asarray(frame.pose, dtype=float).tolist()}
         sample = build_sample(cropped, frame.boxes, class_map(self.config), meta)
