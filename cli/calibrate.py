@@ -7,15 +7,18 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from rich.markup import escape
 from rich.progress import track
 from rich.table import Table
 
 from rangekit.errors import ConfigError
 from rangekit.calibration.hough import HoughConfig, hough_estimate
 from rangekit.calibration.plot import write_accumulator_png
+from rangekit.quality import QualityError, QualityGates, check_estimate
 from rangekit.io.kitti import KittiDataset, read_velodyne
 
 from .common import console, err_console, reports_errors
+from .convert import GATE, SENSOR, expected_lasers, report_sensor
 
 app = typer.Typer(help="Estimate per-laser inclination, height and shot grid (Hough voting).", no_args_is_help=True)
 
@@ -28,32 +31,46 @@ def calibrate_kitti(
     frames: int = typer.Option(3, help="Frames that vote together (the first N of the split)."),
     split: str = typer.Option("training", help="Split folder under ROOT."),
     num_lasers: int = typer.Option(0, help="Lasers to find (0: detect the count)."),
+    sensor: str = SENSOR,
+    gate: list[str] = GATE,
+    accept_low_quality: bool = typer.Option(False, "--accept-low-quality",
+                                            help="Write the JSON even when the estimate fails a quality gate."),
     png: Path = typer.Option(None, help="Accumulator picture (default: next to --out, .hough.png)."),
 ) -> None:
-    """Estimate a KITTI scanner's intrinsics; print a per-laser table, write JSON and the accumulator PNG."""
+    """Estimate a KITTI scanner's intrinsics; print a per-laser table, write JSON and the accumulator PNG.
+
+    The estimate must pass the quality gates (docs/quality.md); otherwise the
+    table and picture are still shown and written, the JSON only with
+    --accept-low-quality.
+    """
     if frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {frames}")
+    expected = expected_lasers(num_lasers, sensor)
+    gates = QualityGates(num_lasers=expected).with_overrides(gate or [])
     ds = KittiDataset(root, split=split)
     n = min(frames, len(ds))
     clouds = [read_velodyne(ds.velodyne_path(i)) for i in track(range(n), description="reading", console=err_console)]
     started = time.perf_counter()
-    result = hough_estimate(clouds, num_lasers or None, HoughConfig())
+    result = hough_estimate(clouds, expected, HoughConfig())
     elapsed = time.perf_counter() - started
     intr = result.intrinsics
-    intr.to_json(out)
+    failures = check_estimate(intr, gates)
     png = png or out.with_suffix(".hough.png")
+    png.parent.mkdir(parents=True, exist_ok=True)
     title = f"{ds.root.name}: {n} frame(s), {intr.num_lasers} lasers, {intr.diagnostics['num_points']} points"
     write_accumulator_png(png, result.accumulator, intr, title)
     console.print(_table(intr, title))
-    low = intr.low_confidence_rows()
+    report_sensor({"intrinsics": intr.to_dict(), "origin": f"estimated from {n} frame(s)"},
+                  [f.to_dict() for f in failures] if accept_low_quality else [])
+    if failures and not accept_low_quality:
+        raise QualityError(f"the laser intrinsics estimated from {n} frame(s) (accumulator picture: {png})",
+                           failures, ds.root)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    intr.to_json(out)
     console.print(
         f"{intr.num_lasers} lasers, {intr.azimuth_steps} shots per revolution, estimated in {elapsed:.2f} s; "
-        f"wrote [bold]{out}[/] and [bold]{png}[/]"
+        f"wrote [bold]{escape(str(out))}[/] and [bold]{escape(str(png))}[/]"
     )
-    if low:
-        err_console.print(f"[yellow]low confidence[/] for rows {', '.join(map(str, low))} (see flags)")
-    for note in intr.diagnostics.get("warnings", []):
-        err_console.print(f"[yellow]warning[/]: {note}")
 
 
 def _table(intr, title: str) -> Table:

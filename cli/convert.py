@@ -6,9 +6,13 @@ from pathlib import Path
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.markup import escape
 from rich.table import Table
 
 from rangekit.convert import ConvertConfig, ConvertResult, RunOptions, convert
+from rangekit.errors import ConfigError
+from rangekit.quality import SENSOR_PRESETS, QualityGates
+from rangekit.sensor import LaserIntrinsics
 
 from .common import console, err_console, reports_errors
 
@@ -27,19 +31,70 @@ SKIP_BAD = typer.Option(False, "--skip-bad", help="Skip unreadable frames (liste
 LIMIT = typer.Option(0, help="Convert at most this many frames (0: all).")
 LAYERS = typer.Option(0, help="Keep at most this many collision layers per pixel (0: all).")
 OVERWRITE = typer.Option(False, "--overwrite", help="Replace a conversion with a different config in --out.")
+NUM_LASERS = typer.Option(0, help="Lasers the sensor has (0: the estimate finds the count); checked by the quality gates.")
+SENSOR = typer.Option("", help=f"Sensor preset giving the laser count: {', '.join(SENSOR_PRESETS)}.")
+GATE = typer.Option(None, "--gate", help="Change a quality gate's threshold, NAME=VALUE (repeatable; docs/quality.md).")
+ACCEPT_LOW_QUALITY = typer.Option(False, "--accept-low-quality",
+                                  help="Write frames and estimates below a quality gate (recorded in the manifest).")
+COMPRESSION = typer.Option("zstd", help="Chunk compression of the shards: zstd, lz4 or none (faster, larger).")
+
+
+def expected_lasers(num_lasers: int, sensor: str) -> int | None:
+    """The laser count from ``--num-lasers`` or a ``--sensor`` preset (None: detect it); both must agree."""
+    if num_lasers < 0:
+        raise ConfigError(f"--num-lasers must be positive (or 0 to detect the count), got {num_lasers}")
+    preset = None
+    if sensor:
+        if sensor.lower() not in SENSOR_PRESETS:
+            raise ConfigError(f"unknown --sensor {sensor!r}; presets: {', '.join(SENSOR_PRESETS)}")
+        preset = SENSOR_PRESETS[sensor.lower()]
+    if preset and num_lasers and preset != num_lasers:
+        raise ConfigError(f"--sensor {sensor} has {preset} lasers, but --num-lasers says {num_lasers}")
+    return (num_lasers or preset) or None
+
+
+def gate_overrides(assignments: list[str] | None) -> dict | None:
+    """``--gate NAME=VALUE`` assignments as the config's ``gates`` (only the changed thresholds)."""
+    if not assignments:
+        return None
+    changed = QualityGates().with_overrides(assignments).to_dict()
+    defaults = QualityGates().to_dict()
+    return {k: v for k, v in changed.items() if v != defaults[k]} or None
+
+
+def report_sensor(sensor: dict, gate_failures: list[dict]) -> None:
+    """Print the estimate's warnings, its flagged lasers and any gate it fails (accepted low quality)."""
+    if "intrinsics" not in sensor:
+        return
+    intrinsics = LaserIntrinsics.from_dict(sensor["intrinsics"])
+    err_console.print(f"laser intrinsics: {intrinsics.num_lasers} lasers, {intrinsics.azimuth_steps} shots per "
+                      f"revolution ({escape(str(sensor.get('origin', '')))})")
+    low = intrinsics.low_confidence_rows()
+    if low:
+        flags = intrinsics.diagnostics["per_laser"]["flags"]
+        listed = ", ".join(f"{row} ({'/'.join(flags[row])})" for row in low)
+        err_console.print(f"[yellow]low confidence[/] rows: {escape(listed)}")
+    for note in intrinsics.diagnostics.get("warnings", []):
+        err_console.print(f"[yellow]warning[/]: {escape(note)}")
+    for failure in gate_failures:
+        err_console.print(f"[yellow]accepted below a quality gate[/]: {escape(failure['what'])}: measured "
+                          f"{failure['measured']:.4g}, limit {failure['limit']:.4g} ({failure['gate']})")
 
 
 def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
     columns = (
-        TextColumn("[bold]converting"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+        TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
         TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
     )
     with Progress(*columns, console=err_console, transient=False) as progress:
-        bar = progress.add_task("convert", total=None, rate="")
+        bar = progress.add_task("reading the inputs", total=None, rate="")
         state = {"converted": 0, "started": time.perf_counter()}
 
+        def on_stage(text: str) -> None:
+            progress.update(bar, description=escape(text))
+
         def on_plan(frames: int) -> None:
-            progress.update(bar, total=frames)
+            progress.update(bar, total=frames, description="converting")
             state["started"] = time.perf_counter()
 
         def on_progress(frames: int, converted: bool) -> None:
@@ -50,7 +105,8 @@ def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
             progress.advance(bar, frames)
 
         try:
-            result = convert(config, out, options, on_plan=on_plan, on_progress=on_progress)
+            result = convert(config, out, options, on_plan=on_plan, on_progress=on_progress, on_stage=on_stage,
+                             on_sensor=report_sensor)
         except KeyboardInterrupt:
             progress.stop()
             err_console.print("[yellow]interrupted[/]: finished shards are kept; run the same command again to resume.")
@@ -64,7 +120,8 @@ def _summary(result: ConvertResult) -> None:
     table = Table(title=f"{result.out} ({m.source['dataset']} {m.source['split']})", show_header=False)
     table.add_column("what")
     table.add_column("value", justify="right")
-    rate = result.frames_written / result.seconds if result.seconds > 0 else 0.0
+    frames_seconds = result.seconds - result.sensor_seconds
+    rate = result.frames_written / frames_seconds if frames_seconds > 0 else 0.0
     rows = [
         ("frames", f"{m.num_frames}"),
         ("skipped frames", f"{len(m.skipped)}"),
@@ -75,13 +132,17 @@ def _summary(result: ConvertResult) -> None:
         ("points dropped (over --layers)", f"{points['dropped']:,}"),
         ("points outside the --fov crop", f"{points['outside_crop']:,}"),
         ("invalid points (NaN, zero range, out of view)", f"{points['invalid']:,}"),
-        ("time", f"{result.seconds:.1f} s ({rate:.1f} frames/s written)"),
+        ("time", f"{result.seconds:.1f} s: {result.sensor_seconds:.1f} s sensor (intrinsics), "
+                 f"{frames_seconds:.1f} s frames ({rate:.1f} frames/s written)"),
     ]
+    accepted = m.quality.get("frame_failures", {})
+    if accepted:
+        rows.append(("frames below a quality gate (accepted)", f"{len(accepted)}"))
     for row in rows:
         table.add_row(*row)
     console.print(table)
     for s in m.skipped:
-        err_console.print(f"[yellow]skipped[/] {s.source} [{s.frame_id}]: {s.reason}")
+        err_console.print(f"[yellow]skipped[/] {escape(f'{s.source} [{s.frame_id}]: {s.reason}')}")
 
 
 def _options(workers: int, engine: str, address: str | None, overwrite: bool) -> RunOptions:
@@ -107,11 +168,18 @@ def convert_kitti(
     skip_bad: bool = SKIP_BAD,
     limit: int = LIMIT,
     overwrite: bool = OVERWRITE,
+    num_lasers: int = NUM_LASERS,
+    sensor: str = SENSOR,
+    gate: list[str] = GATE,
+    accept_low_quality: bool = ACCEPT_LOW_QUALITY,
+    compression: str = COMPRESSION,
 ) -> None:
     """Convert a KITTI object split: estimate (or load) the laser intrinsics, assemble, write shards."""
     config = ConvertConfig("kitti", [str(root)], split=split, width=width, fov=fov, intrinsics=intrinsics,
                            intrinsics_frames=intrinsics_frames, frames_per_shard=frames_per_shard, dtype=dtype,
-                           layers=layers or None, skip_bad=skip_bad, limit=limit)
+                           layers=layers or None, skip_bad=skip_bad, limit=limit,
+                           num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),
+                           accept_low_quality=accept_low_quality, compression=compression)
     _run(config, out, _options(workers, engine, address, overwrite))
 
 
@@ -132,10 +200,14 @@ def convert_waymo(
     skip_bad: bool = SKIP_BAD,
     limit: int = LIMIT,
     overwrite: bool = OVERWRITE,
+    gate: list[str] = GATE,
+    accept_low_quality: bool = ACCEPT_LOW_QUALITY,
+    compression: str = COMPRESSION,
 ) -> None:
     """Convert Waymo segments: the TOP lidar's range images with box targets, into shards."""
     split = split or segments[0].resolve().parent.name
     config = ConvertConfig("waymo", [str(s) for s in segments], split=split, width=width, fov=fov,
                            frames_per_shard=frames_per_shard, dtype=dtype, layers=layers or None,
-                           skip_bad=skip_bad, limit=limit)
+                           skip_bad=skip_bad, limit=limit, gates=gate_overrides(gate),
+                           accept_low_quality=accept_low_quality, compression=compression)
     _run(config, out, _options(workers, engine, address, overwrite))

@@ -32,7 +32,7 @@ from . import __version__
 from .conventions import CHANNELS
 from .errors import ConfigError, InputError, OutputError
 from .fingerprints import InputSpan, all_unchanged, fingerprint
-from .quality import QualityError, QualityGates, check_estimate, check_frame
+from .quality import GateFailure, QualityError, QualityGates, check_estimate, check_frame
 from .sensor import LaserIntrinsics
 from .shards.codec import STORE_DTYPES
 from .shards.engines import frame_done, run_local, run_ray
@@ -282,6 +282,9 @@ def run_task(task: ShardTask) -> dict:
                 frames.append({"index": index, "frame_id": frame_id, "source": source.source_path(index), "stats": stats,
                                "inputs": inputs, "gate_failures": failed})
                 frame_done()
+    except QualityError as exc:
+        return {"error": {"subject": exc.subject, "failures": [f.to_dict() for f in exc.failures], "path": exc.path,
+                          "record": exc.record}, "shard": task.shard}
     except InputError as exc:
         return {"error": {"message": exc.reason, "path": exc.path, "record": exc.record}, "shard": task.shard}
     record = {
@@ -627,8 +630,7 @@ def _convert_locked(config, out, options, source, began, on_plan, on_progress, o
     try:
         for record in results:
             if "error" in record:
-                error = record["error"]
-                raise InputError(error["message"] + " (pass --skip-bad to skip bad frames)", error["path"], error["record"])
+                raise _task_error(record["error"])
             records.append(record)
             written_frames += len(record["frames"])
             if on_progress and options.engine == "ray":
@@ -642,6 +644,14 @@ def _convert_locked(config, out, options, source, began, on_plan, on_progress, o
         manifest.write(out)
     return ConvertResult(manifest, out, len(pending), reused, written_frames, time.perf_counter() - began, records,
                          sensor_seconds)
+
+
+def _task_error(error: dict) -> InputError:
+    """The error a task reported as data, raised again in the driver with its type."""
+    if "failures" in error:
+        return QualityError(error["subject"], [GateFailure.from_dict(f) for f in error["failures"]], error["path"],
+                            error["record"], hint="; --skip-bad leaves such frames out (listed in the manifest)")
+    return InputError(error["message"] + " (pass --skip-bad to skip bad frames)", error["path"], error["record"])
 
 
 def _drop_unplanned(out: Path, planned: int) -> None:

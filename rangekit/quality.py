@@ -32,8 +32,8 @@ from .errors import ConfigError, InputError
 
 ADVICE = (
     "try --num-lasers N (or --sensor PRESET) for the lasers the sensor has, --intrinsics FILE with this "
-    "sensor's calibration, a ring column when the points carry their laser, or --accept-low-quality to "
-    "write anyway (recorded in the manifest); thresholds: --gate NAME=VALUE (docs/quality.md)"
+    "sensor's calibration, or --accept-low-quality to write anyway (recorded in the manifest); "
+    "thresholds: --gate NAME=VALUE (docs/quality.md)"
 )
 """What a user can do when a gate fails (the CLI's options)."""
 
@@ -128,15 +128,20 @@ class GateFailure:
     def to_dict(self) -> dict[str, Any]:
         return {"gate": self.gate, "measured": float(self.measured), "limit": float(self.limit), "what": self.what}
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "GateFailure":
+        return cls(str(data["gate"]), float(data["measured"]), float(data["limit"]), str(data["what"]))
+
 
 class QualityError(InputError):
     """Data that reads fine but fails a quality gate; ``failures`` lists the gates."""
 
     def __init__(self, subject: str, failures: list[GateFailure], path: str | None = None,
-                 record: int | str | None = None):
+                 record: int | str | None = None, hint: str = ""):
+        self.subject = subject
         self.failures = list(failures)
         listed = "; ".join(f.describe() for f in self.failures)
-        super().__init__(f"{subject} fails the quality gates: {listed}. {ADVICE}", path, record)
+        super().__init__(f"{subject} fails the quality gates: {listed}. {ADVICE}{hint}", path, record)
 
 
 def _relation(gate: str) -> str:

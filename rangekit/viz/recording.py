@@ -9,7 +9,7 @@ from pathlib import Path
 
 import rerun as rr
 
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError
 from .content import RcdOverlay, ViewContent
 from .loggers import choose_rcd_pixels, log_content
 
@@ -32,12 +32,16 @@ def connect_url(address: str) -> str:
 
 
 def save_recording(content: ViewContent, path: str | Path, overlay: RcdOverlay | None = None) -> Path:
-    """Log ``content`` into an .rrd file at ``path``, atomically (written beside, then renamed)."""
+    """Log ``content`` into an .rrd file at ``path``, atomically (written beside, then renamed).
+
+    Missing folders of ``path`` are created, as every rangekit output option does.
+    """
     path = Path(path)
     if path.suffix != ".rrd":
         raise ConfigError(f"a Rerun recording file must end in .rrd, got {path.name!r}")
-    if not path.parent.is_dir():
-        raise InputError("the folder for the recording does not exist", path.parent)
+    if path.parent.exists() and not path.parent.is_dir():
+        raise ConfigError(f"{path.parent} is a file, not a folder; pass a file name ending in .rrd in a folder")
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.is_dir():
         raise ConfigError(f"{path} is a folder; pass a file name ending in .rrd")
     overlay = resolve_overlay(content, overlay)

@@ -1,0 +1,251 @@
+"""Resume that notices changed inputs, one run per folder, and only rangekit's own files touched.
+
+Each test is a case where a conversion used to exit 0 with stale or lost
+data (shards kept after an input changed, a user's files deleted, two runs
+racing) or fail with a raw traceback.
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from rangekit.convert import ConvertConfig, RunOptions, convert
+from rangekit.errors import ConfigError, OutputError
+from rangekit.fingerprints import InputSpan, fingerprint, unchanged, verify
+
+from conftest import REPO
+from test_convert import INTRINSICS, kitti_copy, tree
+
+
+def cfg(root: Path, **kw) -> ConvertConfig:
+    kw.setdefault("intrinsics", str(INTRINSICS))
+    kw.setdefault("frames_per_shard", 1)
+    return ConvertConfig("kitti", [str(root)], **kw)
+
+
+def written(out: Path) -> dict[str, tuple[int, int]]:
+    """(inode, mtime_ns) of every file under ``out``: what a run rewrote changes them."""
+    return {str(p.relative_to(out)): (p.stat().st_ino, p.stat().st_mtime_ns) for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def converted(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 4)
+    out = tmp_path / "out"
+    convert(cfg(root), out, RunOptions(workers=1))
+    return root, out
+
+
+def test_editing_a_label_in_place_rewrites_exactly_its_shard(converted):
+    root, out = converted
+    before = written(out)
+    label = root / "training" / "label_2" / "000002.txt"
+    text = label.read_text()
+    label.write_text(text.splitlines()[0] + "\n")  # keep only the first object
+    result = convert(cfg(root), out, RunOptions(workers=1))
+    assert (result.reused, result.written) == (3, 1)
+    after = written(out)
+    changed = sorted(k for k in after if k.startswith("shard-") and after[k] != before.get(k))
+    assert changed == ["shard-00002.mcap"]
+    frame = next(f for f in result.manifest.frames if f.frame_id == "000002")
+    assert sum(v for k, v in frame.stats.items() if k.startswith("boxes/")) == 1
+
+
+def test_replacing_a_scan_with_another_rewrites_its_shard_and_a_touch_rewrites_nothing(converted):
+    root, out = converted
+    scans = root / "training" / "velodyne"
+    os.utime(scans / "000001.bin")  # same bytes, new mtime: hashed again, found unchanged
+    again = convert(cfg(root), out, RunOptions(workers=1))
+    assert (again.reused, again.written) == (4, 0)
+    other = (scans / "000000.bin").read_bytes()
+    (scans / "000001.bin").write_bytes(other)  # another scan under frame 000001's name
+    result = convert(cfg(root), out, RunOptions(workers=1))
+    assert (result.reused, result.written) == (3, 1)
+    assert result.shard_records[1]["frames"][0]["inputs"][0]["sha256"] == fingerprint(InputSpan(str(scans / "000000.bin")))["sha256"]
+
+
+def test_a_changed_estimation_frame_recomputes_the_sensor(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 2)
+    out = tmp_path / "out"
+    first = convert(cfg(root, intrinsics="auto", intrinsics_frames=1), out, RunOptions(workers=1))
+    scans = root / "training" / "velodyne"
+    (scans / "000000.bin").write_bytes((scans / "000001.bin").read_bytes())  # the estimate's frame replaced
+    second = convert(cfg(root, intrinsics="auto", intrinsics_frames=1), out, RunOptions(workers=1))
+    assert second.manifest.source["sensor_inputs"][0]["sha256"] != first.manifest.source["sensor_inputs"][0]["sha256"]
+    assert second.manifest.sensor != first.manifest.sensor  # estimated again, from the new bytes
+    assert (second.reused, second.written) == (0, 2)  # every shard depends on the sensor
+
+
+def test_adding_a_label_file_counts_as_a_change(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 2)
+    label = root / "training" / "label_2" / "000001.txt"
+    kept = label.read_text()
+    label.unlink()
+    span = InputSpan(str(label))
+    stored = fingerprint(span)
+    assert stored["missing"] and unchanged(stored, span)
+    label.write_text(kept)
+    assert not unchanged(stored, span)
+    assert verify(stored) == "was missing when converted, exists now"
+
+
+def test_two_spellings_of_one_folder_are_one_config(converted, monkeypatch):
+    root, out = converted
+    monkeypatch.chdir(root.parent)
+    result = convert(cfg(Path(root.name)), out, RunOptions(workers=1))
+    assert (result.reused, result.written) == (4, 0)
+    assert result.manifest.config["inputs"] == [str(root.resolve())]
+
+
+def test_a_different_config_is_refused_listing_the_keys_that_differ(converted):
+    root, out = converted
+    with pytest.raises(ConfigError) as info:
+        convert(cfg(root, fov="front90", dtype="float16"), out, RunOptions(workers=1))
+    assert 'dtype: "float32" -> "float16"' in str(info.value) and 'fov: "full" -> "front90"' in str(info.value)
+    assert "width" not in str(info.value)
+
+
+def test_stray_shards_and_a_foreign_manifest_get_their_own_messages(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 1)
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    (stray / "shard-00000.mcap").write_bytes(b"someone else's")
+    with pytest.raises(ConfigError, match="no rangekit record names"):
+        convert(cfg(root), stray, RunOptions(workers=1))
+    assert (stray / "shard-00000.mcap").read_bytes() == b"someone else's"
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "manifest.json").write_text('{"dataset": "mine"}')
+    with pytest.raises(ConfigError, match="not a rangekit shard manifest"):
+        convert(cfg(root), foreign, RunOptions(workers=1))
+    assert (foreign / "manifest.json").read_text() == '{"dataset": "mine"}'
+
+
+def test_overwrite_deletes_only_files_rangekits_records_name(converted):
+    root, out = converted
+    mine = {"shard-backup.mcap": b"backup", "shard-00000-mycopy.mcap": b"copy", "data.partial": b"notes"}
+    for name, data in mine.items():
+        (out / name).write_bytes(data)
+    result = convert(cfg(root, limit=2), out, RunOptions(workers=1, overwrite=True))
+    assert result.manifest.num_frames == 2
+    for name, data in mine.items():
+        assert (out / name).read_bytes() == data, name
+    assert sorted(p.name for p in out.glob("shard-0000?.mcap")) == ["shard-00000.mcap", "shard-00001.mcap"]
+
+
+def test_fewer_frames_drop_the_shards_past_the_new_plan(converted):
+    root, out = converted
+    for frame in ("000003",):
+        for sub, ext in (("velodyne", "bin"), ("calib", "txt"), ("label_2", "txt")):
+            (root / "training" / sub / f"{frame}.{ext}").unlink()
+    result = convert(cfg(root), out, RunOptions(workers=1))
+    assert (result.reused, result.written) == (3, 0)
+    assert not (out / "shard-00003.mcap").exists() and not (out / ".rangekit" / "shard-00003.json").exists()
+
+
+def test_a_second_run_on_a_locked_folder_fails_at_once(converted):
+    root, out = converted
+    with open(out / ".rangekit" / "lock", "r+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        started = time.monotonic()
+        with pytest.raises(ConfigError, match="in use by another rangekit conversion"):
+            convert(cfg(root), out, RunOptions(workers=1))
+        assert time.monotonic() - started < 5
+    assert convert(cfg(root), out, RunOptions(workers=1)).reused == 4
+
+
+def test_a_finished_conversion_runs_again_without_writing(converted):
+    root, out = converted
+    before = written(out)
+    again = convert(cfg(root), out, RunOptions(workers=1))
+    assert (again.reused, again.written) == (4, 0)
+    assert written(out) == before
+
+
+def test_a_full_disk_is_a_clear_error_and_leaves_no_partial(converted, monkeypatch, tmp_path):
+    root, _ = converted
+    out = tmp_path / "full"
+    real_replace = os.replace
+
+    def no_space(src, dst, *args, **kwargs):
+        if str(dst).endswith(".mcap"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(src))
+        return real_replace(src, dst, *args, **kwargs)
+
+    monkeypatch.setattr(os, "replace", no_space)
+    with pytest.raises(OutputError) as info:
+        convert(cfg(root), out, RunOptions(workers=1))
+    assert "No space left on device" in str(info.value) and "free some space" in str(info.value)
+    monkeypatch.undo()
+    assert not list(out.rglob("*.partial")) if out.exists() else True
+    assert convert(cfg(root), out, RunOptions(workers=1)).written == 4
+
+
+def test_out_naming_a_file_and_negative_workers_are_refused(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 1)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="is a file"):
+        convert(cfg(root), tmp_path / "file", RunOptions(workers=1))
+    with pytest.raises(ConfigError, match="workers must be"):
+        RunOptions(workers=-3)
+
+
+def test_info_verify_inputs_finds_an_edited_input(converted):
+    from rangekit.shards import Manifest
+
+    root, out = converted
+    manifest = Manifest.load(out)
+    assert all(verify(fp) is None for frame in manifest.frames for fp in frame.inputs)
+    calib = root / "training" / "calib" / "000001.txt"
+    calib.write_text(calib.read_text().replace("P0:", "P0: ", 1))
+    problems = [(frame.frame_id, verify(fp)) for frame in manifest.frames for fp in frame.inputs if verify(fp)]
+    assert [p[0] for p in problems] == ["000001"] and "content changed" in problems[0][1]
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        children = (task / "children").read_text().split()
+        out += [int(c) for c in children]
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signals are Linux's")
+def test_workers_exit_when_the_driver_is_killed(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 12)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
+           str(INTRINSICS), "--frames-per-shard", "1", "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    workers: list[int] = []
+    while time.monotonic() < deadline and proc.poll() is None:
+        workers = _children(proc.pid)
+        if len(workers) >= 2 and list(out.glob("shard-*.mcap")):
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None and len(workers) >= 2, proc.stderr.read().decode() if proc.poll() is not None else workers
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    alive = workers
+    while alive and time.monotonic() < deadline:
+        alive = [w for w in workers if Path(f"/proc/{w}").exists() and "Z" not in _state(w)]
+        time.sleep(0.05)
+    assert alive == [], f"workers {alive} outlived their killed driver"
+
+
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return "Z"
