@@ -16,6 +16,7 @@ import numpy as np
 from ..boxes import Boxes
 from ..errors import InputError
 from ..frame import Frame
+from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
 
 KITTI_CLASSES: tuple[str, ...] = (
     "Car",
@@ -44,12 +45,22 @@ def _require_file(path: Path) -> Path:
     return path
 
 
+MIN_SCAN_POINTS = 1000
+"""Fewest points a scan must hold (after dropping): a KITTI HDL-64E sweep holds about 120 000, a
+90-degree crop of a 16-laser one still several thousand; fewer is an empty or clipped file."""
+
+
 def read_velodyne(path: str | Path, drop_nonfinite: bool = False) -> np.ndarray:
     """Read a scan as (N, 4) float32 (x, y, z, reflectance) in the velodyne frame.
 
     ``.bin`` is KITTI's raw float32 layout; ``.pcd`` and ``.ply`` are read with
-    open3d (reflectance from an ``intensity`` attribute, else 0). Non-finite
-    rows raise an ``InputError`` that says how many, unless ``drop_nonfinite``.
+    open3d (reflectance from an ``intensity`` attribute, else 0). Points that
+    are not measurements (a non-finite value, or farther than
+    :data:`~rangekit.point_checks.MAX_RANGE_M`, 1000 m, from the sensor)
+    raise an ``InputError`` that counts them, unless ``drop_nonfinite`` drops
+    them. A ``.bin`` whose bytes are not float32 x, y, z, reflectance (text,
+    float64 values, a 5-column x, y, z, intensity, ring layout) and a scan
+    with fewer than :data:`MIN_SCAN_POINTS` points raise an ``InputError``.
     """
     path = _require_file(Path(path))
     suffix = path.suffix.lower()
@@ -62,27 +73,99 @@ def read_velodyne(path: str | Path, drop_nonfinite: bool = False) -> np.ndarray:
                 path,
             )
         points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+        _require_float32_layout(points, path)
     elif suffix in (".pcd", ".ply"):
         points = _read_open3d(path)
     else:
         raise InputError(f"unsupported point-cloud extension {suffix!r} (expected .bin, .pcd or .ply)", path)
-    if np.isfinite(points).all():  # the common case, without a per-point pass (all(axis=1) is slow)
-        return points
-    bad = ~np.isfinite(points).all(axis=1)
-    if not drop_nonfinite:
+    points = _without_non_measurements(points, path, drop_nonfinite)
+    if len(points) < MIN_SCAN_POINTS:
+        kept = " after dropping the non-measurements" if drop_nonfinite else ""
         raise InputError(
-            f"{int(bad.sum())} of {len(points)} points have non-finite values (first at point {int(np.argmax(bad))}); "
-            "pass drop_nonfinite=True to drop them",
+            f"the scan holds {len(points)} point{'' if len(points) == 1 else 's'}{kept}; a scan needs at least {MIN_SCAN_POINTS} "
+            "(a KITTI sweep holds about 120 000): the file is empty or clipped",
             path,
         )
-    return points[~bad]
+    return points
+
+
+def _require_float32_layout(points: np.ndarray, path: Path) -> None:
+    """Refuse a ``.bin`` whose bytes, read as 4 float32 per point, are not LiDAR points."""
+    share = implausible_fraction(points)
+    if share > GARBAGE_FRACTION:
+        as_float64 = points.view("<f8").reshape(-1, 4) if points.size % 8 == 0 else None
+        hint = "a text file, float64 values or another layout"
+        if as_float64 is not None and implausible_fraction(as_float64) <= GARBAGE_FRACTION:
+            hint = "its bytes read as float64 x, y, z, reflectance: write them as float32"
+        raise InputError(
+            f"{share:.0%} of the {len(points)} points hold values no scan in metres has (non-finite, beyond "
+            f"{MAX_RANGE_M:g} m, or nonzero below {MIN_MAGNITUDE_M:g} m): the file is not KITTI's float32 "
+            f"x, y, z, reflectance ({hint})",
+            path,
+        )
+    if _looks_five_column(points):
+        raise InputError(
+            "looks like a 5-column (x, y, z, intensity, ring) layout, e.g. nuScenes' .pcd.bin: read as 5 float32 "
+            "per point, the fifth column holds whole laser ring numbers, while read as KITTI's 4 (x, y, z, "
+            "reflectance) the reflectance goes negative; keep the first 4 columns: "
+            "np.fromfile(path, '<f4').reshape(-1, 5)[:, :4]",
+            path,
+        )
+
+
+def _looks_five_column(points: np.ndarray) -> bool:
+    """Whether a 4-column reading is really a 5-column x, y, z, intensity, ring payload.
+
+    KITTI reflectance is never negative; read as 4 columns, a 5-column file's
+    fourth column cycles through x, y, z, intensity and ring, so it is. Read as
+    5 columns, a 4-column scan's fifth column cycles through x, y, z and
+    reflectance (rarely whole numbers), a 5-column one's holds ring numbers.
+    """
+    if points.size % 5 or not (points[:, 3] < 0).any():
+        return False
+    ring = points.reshape(-1, 5)[:, 4]
+    return bool(np.all(ring == np.rint(ring)) and ring.min() >= 0 and ring.max() < 256)
+
+
+def _without_non_measurements(points: np.ndarray, path: Path, drop: bool) -> np.ndarray:
+    """``points`` without non-finite and beyond-``MAX_RANGE_M`` rows when ``drop``; else refuse them, counted."""
+    if np.isfinite(points).all():  # the common case, without a per-point pass (all(axis=1) is slow)
+        nonfinite = np.zeros(len(points), dtype=bool)
+    else:
+        nonfinite = ~np.isfinite(points).all(axis=1)
+    far = beyond_max_range(points)
+    bad = nonfinite | far
+    if not bad.any():
+        return points
+    if drop:
+        return points[~bad]
+    problems = []
+    if nonfinite.any():
+        problems.append(
+            f"{int(nonfinite.sum())} of {len(points)} points have non-finite values "
+            f"(first at point {int(np.argmax(nonfinite))})"
+        )
+    if far.any():
+        first = int(np.argmax(far))
+        problems.append(
+            f"{int(far.sum())} of {len(points)} points lie beyond {MAX_RANGE_M:g} m, farther than a LiDAR measures "
+            f"(first at point {first}: {', '.join(f'{v:.3g}' for v in points[first, :3])})"
+        )
+    raise InputError(
+        "; ".join(problems) + "; pass drop_nonfinite=True (rangekit convert: --drop-nonfinite) to drop them",
+        path,
+    )
 
 
 def _read_open3d(path: Path) -> np.ndarray:
     try:
         import open3d as o3d
     except (ImportError, OSError) as exc:  # open3d's native libraries need e.g. libusb-1.0
-        raise InputError(f"reading {path.suffix} needs open3d, which failed to load: {exc}", path) from None
+        raise InputError(
+            f"reading {path.suffix} needs open3d, which failed to load ({exc}); its native libraries need the "
+            "system package libusb-1.0-0 (Debian/Ubuntu: apt-get install libusb-1.0-0)",
+            path,
+        ) from None
 
     cloud = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in cloud.point:
@@ -131,20 +214,70 @@ def _homogeneous(m: np.ndarray) -> np.ndarray:
     return out
 
 
+def _read_text(path: Path) -> list[str]:
+    """The lines of a KITTI text file; bytes that are not UTF-8 raise an ``InputError`` naming the line."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise InputError(
+            f"not UTF-8 text: byte {data[exc.start]:#04x} at offset {exc.start} ({exc.reason}); "
+            "KITTI label and calibration files are plain ASCII",
+            path,
+            f"line {line}",
+        ) from None
+
+
+def _finite_numbers(fields: list[str], what: str, path: Path, lineno: int) -> list[float]:
+    """``fields`` as floats; a non-numeric or non-finite (nan, inf) one raises an ``InputError`` naming the line."""
+    try:
+        numbers = [float(v) for v in fields]
+    except ValueError:
+        raise InputError(f"{what} has a non-numeric value", path, f"line {lineno}") from None
+    bad = [v for v, x in zip(fields, numbers) if not np.isfinite(x)]
+    if bad:
+        raise InputError(f"{what} has a non-finite value {bad[0]!r}", path, f"line {lineno}")
+    return numbers
+
+
+_ROTATION_TOLERANCE = 1e-3
+"""Largest |R R^T - I| entry of a calibration rotation (KITTI's own are orthonormal to 1e-7)."""
+
+
+def _require_rotation(m: np.ndarray, key: str, path: Path, lineno: int) -> None:
+    """Refuse a 3x3 block that is not a rotation (singular, scaled, mirrored): frames could not be inverted."""
+    deviation = float(np.abs(m @ m.T - np.eye(3)).max())
+    det = float(np.linalg.det(m))
+    if deviation > _ROTATION_TOLERANCE or det <= 0:
+        raise InputError(
+            f"{key} is not a rotation (largest |R R^T - I| entry {deviation:.3g}, determinant {det:.3g}): "
+            "the velodyne-to-camera transform must be a rigid motion",
+            path,
+            f"line {lineno}",
+        )
+
+
 def read_calib(path: str | Path) -> KittiCalib:
-    """Read a KITTI object ``calib/*.txt`` (P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo)."""
+    """Read a KITTI object ``calib/*.txt`` (P0..P3, R0_rect, Tr_velo_to_cam, Tr_imu_to_velo).
+
+    Every matrix appears once, with finite values; ``R0_rect`` and the
+    rotation of ``Tr_velo_to_cam`` must be rotations.
+    """
     path = _require_file(Path(path))
     values: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    line_of: dict[str, int] = {}
+    for lineno, line in enumerate(_read_text(path), start=1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
         if not sep:
             raise InputError(f"expected 'NAME: numbers', got {line[:60]!r}", path, f"line {lineno}")
-        try:
-            values[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
-        except ValueError:
-            raise InputError(f"{key.strip()} has a non-numeric value", path, f"line {lineno}") from None
+        key = key.strip()
+        if key in values:
+            raise InputError(f"{key} appears twice (first at line {line_of[key]})", path, f"line {lineno}")
+        values[key] = np.array(_finite_numbers(rest.split(), key, path, lineno), dtype=np.float64)
+        line_of[key] = lineno
     expected = {"R0_rect": 9, "Tr_velo_to_cam": 12, "P2": 12}
     for key, n in expected.items():
         if key not in values:
@@ -154,12 +287,16 @@ def read_calib(path: str | Path) -> KittiCalib:
     for key in ("P0", "P1", "P3", "Tr_imu_to_velo"):
         if key in values and values[key].size != 12:
             raise InputError(f"{key} has {values[key].size} numbers, expected 12", path)
+    rectify = values["R0_rect"].reshape(3, 3)
+    velo_to_cam = values["Tr_velo_to_cam"].reshape(3, 4)
+    _require_rotation(rectify, "R0_rect", path, line_of["R0_rect"])
+    _require_rotation(velo_to_cam[:, :3], "Tr_velo_to_cam", path, line_of["Tr_velo_to_cam"])
     projections = {k: values[k].reshape(3, 4) for k in ("P0", "P1", "P2", "P3") if k in values}
     imu = values.get("Tr_imu_to_velo")
     return KittiCalib(
         P=projections,
-        R0_rect=_homogeneous(values["R0_rect"].reshape(3, 3)),
-        Tr_velo_to_cam=_homogeneous(values["Tr_velo_to_cam"].reshape(3, 4)),
+        R0_rect=_homogeneous(rectify),
+        Tr_velo_to_cam=_homogeneous(velo_to_cam),
         Tr_imu_to_velo=None if imu is None else _homogeneous(imu.reshape(3, 4)),
     )
 
@@ -186,8 +323,8 @@ def read_labels(label_path: str | Path, calib: KittiCalib, classes: tuple[str, .
     ``ignore_regions`` is the (K, 4) float64 2D boxes of DontCare rows.
     """
     path = _require_file(Path(label_path))
-    names, rows, ignore = [], [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+    names, rows, ignore, row_lines = [], [], [], []
+    for lineno, line in enumerate(_read_text(path), start=1):
         fields = line.split()
         if not fields:
             continue
@@ -201,10 +338,7 @@ def read_labels(label_path: str | Path, calib: KittiCalib, classes: tuple[str, .
         name = fields[0]
         if name not in classes:
             raise InputError(f"unknown class {name!r} (known: {', '.join(classes)})", path, f"line {lineno}")
-        try:
-            numbers = [float(v) for v in fields[1:]]
-        except ValueError:
-            raise InputError("non-numeric field", path, f"line {lineno}") from None
+        numbers = _finite_numbers(fields[1:], f"{name} row", path, lineno)
         if name == "DontCare":
             ignore.append(numbers[3:7])
             continue
@@ -212,6 +346,7 @@ def read_labels(label_path: str | Path, calib: KittiCalib, classes: tuple[str, .
             numbers.append(np.nan)
         names.append(name)
         rows.append(numbers)
+        row_lines.append(lineno)
     ignore_regions = np.array(ignore, dtype=np.float64).reshape(-1, 4)
     if not rows:
         return Boxes.empty(), ignore_regions
@@ -222,7 +357,8 @@ def read_labels(label_path: str | Path, calib: KittiCalib, classes: tuple[str, .
     location, rotation_y, score = table[:, 10:13], table[:, 13], table[:, 14]
     bad = ~((height > 0) & (width > 0) & (length > 0))
     if bad.any():
-        raise InputError(f"object {int(np.argmax(bad))} has a non-positive dimension", path)
+        first = int(np.argmax(bad))
+        raise InputError(f"object {first} has a non-positive dimension", path, f"line {row_lines[first]}")
 
     to_velo = calib.rect_to_velo
     # Box centre: KITTI's location is the bottom-face centre; the camera's y axis points down.
@@ -248,8 +384,10 @@ class KittiDataset:
 
     ``root`` is the object root holding ``training/`` and ``testing/``, or a
     split folder itself (holding ``velodyne/``). Labels and calibration are
-    read when present (a testing split has no ``label_2``). ``ds[i]`` returns
-    a :class:`~rangekit.frame.Frame` with velodyne-frame points and boxes.
+    read when present (a testing split has no ``label_2``; an empty
+    ``label_2/`` counts as none). ``ds[i]`` returns a
+    :class:`~rangekit.frame.Frame` with velodyne-frame points and boxes;
+    ``drop_nonfinite`` is passed to :func:`read_velodyne`.
     """
 
     def __init__(self, root: str | Path, split: str = "training", drop_nonfinite: bool = False):
@@ -269,7 +407,8 @@ class KittiDataset:
         self.frame_ids = sorted(p.stem for p in (split_dir / "velodyne").glob("*.bin"))
         if not self.frame_ids:
             raise InputError("velodyne/ holds no .bin scans", split_dir / "velodyne")
-        self.has_labels = (split_dir / "label_2").is_dir()
+        label_dir = split_dir / "label_2"
+        self.has_labels = label_dir.is_dir() and any(label_dir.glob("*.txt"))
 
     def __len__(self) -> int:
         return len(self.frame_ids)
@@ -287,8 +426,9 @@ class KittiDataset:
         boxes, ignore = Boxes.empty(), np.zeros((0, 4))
         label_path = self.root / "label_2" / f"{frame_id}.txt"
         if self.has_labels:
+            _require_file(label_path)
             if calib is None:
-                raise InputError("labels need the frame's calibration, which is missing", calib_path)
+                raise InputError(f"the labels {label_path} need the frame's calibration, which is missing", calib_path)
             boxes, ignore = read_labels(label_path, calib)
         return Frame(
             frame_id=frame_id,
