@@ -290,7 +290,8 @@ def _coordinates(points: np.ndarray, caller: str) -> tuple[np.ndarray, ...]:
         raise InputError(f"{caller}: points must be an (N, >=3) array, got shape {xyz.shape}")
     dtype = np.float32 if xyz.dtype == np.float32 else np.float64
     x, y, z = (np.ascontiguousarray(xyz[:, k], dtype=dtype) for k in range(3))
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # A point too far for float32 squares (|x| > 1.8e19 m) gets inv_d = 0: it lies at infinity, no warning.
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv_d = 1.0 / np.sqrt(x * x + y * y)
         q = z * inv_d
     return x, y, z, inv_d, q

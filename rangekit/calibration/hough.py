@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from ..errors import ConfigError, EstimationError, InputError
+from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
 from .height_prior import HeightPrior, apply_height_prior
 from .klines import KLines, moments
 from ..sensor import LaserIntrinsics
@@ -123,9 +124,12 @@ def estimate_intrinsics(
 
     ``clouds`` is one array or a list of arrays of one sensor (several
     frames vote together). ``num_lasers=None`` detects the laser count.
-    Raises :class:`~rangekit.errors.EstimationError` when the points cannot
-    support the estimate and :class:`~rangekit.errors.InputError` on
-    malformed arrays. See :func:`hough_estimate` for the accumulator too.
+    Points farther than :data:`~rangekit.point_checks.MAX_RANGE_M` (1000 m)
+    are outliers: left out, counted in ``diagnostics["points_beyond_max_range"]``
+    and a warning. Raises :class:`~rangekit.errors.EstimationError` when the
+    points cannot support the estimate and :class:`~rangekit.errors.InputError`
+    on malformed arrays (non-finite values, or numbers that are not coordinates
+    in metres). See :func:`hough_estimate` for the accumulator too.
     """
     return hough_estimate(clouds, num_lasers, config).intrinsics
 
@@ -139,10 +143,9 @@ def hough_estimate(
     cfg = config or HoughConfig()
     if num_lasers is not None and not 1 <= int(num_lasers) <= cfg.max_lasers:
         raise ConfigError(f"num_lasers must be between 1 and {cfg.max_lasers}, got {num_lasers}")
-    frames = [_prepare(xyz, cfg) for xyz in _gather(clouds)]
-    xyz = np.concatenate([f[0] for f in frames])
-    d = np.concatenate([f[1] for f in frames])
-    frame = np.concatenate([np.full(len(f[1]), i, dtype=np.int64) for i, f in enumerate(frames)])
+    gathered, far_points = _gather(clouds)
+    frames = [_prepare(xyz, cfg) for xyz in gathered]
+    xyz, d, frame = _stack(frames)
     z = xyz[:, 2]
     if len(z) < cfg.min_points:
         raise EstimationError(
@@ -156,6 +159,16 @@ def hough_estimate(
     found = [_frame_lines(f_xyz[:, 2], f_d, cfg) for f_xyz, f_d in frames if len(f_d) >= cfg.min_points]
     if not found:
         raise EstimationError(f"no frame has the {cfg.min_points} points one frame needs")
+    notes = []
+    if len(found) == 1 and len(frames) > 1:  # the other frames are too small to vote: this one alone estimates
+        small = [i for i, f in enumerate(frames) if len(f[1]) < cfg.min_points]
+        notes.append(
+            f"{'cloud' if len(small) == 1 else 'clouds'} {', '.join(map(str, small))} of {len(frames)}: fewer than "
+            f"the {cfg.min_points} points a frame needs (at least min_distance from the spin axis); left out"
+        )
+        frames = [f for f in frames if len(f[1]) >= cfg.min_points]
+        xyz, d, frame = _stack(frames)
+        z = xyz[:, 2]
     if len(found) == 1:
         lines, acc, fit = found[0]
     else:
@@ -171,7 +184,22 @@ def hough_estimate(
     lines = _choose(fit, lines, num_lasers, cfg)
     acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
     intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg)
+    if far_points:
+        intrinsics.diagnostics["points_beyond_max_range"] = far_points
+        notes.append(
+            f"{far_points} {'point lies' if far_points == 1 else 'points lie'} beyond {MAX_RANGE_M:g} m "
+            "(farther than a LiDAR measures): left out"
+        )
+    intrinsics.diagnostics["warnings"].extend(notes)
     return HoughResult(intrinsics, acc)
+
+
+def _stack(frames: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frames' xyz and distances end to end, with each point's frame index."""
+    xyz = np.concatenate([f[0] for f in frames])
+    d = np.concatenate([f[1] for f in frames])
+    frame = np.concatenate([np.full(len(f[1]), i, dtype=np.int64) for i, f in enumerate(frames)])
+    return xyz, d, frame
 
 
 def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, HoughAccumulator, "KLines"]:
@@ -204,13 +232,20 @@ def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]
 
 
 # --------------------------------------------------------------------- input
-def _gather(clouds) -> list[np.ndarray]:
-    """The xyz (float64) of one or several (N, >=3) clouds, rejecting malformed ones."""
+def _gather(clouds) -> tuple[list[np.ndarray], int]:
+    """The xyz (float64) of one or several (N, >=3) clouds, rejecting malformed ones.
+
+    Points beyond ``MAX_RANGE_M`` (1000 m) are outliers: left out, and their
+    count returned. A cloud in which more than ``GARBAGE_FRACTION`` of the
+    points hold implausible values (:func:`~rangekit.point_checks.implausible_fraction`)
+    is refused: its numbers are not coordinates in metres.
+    """
     if isinstance(clouds, np.ndarray) or not isinstance(clouds, (list, tuple)):
         clouds = [clouds]
     if not clouds:
         raise InputError("no point clouds given")
     parts = []
+    far_points = 0
     for i, cloud in enumerate(clouds):
         where = f"cloud {i} of {len(clouds)}: "
         arr = np.asarray(cloud)
@@ -226,8 +261,20 @@ def _gather(clouds) -> list[np.ndarray]:
                 f"{int(np.argmax(bad))}); drop them before estimating",
                 record=i,
             )
+        share = implausible_fraction(xyz)
+        if share > GARBAGE_FRACTION:
+            raise InputError(
+                where + f"{share:.0%} of the {len(xyz)} points hold values no scan in metres has (beyond "
+                f"{MAX_RANGE_M:g} m, or nonzero below {MIN_MAGNITUDE_M:g} m): these are not LiDAR coordinates "
+                "(bytes of another kind read as float32?)",
+                record=i,
+            )
+        far = beyond_max_range(xyz)
+        if far.any():
+            far_points += int(far.sum())
+            xyz = xyz[~far]
         parts.append(xyz)
-    return parts
+    return parts, far_points
 
 
 def _require_volume(xyz: np.ndarray) -> None:
