@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import typer
+from rich import box
 from rich.progress import track
 from rich.table import Table
 
@@ -15,7 +16,7 @@ from rangekit.calibration.hough import HoughConfig, hough_estimate
 from rangekit.calibration.plot import write_accumulator_png
 from rangekit.io.kitti import KittiDataset, read_velodyne
 
-from .common import console, err_console, reports_errors
+from .common import console, err_console, plain, reports_errors
 
 app = typer.Typer(help="Estimate per-laser inclination, height and shot grid (Hough voting).", no_args_is_help=True)
 
@@ -48,20 +49,28 @@ def calibrate_kitti(
     low = intr.low_confidence_rows()
     console.print(
         f"{intr.num_lasers} lasers, {intr.azimuth_steps} shots per revolution, estimated in {elapsed:.2f} s; "
-        f"wrote [bold]{out}[/] and [bold]{png}[/]"
+        f"wrote [bold]{plain(out)}[/] and [bold]{plain(png)}[/]"
     )
     if low:
         err_console.print(f"[yellow]low confidence[/] for rows {', '.join(map(str, low))} (see flags)")
     for note in intr.diagnostics.get("warnings", []):
-        err_console.print(f"[yellow]warning[/]: {note}")
+        err_console.print(f"[yellow]warning[/]: {plain(note)}")
+
+
+_COLUMNS = ("row", "incl\n[deg]", "height\n[m]", "az off\n[mdeg]", "h. off\n[m]", "points", "rms\n[mm]", "peak",
+            "grid", "flags")
+"""Headers, two lines where a unit follows, so that the table (one space between columns) fits 80 columns."""
 
 
 def _table(intr, title: str) -> Table:
+    """The per-laser table; its headers keep their units (escaped: rich reads ``[deg]`` as markup)."""
     per = intr.diagnostics["per_laser"]
-    table = Table(title=title)
-    for col in ("row", "incl [deg]", "height [m]", "az offset [mdeg]", "h. offset [m]", "points",
-                "rms [mm]", "peak", "grid", "flags"):
-        table.add_column(col, justify="right" if col != "flags" else "left")
+    table = Table(title=plain(title), box=box.SIMPLE_HEAD, padding=0, show_edge=False)
+    for col in _COLUMNS:
+        if col == "flags":
+            table.add_column(col, justify="left", min_width=len("height-prior"))  # the longest flag, unbroken
+        else:
+            table.add_column(plain(col), justify="right", no_wrap=True)
     grid = per.get("grid_score", [math.nan] * intr.num_lasers)
     for i in range(intr.num_lasers):
         table.add_row(

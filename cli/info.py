@@ -8,7 +8,7 @@ from rich.table import Table
 
 from rangekit.shards import Manifest, sha256_file
 
-from .common import console, err_console, reports_errors
+from .common import console, err_console, plain, reports_errors
 
 
 @reports_errors
@@ -19,7 +19,7 @@ def info(
     """Print frames, shards, channels, tensors, class counts and kept / extra / dropped points."""
     m = Manifest.load(shards)
     totals = m.totals()
-    head = Table(title=f"{shards}: {m.source.get('dataset')} {m.source.get('split')}", show_header=False)
+    head = Table(title=f"{plain(shards)}: {m.source.get('dataset')} {m.source.get('split')}", show_header=False)
     head.add_column("what")
     head.add_column("value")
     points = m.point_counts()

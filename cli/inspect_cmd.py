@@ -9,7 +9,7 @@ from rich.table import Table
 
 from rangekit.io.kitti import DIFFICULTY_NAMES, KittiDataset
 
-from .common import console, reports_errors
+from .common import console, plain, reports_errors
 
 app = typer.Typer(help="Read a dataset and print a per-frame summary.", no_args_is_help=True)
 
@@ -23,7 +23,7 @@ def inspect_kitti(
 ) -> None:
     """Summarise a KITTI object split: points, range, boxes per class and difficulty."""
     ds = KittiDataset(root, split=split)
-    table = Table(title=f"{ds.root} ({len(ds)} frames)")
+    table = Table(title=f"{plain(ds.root)} ({len(ds)} frames)")
     for col in ("frame", "points", "max range [m]", "boxes", "classes", "difficulty"):
         table.add_column(col)
     n = len(ds) if limit <= 0 else min(limit, len(ds))
@@ -33,7 +33,7 @@ def inspect_kitti(
         names, counts = np.unique(frame.boxes.class_names, return_counts=True)
         levels, lcounts = np.unique(frame.boxes.difficulty, return_counts=True)
         table.add_row(
-            frame.frame_id,
+            plain(frame.frame_id),
             str(len(frame.points)),
             f"{rng.max():.1f}" if len(rng) else "-",
             str(len(frame.boxes)),

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import typer
 
+import rangekit
+
 from . import calibrate
 from . import convert as convert_cmd
 from . import info as info_cmd
@@ -22,6 +24,21 @@ app.add_typer(calibrate.app, name="calibrate")
 app.add_typer(convert_cmd.app, name="convert")
 app.command("info")(info_cmd.info)
 app.add_typer(view.app, name="view")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"rangekit {rangekit.__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: bool = typer.Option(
+        False, "--version", callback=_print_version, is_eager=True, help="Print the rangekit version and exit."
+    ),
+) -> None:
+    """The options before any command (``--version``)."""
 
 
 def main() -> None:

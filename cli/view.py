@@ -5,7 +5,7 @@ from pathlib import Path
 
 import typer
 
-from .common import console, err_console, reports_errors
+from .common import console, err_console, plain, reports_errors
 
 app = typer.Typer(help="Look at data in the Rerun viewer (or save a recording to open later).", no_args_is_help=True)
 
@@ -61,7 +61,8 @@ def view_frame(
     if save is not None:
         written = viz.save_recording(content, save, overlay)
         console.print(
-            f"wrote {written}: {len(content.points)} points, {len(content.boxes)} boxes; open it with `rerun {written}`"
+            f"wrote {plain(written)}: {len(content.points)} points, {len(content.boxes)} boxes; "
+            f"open it with `rerun {plain(written)}`"
         )
     else:
         viz.show_recording(content, overlay, connect)
