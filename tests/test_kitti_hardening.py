@@ -338,3 +338,38 @@ def test_pcd_without_a_loadable_open3d_names_libusb(tmp_path, monkeypatch):
     with pytest.raises(InputError, match=re.escape("libusb-1.0-0")) as err:
         kitti.read_velodyne(path)
     assert isinstance(err.value, rangekit.RangekitError) and err.value.path == str(path)
+
+
+# ---- fuzz: damaged text files ---------------------------------------------------------------
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_EDITS = st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=0, max_size=3), st.integers(0, 3)), min_size=1, max_size=4)
+
+
+def _damaged(data: bytes, edits) -> bytes:
+    """``data`` with each edit's bytes written over (or inserted at) a relative position."""
+    for where, new, drop in edits:
+        at = int(where * len(data))
+        data = data[:at] + new + data[at + drop:]
+    return data
+
+
+@settings(derandomize=True, max_examples=150, deadline=None)
+@given(edits=_EDITS)
+def test_damaged_calib_and_label_text_raise_only_input_errors(kitti_root, tmp_path_factory, edits):
+    folder = tmp_path_factory.mktemp("damaged")
+    calib_path, label_path = folder / "calib.txt", folder / "label.txt"
+    calib_path.write_bytes(_damaged(_calib(kitti_root, "000001").read_bytes(), edits))
+    label_path.write_bytes(_damaged(_label(kitti_root, "000001").read_bytes(), edits))
+    try:
+        calib = kitti.read_calib(calib_path)
+    except InputError as exc:
+        assert exc.path == str(calib_path)
+        calib = kitti.read_calib(_calib(kitti_root, "000001"))
+    try:
+        boxes, _ = kitti.read_labels(label_path, calib)
+    except InputError as exc:
+        assert exc.path == str(label_path)
+    else:
+        assert np.isfinite(boxes.params).all()
