@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import typer
-from rich.markup import escape
+from rich import box
 from rich.progress import track
 from rich.table import Table
 
@@ -17,8 +17,8 @@ from rangekit.calibration.plot import write_accumulator_png
 from rangekit.quality import QualityError, QualityGates, check_estimate
 from rangekit.io.kitti import KittiDataset, read_velodyne
 
-from .common import console, err_console, reports_errors
-from .convert import GATE, SENSOR, expected_lasers, report_sensor
+from .common import console, plain, reports_errors
+from .convert import DROP_NONFINITE, GATE, SENSOR, expected_lasers, report_sensor
 
 app = typer.Typer(help="Estimate per-laser inclination, height and shot grid (Hough voting).", no_args_is_help=True)
 
@@ -36,6 +36,7 @@ def calibrate_kitti(
     accept_low_quality: bool = typer.Option(False, "--accept-low-quality",
                                             help="Write the JSON even when the estimate fails a quality gate."),
     png: Path = typer.Option(None, help="Accumulator picture (default: next to --out, .hough.png)."),
+    drop_nonfinite: bool = DROP_NONFINITE,
 ) -> None:
     """Estimate a KITTI scanner's intrinsics; print a per-laser table, write JSON and the accumulator PNG.
 
@@ -49,7 +50,7 @@ def calibrate_kitti(
     gates = QualityGates(num_lasers=expected).with_overrides(gate or [])
     ds = KittiDataset(root, split=split)
     n = min(frames, len(ds))
-    clouds = [read_velodyne(ds.velodyne_path(i)) for i in track(range(n), description="reading", console=err_console)]
+    clouds = [read_velodyne(ds.velodyne_path(i), drop_nonfinite=drop_nonfinite) for i in track(range(n), description="reading", console=err_console)]
     started = time.perf_counter()
     result = hough_estimate(clouds, expected, HoughConfig())
     elapsed = time.perf_counter() - started
@@ -69,16 +70,24 @@ def calibrate_kitti(
     intr.to_json(out)
     console.print(
         f"{intr.num_lasers} lasers, {intr.azimuth_steps} shots per revolution, estimated in {elapsed:.2f} s; "
-        f"wrote [bold]{escape(str(out))}[/] and [bold]{escape(str(png))}[/]"
+        f"wrote [bold]{plain(out)}[/] and [bold]{plain(png)}[/]"
     )
 
 
+_COLUMNS = ("row", "incl\n[deg]", "height\n[m]", "az off\n[mdeg]", "h. off\n[m]", "points", "rms\n[mm]", "peak",
+            "grid", "flags")
+"""Headers, two lines where a unit follows, so that the table (one space between columns) fits 80 columns."""
+
+
 def _table(intr, title: str) -> Table:
+    """The per-laser table; its headers keep their units (escaped: rich reads ``[deg]`` as markup)."""
     per = intr.diagnostics["per_laser"]
-    table = Table(title=title)
-    for col in ("row", "incl [deg]", "height [m]", "az offset [mdeg]", "h. offset [m]", "points",
-                "rms [mm]", "peak", "grid", "flags"):
-        table.add_column(col, justify="right" if col != "flags" else "left")
+    table = Table(title=plain(title), box=box.SIMPLE_HEAD, padding=0, show_edge=False)
+    for col in _COLUMNS:
+        if col == "flags":
+            table.add_column(col, justify="left", min_width=len("height-prior"))  # the longest flag, unbroken
+        else:
+            table.add_column(plain(col), justify="right", no_wrap=True)
     grid = per.get("grid_score", [math.nan] * intr.num_lasers)
     for i in range(intr.num_lasers):
         table.add_row(

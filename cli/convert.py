@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.markup import escape
 from rich.table import Table
 
 from rangekit.convert import ConvertConfig, ConvertResult, RunOptions, convert
@@ -14,7 +13,7 @@ from rangekit.errors import ConfigError
 from rangekit.quality import SENSOR_PRESETS, QualityGates
 from rangekit.sensor import LaserIntrinsics
 
-from .common import console, err_console, reports_errors
+from .common import console, err_console, plain, reports_errors
 
 app = typer.Typer(help="Convert a dataset into sharded training data (see docs/format.md).", no_args_is_help=True)
 
@@ -36,6 +35,9 @@ SENSOR = typer.Option("", help=f"Sensor preset giving the laser count: {', '.joi
 GATE = typer.Option(None, "--gate", help="Change a quality gate's threshold, NAME=VALUE (repeatable; docs/quality.md).")
 ACCEPT_LOW_QUALITY = typer.Option(False, "--accept-low-quality",
                                   help="Write frames and estimates below a quality gate (recorded in the manifest).")
+DROP_NONFINITE = typer.Option(False, "--drop-nonfinite",
+                              help="Drop a scan's non-finite points and points beyond 1000 m (counted) instead of "
+                              "refusing the frame.")
 COMPRESSION = typer.Option("zstd", help="Chunk compression of the shards: zstd, lz4 or none (faster, larger).")
 
 
@@ -68,16 +70,16 @@ def report_sensor(sensor: dict, gate_failures: list[dict]) -> None:
         return
     intrinsics = LaserIntrinsics.from_dict(sensor["intrinsics"])
     err_console.print(f"laser intrinsics: {intrinsics.num_lasers} lasers, {intrinsics.azimuth_steps} shots per "
-                      f"revolution ({escape(str(sensor.get('origin', '')))})")
+                      f"revolution ({plain(str(sensor.get('origin', '')))})")
     low = intrinsics.low_confidence_rows()
     if low:
         flags = intrinsics.diagnostics["per_laser"]["flags"]
         listed = ", ".join(f"{row} ({'/'.join(flags[row])})" for row in low)
-        err_console.print(f"[yellow]low confidence[/] rows: {escape(listed)}")
+        err_console.print(f"[yellow]low confidence[/] rows: {plain(listed)}")
     for note in intrinsics.diagnostics.get("warnings", []):
-        err_console.print(f"[yellow]warning[/]: {escape(note)}")
+        err_console.print(f"[yellow]warning[/]: {plain(note)}")
     for failure in gate_failures:
-        err_console.print(f"[yellow]accepted below a quality gate[/]: {escape(failure['what'])}: measured "
+        err_console.print(f"[yellow]accepted below a quality gate[/]: {plain(failure['what'])}: measured "
                           f"{failure['measured']:.4g}, limit {failure['limit']:.4g} ({failure['gate']})")
 
 
@@ -91,7 +93,7 @@ def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
         state = {"converted": 0, "started": time.perf_counter()}
 
         def on_stage(text: str) -> None:
-            progress.update(bar, description=escape(text))
+            progress.update(bar, description=plain(text))
 
         def on_plan(frames: int) -> None:
             progress.update(bar, total=frames, description="converting")
@@ -117,7 +119,7 @@ def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
 def _summary(result: ConvertResult) -> None:
     m = result.manifest
     points = m.point_counts()
-    table = Table(title=f"{result.out} ({m.source['dataset']} {m.source['split']})", show_header=False)
+    table = Table(title=plain(f"{result.out} ({m.source['dataset']} {m.source['split']})"), show_header=False)
     table.add_column("what")
     table.add_column("value", justify="right")
     frames_seconds = result.seconds - result.sensor_seconds
@@ -142,7 +144,7 @@ def _summary(result: ConvertResult) -> None:
         table.add_row(*row)
     console.print(table)
     for s in m.skipped:
-        err_console.print(f"[yellow]skipped[/] {escape(f'{s.source} [{s.frame_id}]: {s.reason}')}")
+        err_console.print(f"[yellow]skipped[/] {plain(f'{s.source} [{s.frame_id}]: {s.reason}')}")
 
 
 def _options(workers: int, engine: str, address: str | None, overwrite: bool) -> RunOptions:
@@ -173,13 +175,15 @@ def convert_kitti(
     gate: list[str] = GATE,
     accept_low_quality: bool = ACCEPT_LOW_QUALITY,
     compression: str = COMPRESSION,
+    drop_nonfinite: bool = DROP_NONFINITE,
 ) -> None:
     """Convert a KITTI object split: estimate (or load) the laser intrinsics, assemble, write shards."""
     config = ConvertConfig("kitti", [str(root)], split=split, width=width, fov=fov, intrinsics=intrinsics,
                            intrinsics_frames=intrinsics_frames, frames_per_shard=frames_per_shard, dtype=dtype,
                            layers=layers or None, skip_bad=skip_bad, limit=limit,
                            num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),
-                           accept_low_quality=accept_low_quality, compression=compression)
+                           accept_low_quality=accept_low_quality, compression=compression,
+                           drop_nonfinite=drop_nonfinite)
     _run(config, out, _options(workers, engine, address, overwrite))
 
 

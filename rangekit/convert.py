@@ -68,7 +68,9 @@ class ConvertConfig:
     ``accept_low_quality``: write frames and estimates that fail a gate
     (their failures are recorded in the manifest) instead of failing;
     ``compression``: each shard chunk's compression (``zstd``, ``lz4`` or
-    ``none``). Input paths are stored absolute and resolved, so two
+    ``none``); ``drop_nonfinite``: drop a KITTI scan's non-finite points and
+    points beyond ``rangekit.point_checks.MAX_RANGE_M`` (counted) instead of
+    refusing the frame. Input paths are stored absolute and resolved, so two
     spellings of one folder are one config.
     """
 
@@ -89,6 +91,7 @@ class ConvertConfig:
     gates: dict[str, Any] | None = None
     accept_low_quality: bool = False
     compression: str = "zstd"
+    drop_nonfinite: bool = False
 
     def __post_init__(self) -> None:
         self.inputs = [str(Path(p).expanduser().resolve()) for p in self.inputs]
@@ -249,6 +252,13 @@ def _frame_gate(source, index: int, stats: dict[str, int], gates: QualityGates, 
     return [f.to_dict() for f in failures]
 
 
+def _reason(exc: InputError, source, index: int) -> str:
+    """Why a frame was skipped, naming the file (and line) at fault when it is not the frame's own source."""
+    if exc.path and exc.path != source.source_path(index):
+        return str(exc)
+    return exc.reason
+
+
 def run_task(task: ShardTask) -> dict:
     """Convert one shard's frames and write the shard and its record; failures come back as data.
 
@@ -274,7 +284,8 @@ def run_task(task: ShardTask) -> dict:
                     if not config.skip_bad:
                         raise
                     skipped.append({"index": index, "frame_id": source.frame_id(index),
-                                    "source": source.source_path(index), "reason": exc.reason, "inputs": inputs})
+                                    "source": source.source_path(index), "reason": _reason(exc, source, index),
+                                    "inputs": inputs})
                     frame_done()
                     continue
                 writer.add(sample, index)

@@ -48,7 +48,7 @@ class KittiSource:
         if len(config.inputs) != 1:
             raise ConfigError(f"kitti conversion takes one dataset root, got {len(config.inputs)} inputs")
         self.config = config
-        self.ds = KittiDataset(config.inputs[0], split=config.split)
+        self.ds = KittiDataset(config.inputs[0], split=config.split, drop_nonfinite=config.drop_nonfinite)
         self.split = self.ds.split
         n = len(self.ds)
         self.count = n if config.limit <= 0 else min(config.limit, n)
@@ -89,7 +89,7 @@ class KittiSource:
                 break
             tried.append(InputSpan(str(self.ds.velodyne_path(i))))
             try:
-                clouds.append(read_velodyne(self.ds.velodyne_path(i)))
+                clouds.append(read_velodyne(self.ds.velodyne_path(i), drop_nonfinite=self.config.drop_nonfinite))
             except InputError:
                 if not self.config.skip_bad:
                     raise
