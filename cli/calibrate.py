@@ -17,7 +17,7 @@ from rangekit.calibration.plot import write_accumulator_png
 from rangekit.quality import QualityError, QualityGates, check_estimate
 from rangekit.io.kitti import KittiDataset, read_velodyne
 
-from .common import console, plain, reports_errors
+from .common import console, err_console, plain, reports_errors
 from .convert import DROP_NONFINITE, GATE, SENSOR, expected_lasers, report_sensor
 
 app = typer.Typer(help="Estimate per-laser inclination, height and shot grid (Hough voting).", no_args_is_help=True)

@@ -55,8 +55,22 @@ def _replace_line(path: Path, key: str, new_line: str) -> int:
     return index + 1
 
 
-def _convert(root: Path, out: Path, skip_bad: bool = False, intrinsics: str = str(INTRINSICS)):
-    return convert(ConvertConfig("kitti", [str(root)], intrinsics=intrinsics, skip_bad=skip_bad), out)
+@pytest.fixture(scope="module")
+def real_intrinsics(kitti_root, tmp_path_factory) -> str:
+    """The real KITTI scanner's intrinsics, estimated once from frame 000000 (the quality gates need its own model)."""
+    path = tmp_path_factory.mktemp("intrinsics") / "kitti.json"
+    rangekit.estimate_intrinsics(kitti.read_velodyne(kitti_root / "training" / "velodyne" / "000000.bin")).to_json(path)
+    return str(path)
+
+
+@pytest.fixture()
+def convert_copy(real_intrinsics):
+    """``convert_copy(root, out, skip_bad=False, intrinsics=the real scanner's)``: a conversion of a KITTI copy."""
+
+    def run(root: Path, out: Path, skip_bad: bool = False, intrinsics: str = real_intrinsics):
+        return convert(ConvertConfig("kitti", [str(root)], intrinsics=intrinsics, skip_bad=skip_bad), out)
+
+    return run
 
 
 # ---- valid data reads as before ---------------------------------------------------------
@@ -125,7 +139,7 @@ def test_duplicate_r0_rect_names_both_lines(copy):
         kitti.read_calib(path)
 
 
-def test_nan_in_a_label_names_the_label_file_and_line(copy, tmp_path):
+def test_nan_in_a_label_names_the_label_file_and_line(copy, tmp_path, convert_copy):
     path = _label(copy, "000001")
     lines = path.read_text().splitlines()
     fields = lines[0].split()
@@ -133,17 +147,17 @@ def test_nan_in_a_label_names_the_label_file_and_line(copy, tmp_path):
     lines[0] = " ".join(fields)
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError, match=r"000001\.txt \[line 1\]: \w+ row has a non-finite value 'nan'") as err:
-        _convert(copy, tmp_path / "out")
+        convert_copy(copy, tmp_path / "out")
     assert err.value.path == str(path)
 
 
-def test_inf_in_a_calib_names_the_calib_file_and_line(copy, tmp_path):
+def test_inf_in_a_calib_names_the_calib_file_and_line(copy, tmp_path, convert_copy):
     path = _calib(copy, "000001")
     values = next(line for line in path.read_text().splitlines() if line.startswith("Tr_velo_to_cam")).split()[1:]
     values[3] = "inf"
     line = _replace_line(path, "Tr_velo_to_cam", "Tr_velo_to_cam: " + " ".join(values))
     with pytest.raises(InputError, match=rf"\[line {line}\]: Tr_velo_to_cam has a non-finite value 'inf'") as err:
-        _convert(copy, tmp_path / "out")
+        convert_copy(copy, tmp_path / "out")
     assert err.value.path == str(path)
 
 
@@ -165,15 +179,15 @@ def test_missing_label_of_a_labelled_split_names_the_label_file(copy):
     assert err.value.path == str(_label(copy, "000002"))
 
 
-def test_skip_bad_skips_frames_with_bad_label_or_calib_text(copy, tmp_path):
+def test_skip_bad_skips_frames_with_bad_label_or_calib_text(copy, tmp_path, convert_copy):
     label = _label(copy, "000001")
     label.write_bytes(label.read_bytes() + b"\xff\n")
     calib = _calib(copy, "000002")
     _replace_line(calib, "R0_rect", "R0_rect: 0 0 0 0 0 0 0 0 0")
     with pytest.raises(InputError) as err:
-        _convert(copy, tmp_path / "fail")
+        convert_copy(copy, tmp_path / "fail")
     assert err.value.path == str(label)
-    m = _convert(copy, tmp_path / "out", skip_bad=True).manifest
+    m = convert_copy(copy, tmp_path / "out", skip_bad=True).manifest
     assert [f.frame_id for f in m.frames] == ["000000"]
     assert [s.frame_id for s in m.skipped] == ["000001", "000002"]
     assert "not UTF-8" in m.skipped[0].reason and "R0_rect is not a rotation" in m.skipped[1].reason
@@ -201,7 +215,7 @@ def test_float64_payload_is_named_as_such(copy):
     assert err.value.path == str(path)
 
 
-def test_text_file_renamed_bin_is_refused_not_converted(copy, tmp_path):
+def test_text_file_renamed_bin_is_refused_not_converted(copy, tmp_path, convert_copy):
     """A label file's text (a multiple of 16 bytes) as 000003.bin beside the real scans."""
     text = b"".join(_label(copy, f).read_bytes() for f in ("000000", "000001", "000002")) * 40
     garbage = _velodyne(copy, "000003")
@@ -213,10 +227,10 @@ def test_text_file_renamed_bin_is_refused_not_converted(copy, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # was: overflow in sensor.py, 87 layers deep
         with pytest.raises(InputError) as err:
-            _convert(copy, tmp_path / "given")
+            convert_copy(copy, tmp_path / "given")
         assert err.value.path == str(garbage) and err.value.record == "000003"
         with pytest.raises(InputError) as err:
-            _convert(copy, tmp_path / "auto", intrinsics="auto")
+            convert_copy(copy, tmp_path / "auto", intrinsics="auto")
         assert err.value.path == str(garbage)
 
 
@@ -241,14 +255,14 @@ def test_a_cloud_too_small_to_vote_is_left_out_not_an_index_error(kitti_root):
 
 
 @pytest.mark.parametrize("size", [0, 16, 16 * 999])
-def test_empty_or_tiny_scan_names_the_file(copy, tmp_path, size):
+def test_empty_or_tiny_scan_names_the_file(copy, tmp_path, size, convert_copy):
     path = _velodyne(copy, "000000")
     path.write_bytes(path.read_bytes()[:size])
     count = size // 16
     with pytest.raises(InputError, match=rf"000000\.bin: the scan holds {count} points?; a scan needs at least 1000"):
         kitti.read_velodyne(path)
     with pytest.raises(InputError) as err:  # never a frame with no points that still carries its boxes
-        _convert(copy, tmp_path / "out")
+        convert_copy(copy, tmp_path / "out")
     assert err.value.path == str(path)
 
 
