@@ -14,9 +14,11 @@ estimated once beforehand and passed as a file, so no timing includes them.
    ``np.load`` of the same arrays from .npy files (one file per tensor), in the
    same random order, alternating, best of 3; float32 and float16 storage.
 5. What one frame stores: bytes per stored tensor, raw and zstd-compressed
-   alone; the zstd time of the whole payload (best of 5); the storing cost step
-   by step, and what it would be without zstd and / or with crc32c instead of
-   sha256, against the pipeline time of section 1.
+   alone; then, for each ``--compression`` (zstd, lz4, none), a shard of the
+   section-1 frames written (encode, compress, sha256, write, fsync) and read
+   back: MB/frame and ms/frame, against the pipeline time of section 1.
+6. Input fingerprints: the sha256 of every input file of a frame (what a
+   conversion adds per frame), and a resume's check of them (one ``stat`` each).
 
 Prints figures and ratios; asserts nothing.
 
@@ -25,23 +27,22 @@ Prints figures and ratios; asserts nothing.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
-import crc32c
 import numpy as np
 import zstandard
 
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.calibration.hough import estimate_intrinsics
 from rangekit.io.kitti import KittiDataset
-from rangekit.shards import ShardDataset, ShardWriter
-from rangekit.shards.codec import cast_for_storage, encode_sample
-from rangekit.shards.mcapio import ZSTD_LEVEL
+from rangekit.fingerprints import all_unchanged, fingerprint
+from rangekit.shards import ShardDataset, ShardReader, ShardWriter
+from rangekit.shards.codec import cast_for_storage
+from rangekit.shards.mcapio import COMPRESSIONS, ZSTD_LEVEL
 from rangekit.shards.sources import open_source
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,9 +81,9 @@ def best_ms(fn, repeat: int = 5) -> float:
     return best * 1e3
 
 
-def stored_form(sample, work: Path, pipeline_ms: float) -> None:
-    """Section 5: bytes per stored tensor of one frame, what storing it costs step by step, and what
-    the storing would cost without zstd or with a cheaper checksum than sha256 (for the ≤ 30 % question)."""
+def stored_form(samples: list, work: Path, pipeline_ms: float) -> None:
+    """Section 5: bytes per stored tensor of one frame, and each chunk compression's size and cost."""
+    sample = samples[0]
     zstd = zstandard.ZstdCompressor(level=ZSTD_LEVEL, write_checksum=True, write_content_size=True)
     stored = cast_for_storage(sample, "float32")
     print(f"\n5. one stored frame (float32, zstd level {ZSTD_LEVEL}; tensors over 10 kB, largest first)")
@@ -90,35 +91,38 @@ def stored_form(sample, work: Path, pipeline_ms: float) -> None:
         if array.nbytes > 10_000:
             packed = len(zstd.compress(array.tobytes()))
             print(f"   {name:32s} {str(array.dtype):8s} {str(list(array.shape)):16s} {array.nbytes / 1e6:6.2f} MB -> {packed / 1e6:5.2f} MB")
-    blob = encode_sample(sample)
-    packed = zstd.compress(blob)
-    unpack = zstandard.ZstdDecompressor()
-    print(f"   payload {len(blob) / 1e6:.2f} MB -> {len(packed) / 1e6:.2f} MB: compress {best_ms(lambda: zstd.compress(blob)):.1f} ms, "
-          f"decompress {best_ms(lambda: unpack.decompress(packed)):.1f} ms")
-    target = work / "one_frame.bin"
+    print(f"   each --compression: a shard of these {len(samples)} frames written (encode, compress, sha256, write, "
+          f"fsync; best of 3) and read back on one core, against this run's {pipeline_ms:.1f} ms/frame pipeline")
+    for compression in COMPRESSIONS:
+        best_write = best_read = float("inf")
+        for k in range(3):
+            path = work / f"compression_{compression}_{k}.mcap"
+            began = time.perf_counter()
+            with ShardWriter(path, compression=compression) as writer:
+                for i, frame in enumerate(samples):
+                    writer.add(frame, i)
+            best_write = min(best_write, time.perf_counter() - began)
+            reader = ShardReader(path)
+            began = time.perf_counter()
+            for i in range(len(samples)):
+                reader[i]
+            best_read = min(best_read, time.perf_counter() - began)
+            size = path.stat().st_size
+        n = len(samples)
+        print(f"     {compression:5s}: {size / n / 1e6:5.2f} MB/frame, write {best_write / n * 1e3:5.1f} ms/frame "
+              f"({100 * best_write / n * 1e3 / pipeline_ms:+4.0f} %), read {best_read / n * 1e3:5.1f} ms/frame")
 
-    def write_and_sync(data: bytes) -> None:
-        with open(target, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
 
-    encode = best_ms(lambda: encode_sample(sample))
-    compress = best_ms(lambda: zstd.compress(blob))
-    steps = {
-        ("zstd", "sha256"): (compress, best_ms(lambda: hashlib.sha256(packed).digest()), best_ms(lambda: write_and_sync(packed))),
-        ("zstd", "crc32c"): (compress, best_ms(lambda: crc32c.crc32c(packed)), best_ms(lambda: write_and_sync(packed))),
-        ("none", "sha256"): (0.0, best_ms(lambda: hashlib.sha256(blob).digest()), best_ms(lambda: write_and_sync(blob))),
-        ("none", "crc32c"): (0.0, best_ms(lambda: crc32c.crc32c(blob)), best_ms(lambda: write_and_sync(blob))),
-    }
-    packing, checksum, writing = steps[("zstd", "sha256")]
-    print(f"   storing it, step by step (best of 5): cast + encode {encode:.1f} ms, zstd {packing:.1f} ms, "
-          f"sha256 of the compressed bytes {checksum:.1f} ms, write + fsync {writing:.1f} ms")
-    print(f"   the same sum for other choices, against this run's {pipeline_ms:.1f} ms/frame pipeline (rangekit stores zstd + sha256;"
-          " each sum syncs one frame, a shard syncs once):")
-    for (compression, digest), parts in steps.items():
-        total = encode + sum(parts)
-        print(f"     compression {compression:4s} + {digest:6s}: {total:5.1f} ms/frame = {100 * total / pipeline_ms:+4.0f} %")
+def fingerprint_cost(source, count: int) -> None:
+    """Section 6: what fingerprinting a frame's inputs costs when converting, and when checking on resume."""
+    spans = [source.frame_inputs(i) for i in range(count)]
+    stored = [[fingerprint(span) for span in frame] for frame in spans]  # warm: the files are in the page cache
+    hashing = best_ms(lambda: [[fingerprint(span) for span in frame] for frame in spans], repeat=3) / count
+    checking = best_ms(lambda: [all_unchanged(s, frame) for s, frame in zip(stored, spans)], repeat=3) / count
+    size = sum(os.path.getsize(span.path) for span in spans[0] if os.path.exists(span.path))
+    print(f"\n6. input fingerprints ({len(spans[0])} files, {size / 1e6:.2f} MB a frame)")
+    print(f"   sha256 of a frame's inputs (converting): {hashing:5.2f} ms/frame")
+    print(f"   checking them on resume (stat only)     : {checking * 1e3:5.1f} us/frame")
 
 
 def main() -> None:
@@ -169,11 +173,10 @@ def main() -> None:
         write_s += time.perf_counter() - t3  # finish, fsync, sha256, rename
         write_cpu += time.thread_time() - c3
         whole = min(run(n, 1, f"one_core_{k}", frames_per_shard=n) for k in range(2))
-        first_sample, _ = src.sample(0, sensor)
         print(f"\n1. conversion on one core ({n} frames)")
         print(f"   read + assemble + targets: {pipeline_s / n * 1e3:5.0f} ms/frame   ({n / pipeline_s:5.2f} frames/s)")
         print(f"   + shard writing          : {write_s / n * 1e3:5.0f} ms/frame   (encode, zstd, write, fsync, sha256)")
-        print(f"   shard-writing overhead   : {100 * write_s / pipeline_s:+5.1f} %  (same frames, interleaved; target <= 30 %)")
+        print(f"   shard-writing overhead   : {100 * write_s / pipeline_s:+5.1f} %  (same frames, interleaved)")
         print(f"   the same in CPU time     : {pipeline_cpu / n * 1e3:5.1f} + {write_cpu / n * 1e3:.1f} ms/frame = "
               f"{100 * write_cpu / pipeline_cpu:+5.1f} %  (without waits for the disk: fsync, writeback throttling)")
         print(f"   end-to-end convert()     : {whole / n * 1e3:5.0f} ms/frame   ({n / whole:5.2f} frames/s per core, best of 2)")
@@ -236,7 +239,8 @@ def main() -> None:
             size = sum(a.nbytes for k, a in ds[0].items() if k != "meta") / 2**20
             print(f"   {dtype}: ShardDataset {args.reads / shards:6.1f} frames/s   np.load {args.reads / loads:6.1f} frames/s"
                   f"   ratio {loads / shards:.2f}   ({size:.1f} MiB of arrays per frame; target >= 200 frames/s)")
-        stored_form(first_sample, work, pipeline_s / n * 1e3)
+        stored_form([src.sample(i, sensor)[0] for i in range(min(n, 10))], work, pipeline_s / n * 1e3)
+        fingerprint_cost(src, min(n, 20))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
