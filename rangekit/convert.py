@@ -225,13 +225,8 @@ def _json_text(obj: Any) -> str:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON atomically; an existing file with the same text is left alone (no write)."""
+    """Write ``obj`` as JSON atomically (temporary file, fsync, rename; no partial file left on failure)."""
     text = _json_text(obj)
-    try:
-        if path.read_text() == text:
-            return
-    except (OSError, UnicodeDecodeError):
-        pass
     partial = path.with_name(path.name + PARTIAL_SUFFIX)
     try:
         with open(partial, "w") as f:

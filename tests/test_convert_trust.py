@@ -221,21 +221,24 @@ def _children(pid: int) -> list[int]:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signals are Linux's")
 def test_workers_exit_when_the_driver_is_killed(tmp_path):
-    root = kitti_copy(tmp_path / "kitti", 12)
+    root = kitti_copy(tmp_path / "kitti", 24)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
-           str(INTRINSICS), "--frames-per-shard", "1", "--workers", "2"]
+           str(INTRINSICS), "--frames-per-shard", "4", "--workers", "2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     workers: list[int] = []
     while time.monotonic() < deadline and proc.poll() is None:
         workers = _children(proc.pid)
-        if len(workers) >= 2 and list(out.glob("shard-*.mcap")):
-            break
+        if len(workers) >= 2 and list(out.glob("shard-*.mcap")) and list(out.glob("shard-*.mcap.partial")):
+            break  # both workers started, and one is writing a shard
         time.sleep(0.01)
     assert proc.poll() is None and len(workers) >= 2, proc.stderr.read().decode() if proc.poll() is not None else workers
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
+    shards_at_kill = sorted(p.name for p in out.glob("shard-*.mcap"))
+    time.sleep(2)  # an orphaned worker would finish its shard (4 frames, well under 2 s) and rename it
+    assert sorted(p.name for p in out.glob("shard-*.mcap")) == shards_at_kill, "a worker renamed a shard after the kill"
     deadline = time.monotonic() + 10
     alive = workers
     while alive and time.monotonic() < deadline:
