@@ -193,9 +193,9 @@ class WaymoSource:
             seg = self.segment(s)
             entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
             if len(seg.records):
-                record = seg.read_record(0)
-                entry["context_name"] = record.context_name
-                entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(record.calibrations.items())}
+                _, context_name, calibrations = seg.context()  # checked; InputError fails the segment
+                entry["context_name"] = context_name
+                entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(calibrations.items())}
             out.append(entry)
         return {"laser": self.laser, "segments": out}
 

@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from isal import isal_zlib  # inflates these payloads about twice as fast as zlib
 
+from . import limits
 from .wire import (
+    LENGTH,
     WireError,
     as_bytes,
     as_double,
@@ -22,6 +24,7 @@ from .wire import (
     as_str,
     group_fields,
     iter_fields,
+    read_varint,
     repeated_doubles,
     repeated_floats,
     repeated_ints,
@@ -125,16 +128,38 @@ class FrameRecord:
     def labels(self) -> dict[str, np.ndarray]:
         if self._labels is None:
             try:
-                self._labels = decode_labels(self.label_messages)
+                labels = decode_labels(self.label_messages)
             except WireError as exc:
                 raise FrameDecodeError(f"malformed laser label ({exc})") from None
+            problem = limits.labels_problem(labels)
+            if problem:
+                raise FrameDecodeError(problem)
+            self._labels = labels
         return self._labels
 
 
 def parse_frame(buf: bytes | memoryview) -> FrameRecord:
-    """Decode a serialized ``Frame``; raise ``FrameDecodeError`` if it is not one."""
+    """Decode a serialized ``Frame``; raise ``FrameDecodeError`` if it is not one or its numbers are absurd.
+
+    A frame without lasers (camera-only) parses; asking it for a laser's
+    images is then the error (``images.inflate_return``).
+    """
     try:
         return _parse_frame(memoryview(buf))
+    except WireError as exc:
+        raise FrameDecodeError(f"not a WOD Frame proto ({exc})") from None
+
+
+def parse_context(buf: bytes | memoryview) -> tuple[str, dict[str, LaserCalibration]]:
+    """(context name, checked laser calibrations) of a serialized ``Frame``, nothing else decoded."""
+    try:
+        context = None
+        for number, wire_type, value in iter_fields(memoryview(buf)):
+            if number == 1:
+                context = as_bytes(wire_type, value, number)
+        if context is None:
+            raise FrameDecodeError("not a WOD Frame proto (no context)")
+        return _checked_context(context)
     except WireError as exc:
         raise FrameDecodeError(f"not a WOD Frame proto ({exc})") from None
 
@@ -152,20 +177,26 @@ def _parse_frame(buf: memoryview) -> FrameRecord:
             timestamp = as_int(wire_type, value, number)
         elif number == 3:
             pose = _transform(as_bytes(wire_type, value, number), "frame pose")
+            problem = limits.rigid_transform_problem(pose, limits.MAX_POSE_TRANSLATION_M)
+            if problem:
+                raise FrameDecodeError(f"frame pose: {problem}")
         elif number == 5:
             laser = _laser(as_bytes(wire_type, value, number))
             lasers[laser.name] = laser
         elif number == 6:
             labels.append(as_bytes(wire_type, value, number))
     missing = [what for what, v in (("context", context), ("pose", pose)) if v is None]
-    if not lasers:
-        missing.append("lasers")
     if missing:
         raise FrameDecodeError(f"not a WOD Frame proto (no {', '.join(missing)})")
-    name, calibrations = _context(context)
+    name, calibrations = _checked_context(context)
+    return FrameRecord(name, timestamp, pose, calibrations, lasers, labels)
+
+
+def _checked_context(buf: memoryview) -> tuple[str, dict[str, LaserCalibration]]:
+    name, calibrations = _context(buf)
     if not calibrations:
         raise FrameDecodeError("not a WOD Frame proto (context has no laser calibrations)")
-    return FrameRecord(name, timestamp, pose, calibrations, lasers, labels)
+    return name, calibrations
 
 
 def _transform(buf: memoryview, what: str) -> np.ndarray:
@@ -205,13 +236,27 @@ def _calibration(buf: memoryview) -> LaserCalibration:
     lo = as_double(*fields[3][-1], 3) if 3 in fields else 0.0
     hi = as_double(*fields[4][-1], 4) if 4 in fields else 0.0
     extrinsic = _transform(as_bytes(*fields[5][-1], 5), f"{name} extrinsic")
+    _check_calibration(name, extrinsic, inclinations, lo, hi)
     return LaserCalibration(name, extrinsic, inclinations, lo, hi)
+
+
+def _check_calibration(name: str, extrinsic: np.ndarray, inclinations: np.ndarray | None, lo: float, hi: float) -> None:
+    """Raise ``FrameDecodeError`` for a calibration outside ``limits`` (it would corrupt every frame)."""
+    problem = limits.rigid_transform_problem(extrinsic, limits.MAX_EXTRINSIC_TRANSLATION_M)
+    if problem:
+        raise FrameDecodeError(f"{name} calibration extrinsic: {problem}")
+    for values, field_name in ((inclinations, "beam_inclinations"), (np.array([lo, hi]), "beam_inclination_min/max")):
+        problem = None if values is None else limits.inclinations_problem(values, field_name)
+        if problem:
+            raise FrameDecodeError(f"{name} calibration {problem}")
+    if not (lo < hi if inclinations is None else lo <= hi):
+        raise FrameDecodeError(f"{name} calibration beam_inclination_min {lo!r} is not below beam_inclination_max {hi!r}")
 
 
 def _laser(buf: memoryview) -> LaserReturns:
     fields = group_fields(buf)
     if 1 not in fields:
-        raise FrameDecodeError("laser without a name")
+        raise FrameDecodeError("a lasers entry has no name (Laser.name)")
     laser = LaserReturns(_laser_name(*fields[1][-1], 1))
     for number, return_index in ((2, 1), (3, 2)):
         if number not in fields:
@@ -273,12 +318,58 @@ def decode_labels(messages: list[memoryview]) -> dict[str, np.ndarray]:
     }
 
 
-def inflate_matrix(blob: bytes | memoryview, channels: int, what: str) -> np.ndarray:
-    """Inflate a zlib-compressed ``MatrixFloat`` into a float32 (H, W, channels) array."""
+_PEEK_BYTES = 64  # inflated bytes that hold a MatrixFloat's data field header (after a shape, if first)
+_PEEK_INPUT = 4096  # compressed bytes that usually yield them
+_SHAPE_BYTES = 64  # most bytes a MatrixShape field of 3 dims takes (3 x 11 + 2)
+
+
+def _declared_size(head: bytes) -> int:
+    """Most bytes a serialized MatrixFloat starting with ``head`` can take: up to its data, the data's
+    declared length, then at most a shape. Unpacked data (never written by WOD) gets the global bound."""
+    buf = memoryview(head)
+    pos = 0
+    while pos < len(buf):
+        tag, pos = read_varint(buf, pos)
+        if tag & 7 != LENGTH:
+            return limits.MAX_MATRIX_BYTES
+        size, pos = read_varint(buf, pos)
+        if tag >> 3 == 1:
+            return pos + size + _SHAPE_BYTES
+        pos += size
+    return pos + _SHAPE_BYTES
+
+
+def inflate_bounded(blob: bytes | memoryview, what: str) -> bytes:
+    """Inflate a zlib-compressed ``MatrixFloat``, never past the size its first bytes declare.
+
+    A stream that inflates to more (a zip bomb) or declares more than
+    ``limits.MAX_MATRIX_BYTES`` is refused after at most that many bytes.
+    """
     try:
-        raw = isal_zlib.decompress(blob)
+        peek = isal_zlib.decompressobj()
+        head = peek.decompress(blob[:_PEEK_INPUT], _PEEK_BYTES)
+        if len(head) < _PEEK_BYTES and not peek.eof and len(blob) > _PEEK_INPUT:
+            head = isal_zlib.decompressobj().decompress(blob, _PEEK_BYTES)
+        try:
+            limit = _declared_size(head)
+        except WireError as exc:
+            raise FrameDecodeError(f"{what} is not a MatrixFloat ({exc})") from None
+        if limit > limits.MAX_MATRIX_BYTES:
+            raise FrameDecodeError(f"{what} declares {limit} bytes, more than the {limits.MAX_MATRIX_BYTES} allowed")
+        inflater = isal_zlib.decompressobj()
+        raw = inflater.decompress(blob, limit + 1)
     except isal_zlib.error as exc:
         raise FrameDecodeError(f"corrupt zlib data in {what} ({exc})") from None
+    if len(raw) > limit:
+        raise FrameDecodeError(f"{what} inflates to more than the {limit} bytes its MatrixFloat declares")
+    if not inflater.eof:
+        raise FrameDecodeError(f"corrupt zlib data in {what} (incomplete or truncated stream)")
+    return raw
+
+
+def inflate_matrix(blob: bytes | memoryview, channels: int, what: str) -> np.ndarray:
+    """Inflate a zlib-compressed ``MatrixFloat`` into a float32 (H, W, channels) array."""
+    raw = inflate_bounded(blob, what)
     try:
         fields = group_fields(memoryview(raw))
         data = repeated_floats(fields.get(1, []), 1)

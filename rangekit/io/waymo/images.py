@@ -15,15 +15,17 @@ import numpy as np
 
 from ...conventions import CHANNEL_INDEX, CHANNELS
 from ...range_image import RangeImage
-from . import f32math, geometry
+from . import f32math, geometry, limits
 from .frame import FrameDecodeError, FrameRecord, LaserCalibration, inflate_matrix
 from .slabs import SlabPool
 
 
 def inflate_return(record: FrameRecord, name: str, ret: int) -> np.ndarray:
-    """Inflate one laser's return ``ret`` range image [H, W, 4], its rows checked against the calibration."""
+    """Inflate one laser's return ``ret`` range image [H, W, 4], its rows checked against the calibration
+    and its values against ``limits`` (finite, ranges within ``MAX_RANGE_M``)."""
     if name not in record.lasers:
-        raise FrameDecodeError(f"frame has no {name} laser (has: {', '.join(record.lasers)})")
+        has = ", ".join(record.lasers) or "no lidar data at all: a camera-only frame"
+        raise FrameDecodeError(f"frame has no {name} laser (has: {has})")
     if name not in record.calibrations:
         raise FrameDecodeError(f"context has no calibration for the {name} laser")
     laser = record.lasers[name]
@@ -36,6 +38,9 @@ def inflate_return(record: FrameRecord, name: str, ret: int) -> np.ndarray:
             f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
             f"{len(calibration.beam_inclinations)} beam inclinations"
         )
+    problem = limits.range_image_problem(image)
+    if problem:
+        raise FrameDecodeError(f"{name} return {ret} range image {problem}")
     return image
 
 
@@ -281,10 +286,9 @@ class PixelPoses:
     def __init__(self, image: np.ndarray):
         self.image = image
         self.per_column = _rows_identical(image)
-        checked = image[:1] if self.per_column else image
-        largest = max(abs(float(checked.max(initial=0.0))), abs(float(checked.min(initial=0.0))))
-        if not largest < 1e7:  # also catches NaN; legit poses: angles within pi, positions within ~1e4 km
-            raise FrameDecodeError(f"TOP range image pose holds a non-finite or absurd value ({largest})")
+        problem = limits.pixel_pose_problem(image[:1] if self.per_column else image)
+        if problem:
+            raise FrameDecodeError(f"TOP range image pose {problem}")
         self._grid = None
 
     def _rotations(self, table: np.ndarray) -> tuple[list[list[np.ndarray]], tuple]:

@@ -24,6 +24,7 @@ from .frame import (
     FrameDecodeError,
     FrameRecord,
     LaserCalibration,
+    parse_context,
     parse_frame,
 )
 from .images import check_same_shapes, inflate_checked, return_range_image, top_pixel_poses
@@ -95,7 +96,8 @@ class WaymoFrame(Frame):
         """A ``rangekit.Sample``: ``laser``'s return-1 image (return 2 as the extra layer) with box targets.
 
         Goes through ``rangekit.targets.build_sample``, the same target code as
-        KITTI, with the Waymo class map unless ``class_map`` is given.
+        KITTI, with the Waymo class map unless ``class_map`` is given. Its
+        ``InputError`` names this frame's file and record.
         """
         first = self.range_images[(laser, 1)]
         second = self.range_images.get((laser, 2))
@@ -113,7 +115,10 @@ class WaymoFrame(Frame):
             "timestamp_micros": int(self.timestamp_micros),
             "pose": self.pose.tolist(),
         }
-        return build_sample(image, self.boxes, class_map, meta)
+        try:
+            return build_sample(image, self.boxes, class_map, meta)
+        except InputError as exc:
+            raise InputError(exc.reason, exc.path or self.source or None, f"record {self.record}") from None
 
     def __repr__(self) -> str:
         images = ", ".join(f"{name}/{r}: {ri.height}x{ri.width}" for (name, r), ri in self.range_images.items())
@@ -218,6 +223,24 @@ class WaymoSegment:
             return parse_frame(self.records.read(record))
         except FrameDecodeError as exc:
             raise self._error(record, exc) from None
+
+    def context(self) -> tuple[int, str, dict[str, LaserCalibration]]:
+        """(record, context name, laser calibrations) of the segment, from its first record.
+
+        The calibrations are checked (``limits``): bad ones would corrupt
+        every frame. With ``skip_bad`` a record whose context cannot be read
+        is passed over for the next; ``InputError`` (record 0's problem) when
+        none can.
+        """
+        first_error = None
+        for record in range(len(self.records) if self.skip_bad else min(1, len(self.records))):
+            try:
+                return (record, *parse_context(self.records.read(record)))
+            except (FrameDecodeError, InputError) as exc:
+                first_error = first_error or self._error(record, exc)
+        if first_error is None:
+            raise InputError("segment holds no records", self.path)
+        raise InputError(f"no record has a usable context; {first_error.record}: {first_error.reason}", self.path)
 
     def _images(self, parsed: FrameRecord, job: Callable) -> tuple[dict[tuple[str, int], Any], Boxes]:
         """``job(parsed, laser, return, pixel_pose)`` for every image of the frame, and the frame's boxes.

@@ -65,14 +65,19 @@ class TFRecordFile:
         return self._fd
 
     def close(self) -> None:
-        if self._fd is not None and self._pid == os.getpid():
-            os.close(self._fd)
+        self._release(os.getpid, os.close)
+
+    def _release(self, getpid, close) -> None:
+        if self._fd is not None and self._pid == getpid():
+            close(self._fd)
         self._fd = None
 
-    def __del__(self) -> None:
+    def __del__(self, _getpid=os.getpid, _close=os.close) -> None:
+        # At interpreter exit module globals (``os`` here or its attributes) may already be None:
+        # use the functions bound when the class was defined.
         try:
-            self.close()
-        except OSError:  # pragma: no cover - interpreter shutdown
+            self._release(_getpid, _close)
+        except OSError:
             pass
 
     def __getstate__(self) -> dict:
