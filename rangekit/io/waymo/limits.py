@@ -31,6 +31,10 @@ MAX_POSE_TRANSLATION_M = 1e7
 """Largest |translation| component (metres) of a vehicle pose (frame pose or TOP pixel pose): beyond
 the Earth's radius. WOD's global frames put poses within tens of kilometres."""
 
+MAX_SWEEP_MOTION_M = 100.0
+"""Largest |difference| (metres, per axis) between a TOP pixel pose's position and the frame pose's:
+the vehicle moves less during one 0.1 s sweep (100 m is 3600 km/h)."""
+
 MAX_POSE_ANGLE_RAD = 2 * math.pi
 """Largest |roll|, |pitch|, |yaw| (radians) of a TOP pixel pose (WOD's lie in [-pi, pi])."""
 
@@ -74,8 +78,9 @@ def rigid_transform_problem(matrix: np.ndarray, max_translation_m: float) -> str
     if not np.isfinite(matrix).all():
         return f"holds non-finite values ({_first_bad(matrix, ~np.isfinite(matrix), 'transform')})"
     rotation = matrix[:3, :3]
-    error = float(np.abs(rotation @ rotation.T - np.eye(3)).max())
-    determinant = float(np.linalg.det(rotation))
+    with np.errstate(over="ignore", invalid="ignore"):  # huge entries: inf, which fails the test below
+        error = float(np.abs(rotation @ rotation.T - np.eye(3)).max())
+        determinant = float(np.linalg.det(rotation))
     if not error <= ROTATION_TOLERANCE or not determinant > 0:
         return f"rotation is not a rotation (|R R^T - I| = {error:.3g}, det {determinant:.3g})"
     if not np.abs(matrix[3] - (0.0, 0.0, 0.0, 1.0)).max() <= ROTATION_TOLERANCE:
@@ -111,15 +116,18 @@ def range_image_problem(image: np.ndarray) -> str | None:
     return None
 
 
-def pixel_pose_problem(table: np.ndarray) -> str | None:
-    """Problem of TOP pixel poses [..., 6] (roll, pitch, yaw radians; x, y, z metres): non-finite or absurd."""
+def pixel_pose_problem(table: np.ndarray, frame_position: np.ndarray) -> str | None:
+    """Problem of TOP pixel poses [..., 6] (roll, pitch, yaw radians; x, y, z metres, global frame):
+    non-finite or absurd angles, or positions farther than ``MAX_SWEEP_MOTION_M`` from ``frame_position``
+    (the frame pose's translation)."""
     angles, positions = table[..., :3], table[..., 3:]
     bad = ~(np.abs(angles) <= MAX_POSE_ANGLE_RAD)
     if bad.any():
         return f"holds a non-finite or absurd angle ({_first_bad(angles, bad, 'angle')} rad, limit {MAX_POSE_ANGLE_RAD:.4g})"
-    bad = ~(np.abs(positions) <= MAX_POSE_TRANSLATION_M)
+    bad = ~(np.abs(positions - frame_position) <= MAX_SWEEP_MOTION_M)
     if bad.any():
-        return f"holds a non-finite or absurd position ({_first_bad(positions, bad, 'position')} m, limit {MAX_POSE_TRANSLATION_M:g})"
+        return (f"holds a non-finite position or one far from the frame pose ({_first_bad(positions, bad, 'position')} m, "
+                f"frame pose at {np.asarray(frame_position).tolist()}, limit {MAX_SWEEP_MOTION_M:g} m)")
     return None
 
 
