@@ -155,12 +155,18 @@ def test_absurd_frame_pose(tmp_path, payloads, index, value, words):
     _expect(path, 0, *words)
 
 
-def test_absurd_pixel_pose_angle(tmp_path, payloads):
-    """A yaw of 3e4 rad passed the old |value| < 1e7 check and crashed sincos (>= 18838 rad)."""
+@pytest.mark.parametrize(
+    "channel, change, words",
+    [
+        (2, lambda column: 3e4, ("angle", "30000.0 rad")),  # passed the old |value| < 1e7 check, crashed sincos
+        (3, lambda column: column + 500.0, ("far from the frame pose", "limit 100 m")),  # a point 500 m off
+    ],
+)
+def test_absurd_pixel_pose(tmp_path, payloads, channel, change, words):
     pose = inflate_matrix(laser_range_image(payloads[1], "TOP", 2, field_number=4))
-    pose[:, 100, 2] = 3e4  # a whole column, as WOD's per-column poses are
+    pose[:, 100, channel] = change(pose[:, 100, channel])  # a whole column, as WOD's per-column poses are
     path = _segment_file(tmp_path, [payloads[0], with_range_image(payloads[1], "TOP", 2, compress_matrix(pose), 4)])
-    _expect(path, 1, "TOP range image pose", "angle", "30000.0", lasers=("TOP",))
+    _expect(path, 1, "TOP range image pose", *words, lasers=("TOP",))
 
 
 # -- range images ------------------------------------------------------------------------------

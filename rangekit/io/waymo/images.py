@@ -60,7 +60,10 @@ def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
         return None  # inflate_return says so
     if laser.pixel_pose is None:
         raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
-    poses = PixelPoses(inflate_matrix(laser.pixel_pose, 6, "TOP range image pose"), record.pose[:3, 3])
+    poses = PixelPoses(inflate_matrix(laser.pixel_pose, 6, "TOP range image pose"))
+    problem = limits.sweep_motion_problem(poses.image[:1] if poses.per_column else poses.image, record.pose[:3, 3])
+    if problem:
+        raise FrameDecodeError(f"TOP range image pose {problem}")
     if poses.per_column:
         poses.grid()
     return poses
@@ -283,11 +286,10 @@ class PixelPoses:
     Otherwise they are computed per pixel.
     """
 
-    def __init__(self, image: np.ndarray, frame_position: np.ndarray):
-        """``frame_position``: the frame pose's translation (global frame, metres), which every pixel's is near."""
+    def __init__(self, image: np.ndarray):
         self.image = image
         self.per_column = _rows_identical(image)
-        problem = limits.pixel_pose_problem(image[:1] if self.per_column else image, frame_position)
+        problem = limits.pixel_pose_problem(image[:1] if self.per_column else image)
         if problem:
             raise FrameDecodeError(f"TOP range image pose {problem}")
         self._grid = None

@@ -116,18 +116,26 @@ def range_image_problem(image: np.ndarray) -> str | None:
     return None
 
 
-def pixel_pose_problem(table: np.ndarray, frame_position: np.ndarray) -> str | None:
-    """Problem of TOP pixel poses [..., 6] (roll, pitch, yaw radians; x, y, z metres, global frame):
-    non-finite or absurd angles, or positions farther than ``MAX_SWEEP_MOTION_M`` from ``frame_position``
-    (the frame pose's translation)."""
+def pixel_pose_problem(table: np.ndarray) -> str | None:
+    """Problem of TOP pixel poses [..., 6] (roll, pitch, yaw radians; x, y, z metres, global frame): non-finite or absurd."""
     angles, positions = table[..., :3], table[..., 3:]
     bad = ~(np.abs(angles) <= MAX_POSE_ANGLE_RAD)
     if bad.any():
         return f"holds a non-finite or absurd angle ({_first_bad(angles, bad, 'angle')} rad, limit {MAX_POSE_ANGLE_RAD:.4g})"
+    bad = ~(np.abs(positions) <= MAX_POSE_TRANSLATION_M)
+    if bad.any():
+        return f"holds a non-finite or absurd position ({_first_bad(positions, bad, 'position')} m, limit {MAX_POSE_TRANSLATION_M:g})"
+    return None
+
+
+def sweep_motion_problem(table: np.ndarray, frame_position: np.ndarray) -> str | None:
+    """Problem of TOP pixel poses [..., 6] whose positions lie farther than ``MAX_SWEEP_MOTION_M`` from
+    ``frame_position`` (the frame pose's translation, metres)."""
+    positions = table[..., 3:]
     bad = ~(np.abs(positions - frame_position) <= MAX_SWEEP_MOTION_M)
     if bad.any():
-        return (f"holds a non-finite position or one far from the frame pose ({_first_bad(positions, bad, 'position')} m, "
-                f"frame pose at {np.asarray(frame_position).tolist()}, limit {MAX_SWEEP_MOTION_M:g} m)")
+        return (f"holds a position far from the frame pose's ({_first_bad(positions, bad, 'position')} m, "
+                f"frame pose at {np.asarray(frame_position).tolist()} m, limit {MAX_SWEEP_MOTION_M:g} m)")
     return None
 
 
