@@ -86,15 +86,16 @@ def _top_beams(payload: bytes) -> np.ndarray:
 # -- calibrations ---------------------------------------------------------------------------
 @pytest.mark.parametrize("lasers", [("TOP",), ("FRONT",)])
 def test_flipped_bit_in_a_beam_inclination_is_an_input_error(tmp_path, payloads, lasers):
-    """One flipped exponent bit makes beam 17 ~1.9e4 rad (it crashed sincos with a ValueError): a clear error,
-    skipped under skip_bad, even when only another laser is decoded."""
+    """One flipped exponent bit makes beam 17 -2.7e307 rad (it crashed sincos: ValueError, |angle| >= 18838 rad):
+    a clear error, skipped under skip_bad, even when only another laser is decoded."""
     beam = _top_beams(payloads[0])[17:18].tobytes()
     assert payloads[0].count(beam) == 1
     offset = payloads[0].find(beam) + 7  # the top byte of beam 17's double
     flipped = _flip_bit(payloads[0], offset, 6)
-    assert abs(np.frombuffer(flipped[offset - 7 : offset + 1], "<f8")[0]) > 1e4
+    value = float(np.frombuffer(flipped[offset - 7 : offset + 1], "<f8")[0])
+    assert value < -1e307
     path = _segment_file(tmp_path, [flipped, payloads[1]])
-    _expect(path, 0, "TOP calibration beam_inclinations[17]", "outside [-pi/2, pi/2]", lasers=lasers)
+    _expect(path, 0, f"TOP calibration beam_inclinations[17] is {value!r} rad, outside [-pi/2, pi/2]", lasers=lasers)
 
 
 def _set_extrinsic(values):

@@ -320,7 +320,7 @@ def decode_labels(messages: list[memoryview]) -> dict[str, np.ndarray]:
 
 _PEEK_BYTES = 64  # inflated bytes that hold a MatrixFloat's data field header (after a shape, if first)
 _PEEK_INPUT = 4096  # compressed bytes that usually yield them
-_SHAPE_BYTES = 64  # most bytes a MatrixShape field of 3 dims takes (3 x 11 + 2)
+_SHAPE_BYTES = 64  # room for the MatrixShape field after the data (3 dims: at most 3 x 11 + 2 bytes)
 
 
 def _declared_size(head: bytes) -> int:
