@@ -133,6 +133,18 @@ def test_a_segment_whose_calibration_is_bad_in_every_record_fails_conversion_cle
         assert info.value.path == str(path) and "TOP calibration beam_inclination_min/max[1] is nan" in str(info.value)
 
 
+def test_conversion_skips_a_first_record_whose_calibration_is_bad(tmp_path, payloads):
+    """With skip_bad the segment's calibrations come from the first record whose context reads; record 0 is skipped."""
+    bad = with_calibration(payloads[0], "TOP", _set_extrinsic(EYE * 1e30))
+    path = _segment_file(tmp_path, [bad, payloads[1]])
+    result = convert(ConvertConfig("waymo", [str(path)], width="native", skip_bad=True), tmp_path / "b", RunOptions(workers=1))
+    assert result.manifest.num_frames == 1
+    assert [s.frame_id for s in result.manifest.skipped] == [f"{path.name}:0"]
+    assert "TOP calibration extrinsic" in result.manifest.skipped[0].reason
+    top = result.manifest.sensor["segments"][0]["calibrations"]["TOP"]
+    assert top["extrinsic"][0][3] == 1.43 and top["extrinsic"][2][3] == 2.184  # record 1's (real) TOP mounting
+
+
 # -- poses ----------------------------------------------------------------------------------
 def _pose(payload: bytes) -> np.ndarray:
     pose = next(v for f, _, v in pb_fields(payload) if f == 3)

@@ -187,13 +187,14 @@ class WaymoSource:
         return out
 
     def sensor(self) -> dict[str, Any]:
-        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first frame."""
+        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first record's
+        context (checked: ``InputError`` fails the segment, see ``WaymoSegment.context``)."""
         out = []
         for s, path in enumerate(self.config.inputs):
             seg = self.segment(s)
             entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
             if len(seg.records):
-                _, context_name, calibrations = seg.context()  # checked; InputError fails the segment
+                _, context_name, calibrations = seg.context()
                 entry["context_name"] = context_name
                 entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(calibrations.items())}
             out.append(entry)

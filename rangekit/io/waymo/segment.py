@@ -228,19 +228,21 @@ class WaymoSegment:
         """(record, context name, laser calibrations) of the segment, from its first record.
 
         The calibrations are checked (``limits``): bad ones would corrupt
-        every frame. With ``skip_bad`` a record whose context cannot be read
-        is passed over for the next; ``InputError`` (record 0's problem) when
-        none can.
+        every frame. Record 0's problem is an ``InputError``; with
+        ``skip_bad`` the first record whose context reads serves instead,
+        and only a segment without one fails.
         """
+        if not len(self.records):
+            raise InputError("segment holds no records", self.path)
         first_error = None
-        for record in range(len(self.records) if self.skip_bad else min(1, len(self.records))):
+        for record in range(len(self.records) if self.skip_bad else 1):
             try:
                 return (record, *parse_context(self.records.read(record)))
             except (FrameDecodeError, InputError) as exc:
                 first_error = first_error or self._error(record, exc)
-        if first_error is None:
-            raise InputError("segment holds no records", self.path)
-        raise InputError(f"no record has a usable context; {first_error.record}: {first_error.reason}", self.path)
+                if not self.skip_bad:
+                    raise first_error from None
+        raise InputError(f"no record has a usable context (record 0: {first_error.reason})", self.path)
 
     def _images(self, parsed: FrameRecord, job: Callable) -> tuple[dict[tuple[str, int], Any], Boxes]:
         """``job(parsed, laser, return, pixel_pose)`` for every image of the frame, and the frame's boxes.
