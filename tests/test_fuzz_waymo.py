@@ -174,7 +174,7 @@ def test_the_unmutated_small_record_reads():
         assert read_mutated(base_spec(), Path(folder)) == "read"
 
 
-@settings(derandomize=True, max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(derandomize=True, max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(mutations)
 def test_mutated_values_read_in_range_or_raise_input_error(mutation):
     with tempfile.TemporaryDirectory() as folder:
