@@ -220,17 +220,18 @@ class WaymoSource:
         return None
 
     def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
-        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first frame,
-        and those first records."""
+        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first record's
+        context (checked: ``InputError`` fails the segment, see ``WaymoSegment.context``), and the records read
+        for it."""
         out, spans = [], []
         for s, path in enumerate(self.config.inputs):
             seg = self.segment(s)
             entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
             if len(seg.records):
-                record = seg.read_record(0)
-                entry["context_name"] = record.context_name
-                entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(record.calibrations.items())}
-                spans.append(self.record_span(s, 0))
+                used, context_name, calibrations = seg.context()
+                entry["context_name"] = context_name
+                entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(calibrations.items())}
+                spans += [self.record_span(s, r) for r in range(used + 1)]
             out.append(entry)
         return {"laser": self.laser, "segments": out}, spans
 
