@@ -26,7 +26,7 @@ from rangekit.shards import (
     sha256_file,
 )
 from rangekit.shards.codec import blob_header, decode_sample, encode_tensors
-from rangekit.shards.writer import TOPIC
+from rangekit.shards.writer import TOPIC, merge_specs
 
 H, W = 16, 128
 
@@ -222,14 +222,15 @@ def test_corrupt_chunk_is_a_clear_error(tmp_path, samples):
 
 def make_folder(root, samples, per_shard=2) -> Manifest:
     """Shards plus a manifest as ``rangekit convert`` lays them out."""
-    shards, frames = [], []
+    shards, frames, tensors = [], [], {}
     for s, start in enumerate(range(0, len(samples), per_shard)):
         part = samples[start : start + per_shard]
         name = f"shard-{s:05d}.mcap"
         w = write_shard(root / name, part, first=start)
         shards.append(ShardEntry(name, len(part), w.size, w.sha256, start))
         frames += [FrameEntry(p.meta["frame_id"], "synthetic", s, k, {"layer0": 1}) for k, p in enumerate(part)]
-    manifest = Manifest("0.1.0", {"dataset": "test"}, {}, ["range"], {"Car": 1}, {}, {}, shards, frames)
+        tensors = merge_specs(tensors, w.spec) if tensors else w.spec
+    manifest = Manifest("0.1.0", {"dataset": "test"}, {}, ["range"], {"Car": 1}, tensors, {}, shards, frames)
     manifest.write(root)
     return manifest
 

@@ -13,6 +13,7 @@ them back to the dense (7, H, W) tensors.
 from __future__ import annotations
 
 import json
+import math
 import struct
 
 import numpy as np
@@ -164,10 +165,20 @@ def encode_sample(sample: Sample, dtype: str = "float32") -> bytes:
     return encode_tensors(cast_for_storage(sample, dtype), sample.meta)
 
 
-def blob_header(blob: bytes | memoryview) -> dict:
-    """The JSON header of a safetensors blob (tensor dtypes, shapes, offsets, ``__metadata__``)."""
+def blob_header(blob: bytes | memoryview, where: str = "<blob>") -> dict:
+    """The JSON header of a safetensors blob (tensor dtypes, shapes, offsets, ``__metadata__``); ``InputError`` if unreadable."""
+    if len(blob) < 8:
+        raise InputError(f"not a safetensors frame blob: {len(blob)} bytes, too short for a header", where)
     (length,) = struct.unpack_from("<Q", blob, 0)
-    return json.loads(bytes(blob[8 : 8 + length]))
+    if length > len(blob) - 8:
+        raise InputError(f"not a safetensors frame blob: header of {length} bytes in a {len(blob)}-byte blob", where)
+    try:
+        header = json.loads(bytes(blob[8 : 8 + length]).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise InputError(f"not a safetensors frame blob: header is not JSON text ({exc})", where) from None
+    if not isinstance(header, dict):
+        raise InputError(f"not a safetensors frame blob: header is a JSON {type(header).__name__}, not an object", where)
+    return header
 
 
 _DTYPES = {"BOOL": "|b1", "U8": "|u1", "I8": "|i1", "U16": "<u2", "I16": "<i2", "F16": "<f2",
@@ -175,27 +186,129 @@ _DTYPES = {"BOOL": "|b1", "U8": "|u1", "I8": "|i1", "U16": "<u2", "I16": "<i2", 
 """safetensors dtype codes -> numpy dtypes (safetensors stores little-endian)."""
 
 
-def decode_sample(blob: bytes | memoryview, where: str = "<blob>") -> Sample:
-    """Parse a blob written by :func:`encode_sample` back into a :class:`Sample`.
+def _is_count(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
-    The arrays are views of ``blob`` (writable when ``blob`` is), not copies,
-    except the box targets, expanded from their foreground values.
+
+def _tensor_layout(header: dict, data_size: int, where: str) -> dict[str, tuple[np.dtype, list[int], int]]:
+    """Name -> (dtype, shape, offset in the data) for each tensor of a header, checked against the data's size.
+
+    The spans must tile the data exactly (from 0, in offset order, no gap,
+    no overlap, to its end), as safetensors requires, and each must hold
+    exactly shape-product x item-size bytes.
     """
+    layout, spans = {}, []
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        if (not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "data_offsets"}
+                or entry["dtype"] not in _DTYPES or not isinstance(entry["shape"], list)
+                or not all(_is_count(d) for d in entry["shape"]) or not isinstance(entry["data_offsets"], list)
+                or len(entry["data_offsets"]) != 2 or not all(_is_count(o) for o in entry["data_offsets"])):
+            raise InputError(f"tensor {name!r}: header entry must be {{dtype, shape: [int >= 0, ...], "
+                             f"data_offsets: [begin, end]}}, got {str(entry)[:100]}", where)
+        dtype = np.dtype(_DTYPES[entry["dtype"]])
+        begin, end = entry["data_offsets"]
+        size = math.prod(entry["shape"]) * dtype.itemsize
+        if end - begin != size:
+            raise InputError(f"tensor {name!r}: bytes {begin}..{end} do not hold {entry['dtype']} {entry['shape']} "
+                             f"({size} bytes)", where)
+        layout[name] = (dtype, entry["shape"], begin)
+        spans.append((begin, end, name))
+    position = 0
+    for begin, end, name in sorted(spans):
+        if begin != position:
+            raise InputError(f"tensor {name!r}: bytes {begin}..{end} {'overlap' if begin < position else 'leave a gap after'}"
+                             f" the tensor before (which ends at {position})", where)
+        position = end
+    if position != data_size:
+        raise InputError(f"tensors take {position} bytes, the blob holds {data_size} after its header", where)
+    return layout
+
+
+def _meta(header: dict, where: str) -> dict:
+    metadata = header.get("__metadata__", {})
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise InputError(f"__metadata__ must be an object of strings, got {str(metadata)[:80]}", where)
     try:
-        header = blob_header(blob)
-        (length,) = struct.unpack_from("<Q", blob, 0)
-        start = 8 + length
-        tensors = {}
-        for name, entry in header.items():
-            if name == "__metadata__":
-                continue
-            dtype = np.dtype(_DTYPES[entry["dtype"]])
-            begin, end = entry["data_offsets"]
-            count = (end - begin) // dtype.itemsize
-            if start + end > len(blob) or count != int(np.prod(entry["shape"], dtype=np.int64)):
-                raise ValueError(f"tensor {name!r} does not fit the blob")
-            tensors[name] = np.frombuffer(blob, dtype=dtype, count=count, offset=start + begin).reshape(entry["shape"])
-    except (ValueError, KeyError, TypeError, struct.error, json.JSONDecodeError) as exc:
-        raise InputError(f"not a safetensors frame blob: {exc}", where) from None
-    meta = json.loads(header.get("__metadata__", {}).get("meta", "{}"))
+        meta = json.loads(metadata.get("meta", "{}"))
+    except (ValueError, RecursionError) as exc:
+        raise InputError(f"frame meta is not JSON: {exc}", where) from None
+    if not isinstance(meta, dict):
+        raise InputError(f"frame meta must be a JSON object, got {type(meta).__name__}", where)
+    return meta
+
+
+def check_against_spec(tensors: dict[str, np.ndarray], spec: dict[str, dict], where: str) -> None:
+    """The frame must hold exactly the tensors of ``spec``, each of its dtype, rank and fixed axes (``None`` varies)."""
+    if tensors.keys() != spec.keys():
+        missing, extra = sorted(spec.keys() - tensors.keys()), sorted(tensors.keys() - spec.keys())
+        raise InputError(f"frame's tensors differ from the shard's tensor table: missing {missing}, unlisted {extra}", where)
+    for name, array in tensors.items():
+        want = spec[name]
+        if (array.dtype.name != want["dtype"] or array.ndim != len(want["shape"])
+                or any(w is not None and w != d for w, d in zip(want["shape"], array.shape))):
+            raise InputError(f"tensor {name!r} is {array.dtype.name} {list(array.shape)}, the tensor table says "
+                             f"{want['dtype']} {want['shape']}", where)
+
+
+def _check_image(tensors: dict[str, np.ndarray], where: str) -> None:
+    """Per-pixel tensors agree on (H, W) with ``mask``; foreground targets hold one row per box pixel."""
+    if "mask" in tensors:
+        mask = tensors["mask"]
+        if mask.ndim != 2:
+            raise InputError(f"mask has shape {list(mask.shape)}, expected (H, W)", where)
+        for name in ("range_image", "point_index", INSTANCE):
+            if name in tensors and tuple(tensors[name].shape[-2:]) != mask.shape:
+                raise InputError(f"tensor {name!r} of shape {list(tensors[name].shape)} does not match the mask's "
+                                 f"image {list(mask.shape)}", where)
+    packed = [name for name in tensors if name.startswith(FOREGROUND_PREFIX)]
+    if packed:
+        if INSTANCE not in tensors or tensors[INSTANCE].dtype.kind != "i":
+            raise InputError(f"foreground tensors {packed} need the integer {INSTANCE!r} to expand", where)
+        count = int(np.count_nonzero(tensors[INSTANCE] >= 0))
+        for name in packed:
+            if tensors[name].ndim != 2 or tensors[name].shape[0] != count:
+                raise InputError(f"tensor {name!r} has shape {list(tensors[name].shape)}, expected ({count}, C): "
+                                 f"one row per pixel with {INSTANCE} >= 0", where)
+
+
+def decode_sample(blob: bytes | memoryview, where: str = "<blob>", spec: dict[str, dict] | None = None) -> Sample:
+    """Parse a blob written by :func:`encode_sample` back into a :class:`Sample`, every header field checked.
+
+    With ``spec`` (a tensor table: name -> {dtype, shape}) the frame must
+    match it too. The arrays are views of ``blob`` (writable when ``blob``
+    is), not copies, except the box targets, expanded from their foreground
+    values. Anything malformed is an ``InputError`` naming ``where``.
+    """
+    header = blob_header(blob, where)
+    (length,) = struct.unpack_from("<Q", blob, 0)
+    start = 8 + length
+    layout = _tensor_layout(header, len(blob) - start, where)
+    meta = _meta(header, where)
+    tensors = {name: np.frombuffer(blob, dtype=dtype, count=math.prod(shape), offset=start + begin).reshape(shape)
+               for name, (dtype, shape, begin) in layout.items()}
+    if spec is not None:
+        check_against_spec(tensors, spec, where)
+    _check_image(tensors, where)
     return Sample(unpack_foreground(tensors), meta)
+
+
+def frame_bytes_bound(spec: dict[str, dict]) -> int:
+    """Most bytes a blob of a frame of ``spec`` may take: the basis of the reader's refusal of absurd chunk sizes.
+
+    Fixed-shape tensors take their exact size; the varying lists (boxes,
+    extra-layer points, box pixels) are allowed up to
+    :data:`VARYING_BYTES_FACTOR` times that in all, plus
+    :data:`HEADER_ALLOWANCE` for the JSON header and a margin.
+    """
+    fixed = sum(math.prod(entry["shape"]) * np.dtype(entry["dtype"]).itemsize
+                for entry in spec.values() if None not in entry["shape"])
+    return (1 + VARYING_BYTES_FACTOR) * fixed + HEADER_ALLOWANCE
+
+
+VARYING_BYTES_FACTOR = 16
+"""Varying-length tensors may take up to this many times the fixed-shape tensors' bytes (a KITTI frame: 48 B per
+pixel fixed; a list row of an extra-layer point 48 B, of a box pixel 56 B: 16x allows > 5 of each per pixel)."""
+HEADER_ALLOWANCE = 64 << 20
+"""Bytes allowed for the safetensors header (meta JSON included) and for frames whose tensors all vary."""

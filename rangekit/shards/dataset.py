@@ -16,11 +16,46 @@ import numpy as np
 
 from ..errors import InputError
 from ..sample import Sample
-from .manifest import Manifest
+from .manifest import MANIFEST_NAME, Manifest
 from .reader import ShardReader
+from .writer import sha256_file
 
 Augment = Callable[..., Sample]
 """An augmentation policy: ``policy(sample, index=k) -> Sample``, drawing from (its seed, k) alone."""
+
+
+def _open_shard(folder: Path, manifest: Manifest, s: int, start: int, verify: bool) -> ShardReader:
+    """A reader of shard ``s`` (frames ``start ...`` of the manifest), once its file, frames and tensor table agree with the manifest (and its sha256, with ``verify``)."""
+    where = folder / MANIFEST_NAME
+    entry = manifest.shards[s]
+    path = manifest.shard_file(folder, s, where)
+    if verify and sha256_file(path) != entry.sha256:
+        raise InputError("sha256 does not match the manifest's: the shard is corrupt or was replaced", path)
+    reader = ShardReader(path)
+    if len(reader) != entry.frames:
+        raise InputError(f"shard holds {len(reader)} frames, the manifest says {entry.frames}", path)
+    frames = manifest.frames[start : start + entry.frames]
+    if reader.frame_indices[0] != entry.first_frame:
+        raise InputError(f"shard starts at input frame {reader.frame_indices[0]}, the manifest says {entry.first_frame}", path)
+    for k, frame in enumerate(frames):
+        if reader.frame_ids[k] != frame.frame_id:
+            raise InputError(f"frame {k} is {reader.frame_ids[k]!r}, the manifest lists {frame.frame_id!r}",
+                             path, reader.frame_ids[k])
+    _check_table(reader.tensors, manifest.tensors, path)
+    return reader
+
+
+def _check_table(shard: dict[str, dict], table: dict[str, dict], path: Path) -> None:
+    """A shard's tensor table must name the manifest's tensors, with their dtypes, ranks and fixed axes."""
+    if shard.keys() != table.keys():
+        raise InputError(f"shard's tensors differ from the manifest's: missing {sorted(table.keys() - shard.keys())}, "
+                         f"unlisted {sorted(shard.keys() - table.keys())}", path)
+    for name, want in table.items():
+        got = shard[name]
+        if (got["dtype"] != want["dtype"] or len(got["shape"]) != len(want["shape"])
+                or any(w is not None and w != g for w, g in zip(want["shape"], got["shape"]))):
+            raise InputError(f"shard's tensor {name!r} is {got['dtype']} {got['shape']}, the manifest says "
+                             f"{want['dtype']} {want['shape']}", path)
 
 
 def _as_item(sample: Sample, index: int) -> dict[str, Any]:
@@ -41,13 +76,13 @@ class ShardDataset:
     ..., "meta": dict}``; the arrays are writable and not shared.
     """
 
-    def __init__(self, root: str | Path, augment: Augment | Sequence[Augment] | None = None, seed: int = 0):
+    def __init__(self, root: str | Path, augment: Augment | Sequence[Augment] | None = None, seed: int = 0,
+                 verify: bool = False):
         self.root = Path(root)
         self.manifest = Manifest.load(self.root)
-        self.readers = [ShardReader(self.root / entry.file) for entry in self.manifest.shards]
-        for entry, reader in zip(self.manifest.shards, self.readers):
-            if len(reader) != entry.frames:
-                raise InputError(f"shard holds {len(reader)} frames, the manifest says {entry.frames}", reader.path)
+        folder = self.root.parent if self.root.is_file() else self.root
+        starts = np.cumsum([0] + [e.frames for e in self.manifest.shards])
+        self.readers = [_open_shard(folder, self.manifest, s, int(starts[s]), verify) for s in range(len(self.manifest.shards))]
         self._locations = [(f.shard, f.position) for f in self.manifest.frames]
         self.augment: list[Augment] = [] if augment is None else [augment] if callable(augment) else list(augment)
         self.seed = seed

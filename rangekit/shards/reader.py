@@ -9,63 +9,91 @@ from __future__ import annotations
 
 import json
 import os
-import struct
+import stat
 from pathlib import Path
 
 import numpy as np
 import zstandard
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 
 from ..errors import InputError
 from ..sample import Sample
-from .codec import decode_sample
+from .codec import decode_sample, frame_bytes_bound
+from .manifest import check_tensor_spec
+from .mcapread import ALIGN, inflate_chunk, message_payload, pread_exactly, read_layout
 from .writer import SHARD_METADATA, TOPIC
-
-_MESSAGE_OPCODE = 0x05
-_CHUNK_FIXED = 8 + 8 + 8 + 4  # start, end, uncompressed size, crc
-_PAYLOAD_IN_CHUNK = 1 + 8 + 2 + 4 + 8 + 8  # message opcode, length, channel, sequence, log and publish time
-_ALIGN = 64
 
 
 def _aligned_copy(data: memoryview) -> np.ndarray:
     """A copy of ``data`` in a fresh 64-byte aligned buffer."""
-    buffer = np.empty(len(data) + _ALIGN, dtype=np.uint8)
-    start = -buffer.ctypes.data % _ALIGN
+    buffer = np.empty(len(data) + ALIGN, dtype=np.uint8)
+    start = -buffer.ctypes.data % ALIGN
     out = buffer[start : start + len(data)]
     out[:] = np.frombuffer(data, np.uint8)
     return out
 
 
+def _open_regular(path: Path) -> int:
+    """A read-only descriptor of ``path``, which must be a regular file (never blocks on a FIFO)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except FileNotFoundError:
+        raise InputError("shard file not found", path) from None
+    except OSError as exc:
+        raise InputError(f"cannot open shard file: {exc.strerror}", path) from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise InputError("not a regular file", path)
+    return fd
+
+
+def _json_field(metadata: dict[str, str], key: str, path) -> object:
+    try:
+        return json.loads(metadata[key])
+    except KeyError:
+        raise InputError(f"shard metadata {SHARD_METADATA!r} has no {key!r}", path) from None
+    except (ValueError, RecursionError) as exc:
+        raise InputError(f"shard metadata {key!r} is not JSON: {exc}", path) from None
+
+
 class ShardReader:
-    """The frames of one shard file, in the order they were written."""
+    """The frames of one shard file, in the order they were written.
+
+    Opening checks the file's MCAP structure and summary CRC and reads its
+    frame ids, frame indices and tensor table (:mod:`.mcapread`); each read
+    checks its chunk (record fields, size bound, zstd checksum or CRC) and
+    its safetensors header against the tensor table (:func:`.codec.decode_sample`).
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        if not self.path.is_file():
-            raise InputError("shard file not found", self.path)
+        fd = _open_regular(self.path)
         try:
-            with open(self.path, "rb") as f:
-                reader = make_reader(f)
-                summary = reader.get_summary()
-                metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-        except (McapError, OSError, ValueError, EOFError) as exc:
-            raise InputError(f"not a readable MCAP shard: {exc}", self.path) from None
-        if summary is None:
-            raise InputError("MCAP file has no summary (not finished, or not a rangekit shard)", self.path)
-        channels = [c for c in summary.channels.values() if c.topic == TOPIC]
-        if len(channels) != 1:
-            raise InputError(f"expected one {TOPIC} channel, found {len(channels)}", self.path)
-        self.channel_metadata: dict[str, str] = dict(channels[0].metadata)
-        self.tensors: dict[str, dict] = json.loads(self.channel_metadata.get("tensors", "{}"))
-        shard_meta = metadata.get(SHARD_METADATA, {})
-        self.tensors = json.loads(shard_meta.get("tensors", "{}")) or self.tensors
-        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
-        self._chunks = [(c.chunk_start_offset, c.chunk_length) for c in chunks]
-        self.frame_indices: list[int] = [c.message_start_time for c in chunks]
-        self.frame_ids: list[str] = json.loads(shard_meta.get("frame_ids", "null")) or [str(i) for i in self.frame_indices]
+            layout = read_layout(fd, self.path, TOPIC, SHARD_METADATA)
+        finally:
+            os.close(fd)
+        self.file_size = layout.file_size
+        self.channel_id = layout.channel.id
+        self.channel_metadata: dict[str, str] = dict(layout.channel.metadata)
+        if SHARD_METADATA not in layout.metadata:
+            raise InputError(f"shard has no {SHARD_METADATA!r} metadata (frame ids, tensor table)", self.path)
+        shard_meta = layout.metadata[SHARD_METADATA]
+        self.tensors: dict[str, dict] = check_tensor_spec(_json_field(shard_meta, "tensors", self.path), self.path)
+        self._index = layout.chunks
+        self._chunks = [(c.chunk_start_offset, c.chunk_length) for c in self._index]
+        self.frame_indices: list[int] = [c.message_start_time for c in self._index]
+        self.frame_ids: list[str] = _json_field(shard_meta, "frame_ids", self.path)
+        if not isinstance(self.frame_ids, list) or not all(isinstance(i, str) for i in self.frame_ids):
+            raise InputError("shard metadata 'frame_ids' must be a list of strings", self.path)
         if len(self.frame_ids) != len(self._chunks):
             raise InputError(f"{len(self._chunks)} chunks but {len(self.frame_ids)} frame ids", self.path)
+        if _json_field(shard_meta, "frame_indices", self.path) != self.frame_indices:
+            raise InputError(f"shard metadata 'frame_indices' disagree with the chunk index {self.frame_indices[:5]}...",
+                             self.path)
+        self._max_chunk = frame_bytes_bound(self.tensors)
+        for k, chunk in enumerate(self._index):
+            if chunk.uncompressed_size > self._max_chunk:
+                raise InputError(f"chunk of frame {k} claims {chunk.uncompressed_size} bytes uncompressed, more than "
+                                 f"a frame of this tensor table can take ({self._max_chunk})", self.path, self.frame_ids[k])
         self._fd: int | None = None
         self._pid = -1
         self._zstd = zstandard.ZstdDecompressor()
@@ -75,62 +103,35 @@ class ShardReader:
 
     def _descriptor(self) -> int:
         if self._pid != os.getpid():
-            self._fd = os.open(self.path, os.O_RDONLY)
+            self._fd = _open_regular(self.path)
             self._pid = os.getpid()
         return self._fd
 
-    def read_blob(self, k: int) -> memoryview:
-        """The raw safetensors payload of frame ``k`` of this shard (a view of a fresh, writable buffer)."""
+    def _frame(self, k: int) -> int:
+        """``k`` as a frame position, which must be in range (no negative positions)."""
         if not 0 <= k < len(self._chunks):
             raise IndexError(f"frame {k} out of range for shard {self.path} with {len(self._chunks)} frames")
-        offset, length = self._chunks[k]
-        record = os.pread(self._descriptor(), length, offset)
-        if len(record) != length:
-            raise InputError(f"truncated chunk for frame {k}", self.path, self.frame_ids[k])
-        pos = 1 + 8  # opcode, record length
-        (uncompressed_size,) = struct.unpack_from("<Q", record, pos + 16)
-        pos += _CHUNK_FIXED
-        (name_len,) = struct.unpack_from("<I", record, pos)
-        compression = record[pos + 4 : pos + 4 + name_len].decode()
-        pos += 4 + name_len
-        (data_len,) = struct.unpack_from("<Q", record, pos)
-        pos += 8
-        compressed = memoryview(record)[pos : pos + data_len]
-        if compression == "zstd":
-            # Decompress straight into one numpy buffer placed so that the payload of a chunk that
-            # holds just the message starts 64-byte aligned: the arrays become aligned views of it.
-            buffer = np.empty(uncompressed_size + _ALIGN, dtype=np.uint8)
-            start = -(buffer.ctypes.data + _PAYLOAD_IN_CHUNK) % _ALIGN
-            data = buffer[start : start + uncompressed_size]
-            try:
-                with self._zstd.stream_reader(compressed) as stream:
-                    got = stream.readinto(data)
-            except zstandard.ZstdError as exc:
-                raise InputError(f"corrupt chunk of frame {k}: {exc}", self.path, self.frame_ids[k]) from None
-            if got != uncompressed_size:
-                raise InputError(f"chunk of frame {k} inflates to {got} bytes, expected {uncompressed_size}",
-                                 self.path, self.frame_ids[k])
-            data = memoryview(data)
-        elif not compression:
-            data = memoryview(bytearray(compressed))
-        else:
-            raise InputError(f"unsupported chunk compression {compression!r}", self.path, self.frame_ids[k])
-        pos = 0
-        while pos < len(data):
-            opcode = data[pos]
-            (rec_len,) = struct.unpack_from("<Q", data, pos + 1)
-            body = pos + 9
-            if opcode == _MESSAGE_OPCODE:
-                # channel id u16, sequence u32, log time u64, publish time u64, then the payload
-                payload = data[body + 22 : body + rec_len]
-                if np.frombuffer(payload, np.uint8).ctypes.data % _ALIGN:
-                    payload = memoryview(_aligned_copy(payload))
-                return payload
-            pos = body + rec_len
-        raise InputError(f"chunk of frame {k} holds no message", self.path, self.frame_ids[k])
+        return k
+
+    def read_blob(self, k: int) -> memoryview:
+        """The raw safetensors payload of frame ``k`` of this shard (a view of a fresh, writable buffer)."""
+        chunk = self._index[self._frame(k)]
+        frame = self.frame_ids[k]
+        record = pread_exactly(self._descriptor(), chunk.chunk_length, chunk.chunk_start_offset, self.path, frame)
+        data = inflate_chunk(record, chunk, self._zstd, self.path, frame, k)
+        payload = message_payload(data, self.channel_id, chunk.message_start_time, self.path, frame)
+        if np.frombuffer(payload, np.uint8).ctypes.data % ALIGN:
+            payload = memoryview(_aligned_copy(payload))
+        return payload
 
     def __getitem__(self, k: int) -> Sample:
-        return decode_sample(self.read_blob(k), f"{self.path} [{self.frame_ids[k]}]")
+        frame = self.frame_ids[self._frame(k)]
+        where = f"{self.path} [{frame}]"
+        sample = decode_sample(self.read_blob(k), where, self.tensors)
+        if str(sample.meta.get("frame_id", self.frame_indices[k])) != frame:
+            raise InputError(f"frame's meta names frame {sample.meta.get('frame_id')!r}, the shard lists {frame!r}",
+                             self.path, frame)
+        return sample
 
     def __iter__(self):
         for k in range(len(self)):
