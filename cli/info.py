@@ -6,7 +6,8 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from rangekit.shards import Manifest, sha256_file
+from rangekit.errors import InputError
+from rangekit.shards import MANIFEST_NAME, Manifest, sha256_file
 
 from .common import console, err_console, reports_errors
 
@@ -14,7 +15,7 @@ from .common import console, err_console, reports_errors
 @reports_errors
 def info(
     shards: Path = typer.Argument(..., help="A shard folder written by rangekit convert."),
-    verify: bool = typer.Option(False, "--verify", help="Also check every shard's sha256 against the manifest."),
+    verify: bool = typer.Option(False, "--verify", help="Also check every shard's size and sha256 against the manifest (reads every shard)."),
 ) -> None:
     """Print frames, shards, channels, tensors, class counts and kept / extra / dropped points."""
     m = Manifest.load(shards)
@@ -52,10 +53,21 @@ def info(
         tensors.add_row(name, spec["dtype"], "(" + ", ".join("N" if d is None else str(d) for d in spec["shape"]) + ")")
     console.print(tensors)
 
-    if verify:
-        bad = [s.file for s in m.shards if sha256_file(Path(shards) / s.file) != s.sha256]
-        for name in bad:
-            err_console.print(f"[bold red]checksum mismatch[/]: {name}")
-        if bad:
-            raise typer.Exit(1)
-        console.print(f"all {len(m.shards)} shard checksums match")
+    if not verify:
+        console.print("shard files not verified: pass --verify to check every shard's size and sha256 against the manifest")
+        return
+    folder = shards.parent if shards.is_file() else shards
+    problems = []
+    for s, entry in enumerate(m.shards):
+        try:
+            path = m.shard_file(folder, s, folder / MANIFEST_NAME)
+        except InputError as exc:
+            problems.append(str(exc))
+            continue
+        if sha256_file(path) != entry.sha256:
+            problems.append(f"{path}: checksum mismatch (sha256 differs from the manifest's)")
+    for problem in problems:
+        err_console.print(f"[bold red]bad shard[/]: {problem}", markup=True, highlight=False)
+    if problems:
+        raise typer.Exit(1)
+    console.print(f"all {len(m.shards)} shard checksums match")

@@ -17,6 +17,7 @@ from .io import waymo
 # ``from rangekit.kitti import KittiDataset`` (the same module objects as rangekit.io.*).
 sys.modules[f"{__name__}.kitti"] = kitti
 sys.modules[f"{__name__}.waymo"] = waymo
+del sys  # used only here: not one of the package's names
 from .range_image import RangeImage
 from .sensor import LaserIntrinsics
 from .calibration import HoughConfig, estimate_intrinsics

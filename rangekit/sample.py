@@ -22,11 +22,25 @@ class Sample:
     tensors: dict[str, np.ndarray]
     meta: dict[str, Any] = field(default_factory=dict)
 
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.tensors[name]
+    def __getitem__(self, name: str) -> np.ndarray | dict[str, Any]:
+        """Tensor ``name``, or ``meta`` for ``"meta"``: the same keys as a ``ShardDataset`` item."""
+        return self.meta if name == "meta" else self.tensors[name]
 
     def __contains__(self, name: str) -> bool:
-        return name in self.tensors
+        return name == "meta" or name in self.tensors
+
+    def keys(self) -> list[str]:
+        """The tensor names, then ``"meta"`` (as in a ``ShardDataset`` item)."""
+        return [*self.tensors, "meta"]
+
+    def values(self) -> list[np.ndarray | dict[str, Any]]:
+        return [self[name] for name in self.keys()]
+
+    def items(self) -> list[tuple[str, np.ndarray | dict[str, Any]]]:
+        return [(name, self[name]) for name in self.keys()]
+
+    def __iter__(self):
+        return iter(self.keys())
 
     def copy(self) -> "Sample":
         """A deep copy: arrays copied, metadata copied through JSON."""

@@ -7,6 +7,8 @@ PyTorch's ``DataLoader`` without rangekit importing torch.
 """
 from __future__ import annotations
 
+import functools
+import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -117,8 +119,14 @@ class ShardDataset:
         return self._finish(self.sample(index), index)
 
     def stream(self, shuffle: bool = False, rank: int | None = None, world_size: int | None = None) -> "ShardStream":
-        """An iterable over the frames, shard by shard, split across workers and ranks."""
-        return ShardStream(self, shuffle, rank, world_size)
+        """An iterable over the frames, shard by shard, split across workers and ranks.
+
+        Where torch is installed it is also a ``torch.utils.data.IterableDataset``
+        (torch is imported by this call, never by ``import rangekit``), so
+        ``DataLoader(ds.stream(shuffle=True), ...)`` works as it reads.
+        """
+        stream_class = _torch_stream_class() if _torch_installed() else ShardStream
+        return stream_class(self, shuffle, rank, world_size)
 
     def __repr__(self) -> str:
         return f"ShardDataset({str(self.root)!r}, {len(self)} frames in {len(self.readers)} shards)"
@@ -189,17 +197,33 @@ class ShardStream:
     def __len__(self) -> int:
         return len(self.indices())
 
-    def as_torch(self):
-        """This stream as a ``torch.utils.data.IterableDataset`` (imports torch here, not earlier)."""
-        from torch.utils.data import IterableDataset
+    def as_torch(self) -> "ShardStream":
+        """This stream as a ``torch.utils.data.IterableDataset`` (``stream()`` already gives one where torch is installed)."""
+        return _torch_stream_class()(self.dataset, self.shuffle, self.rank, self.world_size)
 
-        stream = self
 
-        class _TorchShardStream(IterableDataset):
-            def __iter__(self):
-                return iter(stream)
+@functools.cache
+def _torch_installed() -> bool:
+    return importlib.util.find_spec("torch") is not None
 
-        return _TorchShardStream()
+
+@functools.cache
+def _torch_stream_class() -> type:
+    """``TorchShardStream``: a :class:`ShardStream` that is a torch ``IterableDataset`` (imports torch)."""
+    from torch.utils.data import IterableDataset
+
+    class TorchShardStream(ShardStream, IterableDataset):
+        """A :class:`ShardStream` that torch's ``DataLoader`` takes as an iterable-style dataset."""
+
+    TorchShardStream.__qualname__ = TorchShardStream.__name__  # found by pickle through the module __getattr__
+    return TorchShardStream
+
+
+def __getattr__(name: str):
+    """``TorchShardStream`` made on first use, so that pickle (spawned DataLoader workers) finds it by name."""
+    if name == "TorchShardStream":
+        return _torch_stream_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
