@@ -202,7 +202,7 @@ def _tensor_layout(header: dict, data_size: int, where: str) -> dict[str, tuple[
         if name == "__metadata__":
             continue
         if (not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "data_offsets"}
-                or entry["dtype"] not in _DTYPES or not isinstance(entry["shape"], list)
+                or not isinstance(entry["dtype"], str) or entry["dtype"] not in _DTYPES or not isinstance(entry["shape"], list)
                 or not all(_is_count(d) for d in entry["shape"]) or not isinstance(entry["data_offsets"], list)
                 or len(entry["data_offsets"]) != 2 or not all(_is_count(o) for o in entry["data_offsets"])):
             raise InputError(f"tensor {name!r}: header entry must be {{dtype, shape: [int >= 0, ...], "
@@ -227,11 +227,12 @@ def _tensor_layout(header: dict, data_size: int, where: str) -> dict[str, tuple[
 
 
 def _meta(header: dict, where: str) -> dict:
-    metadata = header.get("__metadata__", {})
-    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
-        raise InputError(f"__metadata__ must be an object of strings, got {str(metadata)[:80]}", where)
+    metadata = header.get("__metadata__")
+    if not isinstance(metadata, dict) or not isinstance(metadata.get("meta"), str):
+        raise InputError(f"__metadata__ must be an object whose 'meta' is the frame's JSON text, got {str(metadata)[:80]}",
+                         where)
     try:
-        meta = json.loads(metadata.get("meta", "{}"))
+        meta = json.loads(metadata["meta"])
     except (ValueError, RecursionError) as exc:
         raise InputError(f"frame meta is not JSON: {exc}", where) from None
     if not isinstance(meta, dict):
