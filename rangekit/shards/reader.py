@@ -1,9 +1,11 @@
 """Random access to the frames of one shard through its MCAP chunk index.
 
-A shard keeps one frame per zstd chunk, so frame ``k`` is one ``pread`` of
-its chunk (offset from the summary's chunk index) and one decompression into
-a fresh buffer whose slices become the frame's arrays (no further copy). Reads use ``os.pread`` on a per-process descriptor, so a
-reader is safe to share with forked DataLoader workers and to pickle.
+A shard keeps one frame per chunk (zstd, lz4 or uncompressed), so frame ``k``
+is one ``pread`` of its chunk (offset from the summary's chunk index) and one
+decompression into a fresh buffer whose slices become the frame's arrays (no
+further copy). Reads use ``os.pread`` on a per-process descriptor, so a
+reader is safe to share with forked DataLoader workers and to pickle. What
+is checked on opening and on each read: ``docs/format.md``.
 """
 from __future__ import annotations
 
