@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 import struct
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -187,10 +188,12 @@ def test_plain_file_inside(tmp_path):
 # --- safetensors headers
 
 
-def raw_shard(path: Path, blobs: list[bytes], spec: dict, frame_ids: list[str]) -> Path:
-    """A shard whose messages are ``blobs`` as given (written with the mcap package's own writer)."""
+def raw_shard(path: Path, blobs: list[bytes], spec: dict, frame_ids: list[str],
+              compression: CompressionType = CompressionType.ZSTD) -> Path:
+    """A shard whose messages are ``blobs`` as given, written with the mcap package's own writer
+    (chunk CRCs on, one message per chunk)."""
     with open(path, "wb") as f:
-        writer = Writer(f, chunk_size=1, compression=CompressionType.ZSTD)
+        writer = Writer(f, chunk_size=1, compression=compression)
         writer.start("rangekit", "test")
         schema = writer.register_schema("rangekit.Frame", "rangekit-tensors+json", b"{}")
         channel = writer.register_channel(TOPIC, "safetensors", schema, {"tensors": json.dumps(spec)})
@@ -362,17 +365,7 @@ def test_lz4_and_uncompressed_chunks_read_back_and_their_crc_is_checked(tmp_path
     write_shard(tmp_path / "s.mcap", samples)
     reader = ShardReader(tmp_path / "s.mcap")
     blobs = [bytes(reader.read_blob(k)) for k in range(len(reader))]
-    path = tmp_path / "other.mcap"
-    with open(path, "wb") as f:  # the mcap package's writer: chunk CRCs on, one message per chunk
-        writer = Writer(f, chunk_size=1, compression=compression)
-        writer.start("rangekit", "test")
-        channel = writer.register_channel(TOPIC, "safetensors", writer.register_schema("s", "e", b"{}"), {})
-        for k, blob in enumerate(blobs):
-            writer.add_message(channel, log_time=k, data=blob, publish_time=k, sequence=k)
-        writer.add_metadata(SHARD_METADATA, {"frame_ids": json.dumps(reader.frame_ids),
-                                             "frame_indices": json.dumps(reader.frame_indices),
-                                             "tensors": json.dumps(reader.tensors)})
-        writer.finish()
+    path = raw_shard(tmp_path / "other.mcap", blobs, reader.tensors, reader.frame_ids, compression)
     other = ShardReader(path)
     for k, sample in enumerate(samples):
         assert_same(other[k], sample)
@@ -464,3 +457,13 @@ def test_sample_is_mapping_like_as_dataset_items(folder):
 
 def test_package_names_hide_sys():
     assert "sys" not in dir(rangekit)
+
+
+def test_lz4_chunk_without_the_lz4_package_says_what_to_install(tmp_path, samples, monkeypatch):
+    pytest.importorskip("lz4.frame")
+    write_shard(tmp_path / "s.mcap", samples[:1])
+    reader = ShardReader(tmp_path / "s.mcap")
+    raw_shard(tmp_path / "l.mcap", [bytes(reader.read_blob(0))], reader.tensors, reader.frame_ids, CompressionType.LZ4)
+    monkeypatch.setitem(sys.modules, "lz4.frame", None)  # as if lz4 were not installed
+    with pytest.raises(InputError, match=r"l.mcap \[000000\]: .*lz4-compressed; install the lz4 package"):
+        ShardReader(tmp_path / "l.mcap")[0]
