@@ -295,6 +295,14 @@ def decode_sample(blob: bytes | memoryview, where: str = "<blob>", spec: dict[st
     return Sample(unpack_foreground(tensors), meta)
 
 
+VARYING_BYTES_FACTOR = 16
+"""Varying-length tensors may take up to this many times the fixed-shape tensors' bytes. A float32 KITTI frame
+holds 48 B per pixel in fixed-shape tensors; a box pixel's two foreground rows take 56 B and an extra-layer point
+48 B, so 16x leaves room for every pixel in a box and ~14 extra-layer points per pixel."""
+HEADER_ALLOWANCE = 64 << 20
+"""Bytes allowed for the safetensors header (meta JSON included) and for frames whose tensors all vary."""
+
+
 def frame_bytes_bound(spec: dict[str, dict]) -> int:
     """Most bytes a blob of a frame of ``spec`` may take: the basis of the reader's refusal of absurd chunk sizes.
 
@@ -307,9 +315,3 @@ def frame_bytes_bound(spec: dict[str, dict]) -> int:
                 for entry in spec.values() if None not in entry["shape"])
     return (1 + VARYING_BYTES_FACTOR) * fixed + HEADER_ALLOWANCE
 
-
-VARYING_BYTES_FACTOR = 16
-"""Varying-length tensors may take up to this many times the fixed-shape tensors' bytes (a KITTI frame: 48 B per
-pixel fixed; a list row of an extra-layer point 48 B, of a box pixel 56 B: 16x allows > 5 of each per pixel)."""
-HEADER_ALLOWANCE = 64 << 20
-"""Bytes allowed for the safetensors header (meta JSON included) and for frames whose tensors all vary."""

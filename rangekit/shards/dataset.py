@@ -3,7 +3,8 @@
 ``ds[i]`` reads frame ``i`` (manifest order) by random access and returns a
 dict of numpy arrays plus ``"meta"``; ``ds.stream()`` iterates shard by
 shard, split across DataLoader workers and distributed ranks. Both work with
-PyTorch's ``DataLoader`` without rangekit importing torch.
+PyTorch's ``DataLoader``; ``import rangekit`` never imports torch (``stream()``
+does, where it is installed, to make the stream a torch ``IterableDataset``).
 """
 from __future__ import annotations
 
@@ -27,7 +28,11 @@ Augment = Callable[..., Sample]
 
 
 def _open_shard(folder: Path, manifest: Manifest, s: int, start: int, verify: bool) -> ShardReader:
-    """A reader of shard ``s`` (frames ``start ...`` of the manifest), once its file, frames and tensor table agree with the manifest (and its sha256, with ``verify``)."""
+    """A reader of shard ``s`` (frames ``start ...`` of the manifest).
+
+    Its file, frame count, frame ids, first frame and tensor table must agree
+    with the manifest, and with ``verify`` its sha256 too.
+    """
     where = folder / MANIFEST_NAME
     entry = manifest.shards[s]
     path = manifest.shard_file(folder, s, where)
@@ -84,7 +89,8 @@ class ShardDataset:
         self.manifest = Manifest.load(self.root)
         folder = self.root.parent if self.root.is_file() else self.root
         starts = np.cumsum([0] + [e.frames for e in self.manifest.shards])
-        self.readers = [_open_shard(folder, self.manifest, s, int(starts[s]), verify) for s in range(len(self.manifest.shards))]
+        self.readers = [_open_shard(folder, self.manifest, s, int(starts[s]), verify)
+                        for s in range(len(self.manifest.shards))]
         self._locations = [(f.shard, f.position) for f in self.manifest.frames]
         self.augment: list[Augment] = [] if augment is None else [augment] if callable(augment) else list(augment)
         self.seed = seed
