@@ -93,6 +93,7 @@ def _run(config: ConvertConfig, out: Path, options: RunOptions) -> None:
         state = {"converted": 0, "started": time.perf_counter()}
 
         def on_stage(text: str) -> None:
+            progress.console.print(f"{plain(text)} ...")
             progress.update(bar, description=plain(text))
 
         def on_plan(frames: int) -> None:

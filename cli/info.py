@@ -7,6 +7,7 @@ import typer
 from rich.table import Table
 
 from rangekit.errors import InputError
+from rangekit.fingerprints import changed_inputs
 from rangekit.shards import MANIFEST_NAME, Manifest, sha256_file
 
 from .common import console, err_console, plain, reports_errors
@@ -15,7 +16,8 @@ from .common import console, err_console, plain, reports_errors
 @reports_errors
 def info(
     shards: Path = typer.Argument(..., help="A shard folder written by rangekit convert."),
-    verify: bool = typer.Option(False, "--verify", help="Also check every shard's size and sha256 against the manifest (reads every shard)."),
+    verify: bool = typer.Option(False, "--verify", help="Also check every shard's sha256 against the manifest, and every "
+                                "input's bytes against the fingerprints it was converted from (reads them all)."),
 ) -> None:
     """Print frames, shards, channels, tensors, class counts and kept / extra / dropped points."""
     m = Manifest.load(shards)
@@ -54,7 +56,8 @@ def info(
     console.print(tensors)
 
     if not verify:
-        console.print("shard files not verified: pass --verify to check every shard's size and sha256 against the manifest")
+        console.print("shard files and inputs not verified: pass --verify to check every shard's sha256 against the "
+                      "manifest and every input against its fingerprint")
         return
     folder = shards.parent if shards.is_file() else shards
     problems = []
@@ -67,7 +70,11 @@ def info(
         if sha256_file(path) != entry.sha256:
             problems.append(f"{path}: checksum mismatch (sha256 differs from the manifest's)")
     for problem in problems:
-        err_console.print(f"[bold red]bad shard[/]: {problem}", markup=True, highlight=False)
-    if problems:
+        err_console.print(f"[bold red]bad shard[/]: {plain(problem)}", markup=True, highlight=False)
+    changed = changed_inputs(m)
+    for problem in changed:
+        err_console.print(f"[bold red]changed input[/]: {plain(problem)}", markup=True, highlight=False)
+    if problems or changed:
         raise typer.Exit(1)
-    console.print(f"all {len(m.shards)} shard checksums match")
+    inputs = sum(len(f.inputs) for f in m.frames) + len(m.source.get("sensor_inputs", []))
+    console.print(f"all {len(m.shards)} shard checksums match; all {inputs} inputs hold the bytes they were converted from")

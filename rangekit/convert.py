@@ -36,6 +36,7 @@ from .quality import GateFailure, QualityError, QualityGates, check_estimate, ch
 from .sensor import LaserIntrinsics
 from .shards.codec import STORE_DTYPES
 from .shards.engines import frame_done, run_local, run_ray
+from .shards.files import plain_file_inside
 from .shards.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
 from .shards.mcapio import COMPRESSIONS
 from .shards.sources import class_map, open_source, read_sample
@@ -309,11 +310,7 @@ def run_task(task: ShardTask) -> dict:
 
 def _reusable(task: ShardTask, out: Path, source) -> dict | None:
     """The stored record of ``task`` when it matches the task, its inputs and the shard's bytes, else None."""
-    path = out / STATE_DIR / f"shard-{task.shard:05d}.json"
-    try:
-        record = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return None
+    record = _load_json(out / STATE_DIR / f"shard-{task.shard:05d}.json")
     if not isinstance(record, dict) or record.get("fingerprint") != task.fingerprint:
         return None
     if not _inputs_unchanged(record, source, task):
@@ -322,8 +319,11 @@ def _reusable(task: ShardTask, out: Path, source) -> dict | None:
         return record
     if record["file"] != task.file:  # a record names only its own shard: nothing outside OUT is ever read
         return None
-    shard = out / task.file
-    if not shard.is_file() or shard.stat().st_size != record.get("bytes") or sha256_file(shard) != record.get("sha256"):
+    try:
+        shard = plain_file_inside(out, task.file, out)
+    except InputError:
+        return None
+    if shard.stat().st_size != record.get("bytes") or sha256_file(shard) != record.get("sha256"):
         return None
     return record
 
@@ -344,10 +344,8 @@ def _ours(out: Path) -> list[Path]:
     found = [p for p in state.glob("shard-*.json") if _RECORD_FILE.fullmatch(p.name)]
     named = set()
     for record in found:
-        try:
-            name = json.loads(record.read_text()).get("file")
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-            continue
+        stored = _load_json(record)
+        name = stored.get("file") if isinstance(stored, dict) else None
         if isinstance(name, str) and _SHARD_FILE.fullmatch(name):
             named.add(name)
     manifest = _read_manifest(out)
@@ -364,10 +362,7 @@ def _read_manifest(out: Path) -> dict | None:
     path = out / MANIFEST_NAME
     if not path.exists():
         return None
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        data = None
+    data = _load_json(path)
     if not isinstance(data, dict) or data.get("format") != FORMAT_NAME:
         raise ConfigError(f"{path} is not a rangekit shard manifest: this folder holds another tool's data; "
                           "choose an empty --out folder (rangekit replaces only files it wrote)")
@@ -418,9 +413,10 @@ def _prepare_out(out: Path, config: ConvertConfig, overwrite: bool) -> None:
 
 
 def _load_json(path: Path) -> Any:
+    """A state file's JSON, or None when it is missing, unreadable, or not a plain file inside its folder."""
     try:
-        return json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return json.loads(plain_file_inside(path.parent, path.name, path).read_text())
+    except (InputError, OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None
 
 

@@ -96,3 +96,15 @@ def verify(stored: dict[str, Any]) -> str | None:
     if now["sha256"] != stored.get("sha256"):
         return f"content changed (sha256 {now['sha256'][:12]}... against {str(stored.get('sha256'))[:12]}... converted)"
     return None
+
+
+def changed_inputs(manifest) -> list[str]:
+    """Every recorded input of a shard manifest whose bytes differ now (``verify``), as ``path [frame]: what``."""
+    recorded = [(fp, "sensor") for fp in manifest.source.get("sensor_inputs", [])]
+    recorded += [(fp, frame.frame_id) for frame in manifest.frames for fp in frame.inputs]
+    out = []
+    for stored, owner in recorded:
+        problem = verify(stored)
+        if problem:
+            out.append(f"{stored.get('path')} [{owner}]: {problem}")
+    return out

@@ -16,11 +16,16 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
 
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.errors import ConfigError, OutputError
-from rangekit.fingerprints import InputSpan, fingerprint, unchanged, verify
+from rangekit.fingerprints import InputSpan, changed_inputs, fingerprint, unchanged, verify
+from rangekit.shards import Manifest
 
 from conftest import REPO
 from test_convert import INTRINSICS, kitti_copy, tree
@@ -199,16 +204,21 @@ def test_out_naming_a_file_and_negative_workers_are_refused(tmp_path):
         RunOptions(workers=-3)
 
 
-def test_info_verify_inputs_finds_an_edited_input(converted):
-    from rangekit.shards import Manifest
-
+def test_info_verify_finds_an_edited_input(converted):
     root, out = converted
-    manifest = Manifest.load(out)
-    assert all(verify(fp) is None for frame in manifest.frames for fp in frame.inputs)
+    runner = CliRunner()
+    clean = runner.invoke(app, ["info", str(out), "--verify"], env={"COLUMNS": "400"})
+    assert clean.exit_code == 0, clean.output
+    assert "all 13 inputs hold the bytes they were converted from" in clean.output  # 4 x (scan, calib, label) + intrinsics
     calib = root / "training" / "calib" / "000001.txt"
+    stat = calib.stat()
     calib.write_text(calib.read_text().replace("P0:", "P0: ", 1))
-    problems = [(frame.frame_id, verify(fp)) for frame in manifest.frames for fp in frame.inputs if verify(fp)]
-    assert [p[0] for p in problems] == ["000001"] and "content changed" in problems[0][1]
+    os.utime(calib, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # an edit resume cannot see: same mtime
+    dirty = runner.invoke(app, ["info", str(out), "--verify"], env={"COLUMNS": "400"})
+    assert dirty.exit_code == 1
+    assert f"changed input: {calib} [000001]: content changed" in dirty.output
+    assert changed_inputs(Manifest.load(out)) == [line.split("changed input: ")[1] for line in dirty.output.splitlines()
+                                                  if "changed input" in line]
 
 
 def _children(pid: int) -> list[int]:
@@ -252,3 +262,29 @@ def _state(pid: int) -> str:
         return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
     except OSError:
         return "Z"
+
+
+def test_a_read_only_output_is_a_clear_error(converted, monkeypatch, tmp_path):
+    root, _ = converted
+
+    def read_only(path, *args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system", str(path))
+
+    monkeypatch.setattr(os, "mkdir", read_only)  # what creating --out meets on a read-only mount
+    with pytest.raises(OutputError, match="read-only: choose a writable --out folder"):
+        convert(cfg(root), tmp_path / "ro", RunOptions(workers=1))
+
+
+def test_drop_nonfinite_is_an_option_of_the_cli(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 1)
+    scan = root / "training" / "velodyne" / "000000.bin"
+    points = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    points[:5, :3] = np.nan
+    points.tofile(scan)
+    runner = CliRunner()
+    base = ["convert", "kitti", str(root), "--intrinsics", str(INTRINSICS), "--workers", "1"]
+    refused = runner.invoke(app, base + ["--out", str(tmp_path / "a")], env={"COLUMNS": "400"})
+    assert refused.exit_code == 2 and "--drop-nonfinite" in refused.output
+    dropped = runner.invoke(app, base + ["--out", str(tmp_path / "b"), "--drop-nonfinite"], env={"COLUMNS": "400"})
+    assert dropped.exit_code == 0, dropped.output
+    assert Manifest.load(tmp_path / "b").frames[0].stats["input"] == len(points) - 5

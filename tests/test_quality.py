@@ -178,3 +178,34 @@ def test_row_fill_is_not_judged_against_a_placeholder_shot_grid():
     assert check_frame(stats, QualityGates(), None) == []
     assert [f.gate for f in check_frame(stats, QualityGates(), 2048)] == ["max_row_fill"]
     assert np.isclose(check_frame(stats, QualityGates(), 2048)[0].measured, 10 ** 6 / 2048)
+
+
+def test_an_estimate_that_found_few_lasers_fails_on_the_frames_it_cannot_explain(tmp_path):
+    """The issue's 32-laser sweep that got 6 lasers: here frame 0 (the only estimation frame) shows just the
+    top 6 of 64 lasers (as road-only lower lasers hide from the estimator); the full frames after it fail."""
+    from rangekit.synth.fixtures import fixture_scans
+
+    scans = fixture_scans()
+    first = scans[0]
+    keep = first.laser < 6
+    partial = type(first)(first.points[keep], first.laser[keep], first.shot[keep], first.surface[keep],
+                          first.box_index[keep], first.boxes, first.spec, first.seed)
+    root = tmp_path / "kitti"
+    write_kitti(root, [partial, scans[1]])
+    with pytest.raises(QualityError) as info:
+        convert(ConvertConfig("kitti", [str(root)], intrinsics_frames=1, frames_per_shard=1), tmp_path / "out",
+                RunOptions(workers=1))
+    assert info.value.record == "000001"
+    gates = {f.gate: f.measured for f in info.value.failures}
+    assert gates["max_outside_vertical_fov_fraction"] > 0.5  # 58 of 64 lasers lie below the 6 rows found
+    sensor = json.loads((tmp_path / "out" / ".rangekit" / "sensor.json").read_text())["sensor"]
+    assert LaserIntrinsics.from_dict(sensor["intrinsics"]).num_lasers == 6
+
+
+def test_the_progress_display_names_the_estimation_step(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 1)
+    result = CliRunner().invoke(app, ["convert", "kitti", str(root), "--out", str(tmp_path / "out"), "--workers", "1"],
+                                env={"COLUMNS": "400"})
+    assert result.exit_code == 0, result.output
+    assert "estimating the laser intrinsics from the first 1 frames" in result.output
+    assert re.search(r"\d+\.\d s sensor \(intrinsics\), \d+\.\d s frames \(\d+\.\d frames/s written\)", plain(result.output))
