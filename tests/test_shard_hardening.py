@@ -23,6 +23,8 @@ from rangekit.shards.codec import blob_header, decode_sample, encode_sample, enc
 from rangekit.shards.files import plain_file_inside
 from rangekit.shards.writer import SHARD_METADATA, TOPIC
 
+from test_shards import assert_same
+
 from conftest import FIXTURES
 
 H, W = 16, 128
@@ -59,13 +61,6 @@ def write_shard(path: Path, samples, hack=None) -> ShardWriter:
         if hack is not None:
             hack(writer)
     return writer
-
-
-def assert_same(a: Sample, b: Sample) -> None:
-    assert sorted(a.tensors) == sorted(b.tensors)
-    for name in a.tensors:
-        assert a[name].dtype == b[name].dtype, name
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
 
 
 @pytest.fixture(scope="module")
