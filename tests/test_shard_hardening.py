@@ -23,9 +23,8 @@ from rangekit.shards.codec import blob_header, decode_sample, encode_sample, enc
 from rangekit.shards.files import plain_file_inside
 from rangekit.shards.writer import SHARD_METADATA, TOPIC
 
-from test_shards import assert_same
-
 from conftest import FIXTURES
+from test_shards import assert_same
 
 H, W = 16, 128
 runner = CliRunner()
