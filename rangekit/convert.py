@@ -248,6 +248,20 @@ def _frame_gate(source, index: int, stats: dict[str, int], gates: QualityGates, 
     return [f.to_dict() for f in failures]
 
 
+def _fingerprints(source, index: int, missing_ok: bool = False) -> list[dict]:
+    """The fingerprints of frame ``index``'s inputs; an unreadable input is an ``InputError`` (``missing_ok``:
+    recorded as it is instead, for a skipped frame)."""
+    out = []
+    for span in source.frame_inputs(index):
+        try:
+            out.append(fingerprint(span))
+        except OSError as exc:
+            if not missing_ok:
+                raise InputError(f"cannot read: {exc.strerror or exc}", span.path, source.frame_id(index)) from None
+            out.append({"path": span.path, "offset": span.offset, "length": span.length, "unreadable": True})
+    return out
+
+
 def _reason(exc: InputError, source, index: int) -> str:
     """Why a frame was skipped, naming the file (and line) at fault when it is not the frame's own source."""
     if exc.path and exc.path != source.source_path(index):
@@ -272,8 +286,8 @@ def run_task(task: ShardTask) -> dict:
     try:
         with writer:  # an exception leaving the block discards the partial shard
             for index in range(task.start, task.stop):
-                inputs = [fingerprint(span) for span in source.frame_inputs(index)]
                 try:
+                    inputs = _fingerprints(source, index)
                     sample, stats = read_sample(source, index, task.sensor)
                     failed = _frame_gate(source, index, stats, gates, task.sensor)
                 except InputError as exc:
@@ -281,7 +295,7 @@ def run_task(task: ShardTask) -> dict:
                         raise
                     skipped.append({"index": index, "frame_id": source.frame_id(index),
                                     "source": source.source_path(index), "reason": _reason(exc, source, index),
-                                    "inputs": inputs})
+                                    "inputs": _fingerprints(source, index, missing_ok=True)})
                     frame_done()
                     continue
                 writer.add(sample, index)
@@ -333,7 +347,7 @@ def _inputs_unchanged(record: dict, source, task: ShardTask) -> bool:
     entries = [e for e in record.get("frames", []) + record.get("skipped", []) if isinstance(e, dict)]
     by_frame = {entry.get("index"): entry.get("inputs") for entry in entries}
     frames = range(task.start, task.stop)
-    if sorted(by_frame, key=str) != sorted(frames, key=str) or len(entries) != len(frames):
+    if set(by_frame) != set(frames) or len(entries) != len(frames):
         return False
     return all(all_unchanged(by_frame[index], source.frame_inputs(index)) for index in frames)
 
@@ -586,10 +600,17 @@ def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None =
             return _convert_locked(config, out, options, source, began, on_plan, on_progress, on_stage, on_sensor)
     except OSError as exc:
         _remove_if_empty_run(out, created)
+        if exc.filename and not _inside(Path(str(exc.filename)), out):
+            raise InputError(f"cannot read: {exc.strerror or exc}", exc.filename) from None
         raise _output_error(exc, out) from None
     except BaseException:
         _remove_if_empty_run(out, created)
         raise
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    resolved, root = path.resolve(), folder.resolve()
+    return resolved == root or root in resolved.parents
 
 
 def _remove_if_empty_run(out: Path, created: list[Path]) -> None:
