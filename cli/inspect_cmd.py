@@ -25,7 +25,7 @@ def inspect_kitti(
     ds = KittiDataset(root, split=split)
     table = Table(title=f"{plain(ds.root)} ({len(ds)} frames)")
     for col in ("frame", "points", "max range [m]", "boxes", "classes", "difficulty"):
-        table.add_column(col)
+        table.add_column(plain(col))
     n = len(ds) if limit <= 0 else min(limit, len(ds))
     for i in range(n):
         frame = ds[i]

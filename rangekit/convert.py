@@ -46,6 +46,8 @@ STATE_DIR = ".rangekit"
 LOCK_NAME = "lock"
 FOVS = ("full", "front90")
 ENGINES = ("local", "ray")
+MAX_WIDTH = 1 << 16
+"""Most columns a full sweep may have (the densest spinning lidars fire a few thousand shots a turn)."""
 _SHARD_FILE = re.compile(r"shard-\d{5}\.mcap")
 _RECORD_FILE = re.compile(r"shard-\d{5}\.json")
 
@@ -105,8 +107,8 @@ class ConvertConfig:
             if not self.width.isdigit():
                 raise ConfigError(f"width must be a positive number of columns or 'native', got {self.width!r}")
             self.width = int(self.width)
-        if isinstance(self.width, int) and self.width <= 0:
-            raise ConfigError(f"width must be positive, got {self.width}")
+        if isinstance(self.width, int) and not 0 < self.width <= MAX_WIDTH:
+            raise ConfigError(f"width must be a number of columns from 1 to {MAX_WIDTH}, got {self.width}")
         if self.fov not in FOVS:
             raise ConfigError(f"fov must be one of {', '.join(FOVS)}, got {self.fov!r}")
         if self.dtype not in STORE_DTYPES:
@@ -438,24 +440,30 @@ def _sensor(source, out: Path, config: ConvertConfig) -> tuple[dict[str, Any], l
     """The sensor description, its inputs' fingerprints and its estimate's gate failures.
 
     Computed once per output folder and config, and again whenever one of
-    the inputs it was made from changed. An estimate that fails a gate
-    raises a ``QualityError`` unless the config accepts low quality.
+    the inputs it was made from changed, or the inputs it would read now
+    (``source.sensor_layout``) differ. An estimate that fails a gate raises
+    a ``QualityError`` unless the config accepts low quality.
     """
     path = out / STATE_DIR / "sensor.json"
     stored = _load_json(path)
-    if isinstance(stored, dict) and {"sensor", "inputs", "gate_failures"} <= set(stored):
+    if isinstance(stored, dict) and {"sensor", "inputs", "layout", "gate_failures"} <= set(stored):
         spans = [_span_of(fp) for fp in stored["inputs"]]
-        if all_unchanged(stored["inputs"], spans):
+        if stored["layout"] == source.sensor_layout(len(spans)) and all_unchanged(stored["inputs"], spans):
             return stored["sensor"], stored["inputs"], stored["gate_failures"]
     sensor, spans = source.sensor()
     failures = []
     if "intrinsics" in sensor:
-        found = check_estimate(LaserIntrinsics.from_dict(sensor["intrinsics"]), config.quality_gates())
+        where = config.intrinsics if config.intrinsics != "auto" else config.inputs[0]
+        try:
+            found = check_estimate(LaserIntrinsics.from_dict(sensor["intrinsics"]), config.quality_gates())
+        except InputError as exc:
+            raise InputError(exc.reason, where) from None
         if found and not config.accept_low_quality:
             subject = f"the laser intrinsics ({sensor.get('origin', 'estimated')})"
-            raise QualityError(subject, found, config.inputs[0])
+            raise QualityError(subject, found, where)
         failures = [f.to_dict() for f in found]
-    stored = {"sensor": sensor, "inputs": [fingerprint(span) for span in spans], "gate_failures": failures}
+    stored = {"sensor": sensor, "inputs": [fingerprint(span) for span in spans],
+              "layout": source.sensor_layout(len(spans)), "gate_failures": failures}
     _write_json(path, stored)
     stored = json.loads(path.read_text())  # exactly what a resumed run reads back
     return stored["sensor"], stored["inputs"], stored["gate_failures"]
@@ -597,15 +605,15 @@ def convert(config: ConvertConfig, out: str | Path, options: RunOptions | None =
     created = [p for p in (out, out / STATE_DIR) if not p.exists()]
     try:
         with _locked(out):
-            return _convert_locked(config, out, options, source, began, on_plan, on_progress, on_stage, on_sensor)
+            try:
+                return _convert_locked(config, out, options, source, began, on_plan, on_progress, on_stage, on_sensor)
+            except BaseException:
+                _remove_if_empty_run(out, created)  # only while this run holds the folder
+                raise
     except OSError as exc:
-        _remove_if_empty_run(out, created)
         if exc.filename and not _inside(Path(str(exc.filename)), out):
             raise InputError(f"cannot read: {exc.strerror or exc}", exc.filename) from None
         raise _output_error(exc, out) from None
-    except BaseException:
-        _remove_if_empty_run(out, created)
-        raise
 
 
 def _inside(path: Path, folder: Path) -> bool:
@@ -614,8 +622,8 @@ def _inside(path: Path, folder: Path) -> bool:
 
 
 def _remove_if_empty_run(out: Path, created: list[Path]) -> None:
-    """After a failed run: remove the folders it created, when it wrote no shard into them."""
-    if not created or any(out.glob("shard-*.mcap")):
+    """After a failed run: remove the folders it created, when it finished no shard there (no shard record)."""
+    if not created or any(p for p in (out / STATE_DIR).glob("shard-*.json") if _RECORD_FILE.fullmatch(p.name)):
         return
     shutil.rmtree(created[0], ignore_errors=True)
 
@@ -661,6 +669,11 @@ def _convert_locked(config, out, options, source, began, on_plan, on_progress, o
     finally:
         results.close()
     records.sort(key=lambda r: r["shard"])
+    if not any(record["frames"] for record in records):
+        skipped = [s for record in records for s in record["skipped"]] + source.skipped()
+        first = skipped[0] if skipped else {"reason": "none read", "source": config.inputs[0], "frame_id": None}
+        raise InputError(f"all {len(source)} frames were skipped, nothing to write; the first: {first['reason']}",
+                         first["source"], first["frame_id"])
     manifest = build_manifest(config, source, sensor, records, sensor_inputs, estimate_failures)
     path = out / MANIFEST_NAME
     if not (path.is_file() and path.read_text() == manifest.to_json()):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from stat import S_ISREG
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,10 +47,13 @@ def _span_sha256(span: InputSpan) -> str:
 
 
 def fingerprint(span: InputSpan) -> dict[str, Any]:
-    """``{path, offset, length, size, mtime_ns, sha256}`` of the span now (``missing`` when the file is not there)."""
+    """``{path, offset, length, size, mtime_ns, sha256}`` of the span now (``missing`` when the file is not there,
+    ``irregular`` when it is no regular file: a device or FIFO is never read)."""
     entry: dict[str, Any] = {"path": span.path, "offset": span.offset, "length": span.length}
     try:
         stat = os.stat(span.path)
+        if not S_ISREG(stat.st_mode):
+            return {**entry, "irregular": True}
         sha = _span_sha256(span)
     except FileNotFoundError:
         return {**entry, "missing": True}
@@ -68,7 +72,7 @@ def unchanged(stored: dict[str, Any], span: InputSpan) -> bool:
         stat = os.stat(span.path)
     except FileNotFoundError:
         return bool(stored.get("missing"))
-    if stored.get("missing"):
+    if stored.get("missing") or not S_ISREG(stat.st_mode):
         return False
     if stat.st_size == stored.get("size") and stat.st_mtime_ns == stored.get("mtime_ns"):
         return True
@@ -87,8 +91,12 @@ def all_unchanged(stored: list[dict[str, Any]] | None, spans: list[InputSpan]) -
 
 def verify(stored: dict[str, Any]) -> str | None:
     """Hash a recorded input again, whatever its mtime: None when it matches, else what differs."""
-    span = InputSpan(str(stored.get("path")), int(stored.get("offset") or 0), stored.get("length"))
-    now = fingerprint(span)
+    offset, length = stored.get("offset") or 0, stored.get("length")
+    if not isinstance(offset, int) or not (length is None or isinstance(length, int)):
+        return f"malformed fingerprint (offset {offset!r}, length {length!r})"
+    now = fingerprint(InputSpan(str(stored.get("path")), offset, length))
+    if now.get("irregular"):
+        return "not a regular file (never read)"
     if stored.get("missing"):
         return None if now.get("missing") else "was missing when converted, exists now"
     if now.get("missing"):

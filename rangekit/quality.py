@@ -10,11 +10,12 @@ results into errors before they reach a shard. Two kinds:
   per laser the residual RMS (mm) and the inclination's standard error
   relative to the gap to the neighbouring beam (rows swap when it nears 1/2).
 - **Frame gates** (:func:`check_frame`) on one frame's point counts (the
-  ``stats`` of its range image): the fractions of the points inside the
-  ``--fov`` crop that land in layer 0, in extra layers, that are invalid
-  (non-finite or zero range) and outside the lasers' vertical field of view,
-  and the fullest row's points over the shots per revolution (a row cannot
-  hold more single returns than its laser fires).
+  ``stats`` of its range image): of the points kept inside the ``--fov``
+  crop, the fractions in layer 0 and in extra layers; of all the frame's
+  points, the fractions invalid (non-finite or zero range) and outside the
+  lasers' vertical field of view (counted over the whole sweep, as the
+  assembly does); and the fullest row's points over the shots per
+  revolution (a row cannot hold more single returns than its laser fires).
 
 Thresholds are plain fields of :class:`QualityGates` (documented in
 ``docs/quality.md``); a failed gate is a :class:`GateFailure` saying what was
@@ -55,7 +56,7 @@ SENSOR_PRESETS: dict[str, int] = {
 
 @dataclass
 class QualityGates:
-    """Thresholds of every gate (fractions are of the points inside the ``--fov`` crop).
+    """Thresholds of every gate (see :func:`frame_fractions` for what each fraction is of).
 
     Estimate: ``num_lasers`` the expected laser count (None: not checked),
     at least ``min_lasers``; at least ``min_inlier_fraction`` of the points
@@ -167,14 +168,18 @@ def check_estimate(intrinsics, gates: QualityGates) -> list[GateFailure]:
     if count < gates.min_lasers:
         failures.append(GateFailure("min_lasers", count, gates.min_lasers, "lasers found"))
     diagnostics = intrinsics.diagnostics or {}
+    if not isinstance(diagnostics, dict):
+        raise InputError(f"the intrinsics' diagnostics must be an object, got {type(diagnostics).__name__}")
     per = diagnostics.get("per_laser")
     if not per:
         return failures
     inliers = diagnostics.get("inlier_fraction")
+    if inliers is not None and not isinstance(inliers, (int, float)):
+        raise InputError(f"diagnostics.inlier_fraction must be a number, got {inliers!r}")
     if inliers is not None and inliers < gates.min_inlier_fraction:
         failures.append(GateFailure("min_inlier_fraction", inliers, gates.min_inlier_fraction,
                                     "share of the points within some laser's noise band"))
-    rms = np.asarray(per["residual_rms_mm"], dtype=float)
+    rms = _per_laser(per, "residual_rms_mm", count)
     worst = int(np.argmax(rms))
     if rms[worst] > gates.max_residual_rms_mm:
         bad = int(np.count_nonzero(rms > gates.max_residual_rms_mm))
@@ -191,12 +196,25 @@ def check_estimate(intrinsics, gates: QualityGates) -> list[GateFailure]:
     return failures
 
 
+def _per_laser(per: Any, key: str, count: int) -> np.ndarray:
+    """``per_laser[key]`` of the estimator's diagnostics as (count,) floats; ``InputError`` when malformed."""
+    values = per.get(key) if isinstance(per, dict) else None
+    try:
+        array = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.shape != (count,) or not np.isfinite(array).all():
+        raise InputError(f"diagnostics.per_laser.{key} must list one finite number per laser ({count}), got "
+                         f"{str(values)[:60]}")
+    return array
+
+
 def inclination_sigma_ratio(intrinsics) -> np.ndarray | None:
     """Per row, the inclination's standard error over the angle to the nearest other beam (None: unknown)."""
-    sigma = (intrinsics.diagnostics or {}).get("per_laser", {}).get("inclination_sigma_mrad")
-    if sigma is None:
+    per = (intrinsics.diagnostics or {}).get("per_laser", {})
+    if "inclination_sigma_mrad" not in per:
         return None
-    sigma = np.asarray(sigma, dtype=float) / 1000.0
+    sigma = _per_laser(per, "inclination_sigma_mrad", intrinsics.num_lasers) / 1000.0
     if intrinsics.num_lasers < 2:
         return np.zeros(len(sigma))
     spacing = np.abs(np.diff(np.asarray(intrinsics.inclination, dtype=float)))
@@ -205,20 +223,22 @@ def inclination_sigma_ratio(intrinsics) -> np.ndarray | None:
 
 
 def frame_fractions(stats: dict[str, int]) -> dict[str, float]:
-    """Where a frame's points inside the crop went, as fractions (keys as in ``QualityGates``).
+    """Where a frame's points went, as fractions.
 
-    ``stats`` are a range image's counts (``rangekit.assembly``'s keys; a
-    Waymo frame has no invalid or out-of-view points). An empty crop gives
-    zeros.
+    ``layer0`` and ``extra`` (extra layers and over the ``--layers`` cap) are
+    of the points kept inside the ``--fov`` crop; ``invalid`` (non-finite or
+    zero range) and ``outside_vertical_fov`` of all the frame's points: the
+    assembly counts those over the whole sweep, before cropping. ``stats``
+    are a range image's counts (``rangekit.assembly``'s keys; a Waymo frame
+    has no invalid or out-of-view points); no points give zeros.
     """
-    inside = stats.get("input", 0) - stats.get("outside_crop", 0)
-    if inside <= 0:
-        return {"layer0": 0.0, "extra": 0.0, "invalid": 0.0, "outside_vertical_fov": 0.0}
+    total = stats.get("input", 0)
+    kept = stats.get("layer0", 0) + stats.get("extra_layers", 0) + stats.get("dropped", 0)
     return {
-        "layer0": stats.get("layer0", 0) / inside,
-        "extra": (stats.get("extra_layers", 0) + stats.get("dropped", 0)) / inside,
-        "invalid": (stats.get("nonfinite", 0) + stats.get("zero_range", 0)) / inside,
-        "outside_vertical_fov": stats.get("outside_vertical_fov", 0) / inside,
+        "layer0": stats.get("layer0", 0) / kept if kept else 0.0,
+        "extra": (stats.get("extra_layers", 0) + stats.get("dropped", 0)) / kept if kept else 0.0,
+        "invalid": (stats.get("nonfinite", 0) + stats.get("zero_range", 0)) / total if total else 0.0,
+        "outside_vertical_fov": stats.get("outside_vertical_fov", 0) / total if total else 0.0,
     }
 
 
@@ -229,13 +249,15 @@ def check_frame(stats: dict[str, int], gates: QualityGates, shots_per_revolution
     present, is checked against ``shots_per_revolution``.
     """
     failures = []
-    if stats.get("input", 0) - stats.get("outside_crop", 0) <= 0:
+    if stats.get("input", 0) <= 0:
         return failures
     share = frame_fractions(stats)
+    kept = stats.get("layer0", 0) + stats.get("extra_layers", 0) + stats.get("dropped", 0)
     checks = (
-        ("min_layer0_fraction", share["layer0"], share["layer0"] < gates.min_layer0_fraction, "share of points in layer 0"),
+        ("min_layer0_fraction", share["layer0"], kept > 0 and share["layer0"] < gates.min_layer0_fraction,
+         "share of the kept points in layer 0"),
         ("max_extra_fraction", share["extra"], share["extra"] > gates.max_extra_fraction,
-         "share of points in extra layers (colliding with a closer point)"),
+         "share of the kept points in extra layers (colliding with a closer point)"),
         ("max_invalid_fraction", share["invalid"], share["invalid"] > gates.max_invalid_fraction,
          "share of invalid points (non-finite or zero range)"),
         ("max_outside_vertical_fov_fraction", share["outside_vertical_fov"],

@@ -23,12 +23,14 @@ from typer.testing import CliRunner
 from cli.main import app
 
 from rangekit.convert import ConvertConfig, RunOptions, convert
-from rangekit.errors import ConfigError, OutputError
+from rangekit.errors import ConfigError, InputError, OutputError
 from rangekit.fingerprints import InputSpan, changed_inputs, fingerprint, unchanged, verify
 from rangekit.shards import Manifest
 
 from conftest import REPO
-from test_convert import INTRINSICS, kitti_copy, tree
+from test_convert import FIXTURE_ROOT, INTRINSICS, kitti_copy, tree
+
+FIXTURE_SCAN = FIXTURE_ROOT / "training" / "velodyne" / "000000.bin"
 
 
 def cfg(root: Path, **kw) -> ConvertConfig:
@@ -288,3 +290,77 @@ def test_drop_nonfinite_is_an_option_of_the_cli(tmp_path):
     dropped = runner.invoke(app, base + ["--out", str(tmp_path / "b"), "--drop-nonfinite"], env={"COLUMNS": "400"})
     assert dropped.exit_code == 0, dropped.output
     assert Manifest.load(tmp_path / "b").frames[0].stats["input"] == len(points) - 5
+
+
+def test_a_frame_added_among_the_estimation_frames_estimates_again(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 3)
+    for sub, ext in (("velodyne", "bin"), ("calib", "txt"), ("label_2", "txt")):
+        (root / "training" / sub / f"000001.{ext}").rename(root / "training" / sub / f"000009.{ext}")
+    out = tmp_path / "out"
+    first = convert(cfg(root, intrinsics="auto", intrinsics_frames=2), out, RunOptions(workers=1))
+    assert first.manifest.sensor["origin"] == "estimated from the first 2 frames"
+    for sub, ext in (("velodyne", "bin"), ("calib", "txt"), ("label_2", "txt")):  # a frame among the first two
+        (root / "training" / sub / f"000009.{ext}").rename(root / "training" / sub / f"000001.{ext}")
+    resumed = convert(cfg(root, intrinsics="auto", intrinsics_frames=2), out, RunOptions(workers=1))
+    fresh = convert(cfg(root, intrinsics="auto", intrinsics_frames=2), tmp_path / "fresh", RunOptions(workers=1))
+    assert resumed.manifest.sensor == fresh.manifest.sensor
+    assert [s.sha256 for s in resumed.manifest.shards] == [s.sha256 for s in fresh.manifest.shards]
+
+
+def test_a_waymo_segment_that_grew_is_converted_whole_on_resume(tmp_path, waymo_dir):
+    from rangekit.io.waymo.tfrecord import TFRecordFile
+
+    whole = (waymo_dir / "segment.tfrecord").read_bytes()
+    offset, length = TFRecordFile(waymo_dir / "segment.tfrecord").offsets()[0]
+    segment = tmp_path / "a.tfrecord"
+    segment.write_bytes(whole[: offset + length + 4])  # its first record only
+    config = ConvertConfig("waymo", [str(segment)], width="native", frames_per_shard=1)
+    out = tmp_path / "out"
+    assert convert(config, out, RunOptions(workers=1)).manifest.num_frames == 1
+    segment.write_bytes(whole)  # the segment grew a second record
+    resumed = convert(config, out, RunOptions(workers=1)).manifest
+    assert resumed.num_frames == 2 and [f.shard for f in resumed.frames] == [0, 1]
+    assert [seg["frames"] for seg in resumed.sensor["segments"]] == [2]
+
+
+def test_drop_nonfinite_keeps_a_scan_of_many_no_return_rows(tmp_path):
+    from rangekit.io.kitti import read_velodyne
+
+    points = np.fromfile(FIXTURE_SCAN, dtype="<f4").reshape(-1, 4).copy()
+    points[::10, :3] = np.nan  # 10 % of the rows: an organised cloud's no-return pixels
+    path = tmp_path / "organised.bin"
+    points.tofile(path)
+    assert len(read_velodyne(path, drop_nonfinite=True)) == len(points) - len(points[::10])
+
+
+def test_a_fingerprint_never_reads_a_device(tmp_path):
+    stored = {"path": "/dev/zero", "offset": 0, "length": None, "size": 123, "mtime_ns": 1, "sha256": "0" * 64}
+    started = time.monotonic()
+    assert verify(stored) == "not a regular file (never read)"
+    assert not unchanged(stored, InputSpan("/dev/zero"))
+    assert fingerprint(InputSpan("/dev/zero"))["irregular"] is True
+    assert time.monotonic() - started < 5
+    assert verify({**stored, "path": str(tmp_path), "offset": "x"}).startswith("malformed fingerprint")
+
+
+def test_malformed_intrinsics_diagnostics_and_absurd_widths_are_clear_errors(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 1)
+    data = json.loads(INTRINSICS.read_text())
+    for diagnostics, what in (("x", "must be an object"), ({"per_laser": {"flags": []}}, "residual_rms_mm"),
+                              ({"per_laser": {"residual_rms_mm": []}}, "one finite number per laser")):
+        bad = tmp_path / "bad.json"
+        bad.write_text(json.dumps({**data, "diagnostics": diagnostics}))
+        with pytest.raises(InputError, match=what) as info:
+            convert(cfg(root, intrinsics=str(bad)), tmp_path / "out", RunOptions(workers=1))
+        assert info.value.path == str(bad)
+    with pytest.raises(ConfigError, match="from 1 to 65536"):
+        cfg(root, width=99999999999)
+
+
+def test_a_run_whose_every_frame_was_skipped_fails(tmp_path):
+    root = kitti_copy(tmp_path / "kitti", 2)
+    for scan in (root / "training" / "velodyne").glob("*.bin"):
+        scan.write_bytes(scan.read_bytes()[:-6])  # truncated mid-point
+    with pytest.raises(InputError, match="all 2 frames were skipped"):
+        convert(cfg(root, skip_bad=True), tmp_path / "out", RunOptions(workers=1))
+    assert not (tmp_path / "out" / "manifest.json").exists()

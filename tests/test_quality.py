@@ -111,15 +111,31 @@ def test_the_estimate_gates_pass_the_simulators_true_geometry_and_read_a_calibra
                 RunOptions(workers=1))
 
 
-def test_frame_fractions_count_only_points_inside_the_crop():
+def test_frame_fractions_take_layers_inside_the_crop_and_invalid_points_over_the_sweep():
+    # The assembly sets invalid and out-of-view points aside over the whole sweep, before it crops.
     stats = {"input": 1000, "outside_crop": 600, "layer0": 300, "extra_layers": 60, "dropped": 20,
              "nonfinite": 10, "zero_range": 5, "outside_vertical_fov": 5}
     share = frame_fractions(stats)
-    assert share == {"layer0": 0.75, "extra": 0.2, "invalid": 0.0375, "outside_vertical_fov": 0.0125}
+    assert share == {"layer0": 300 / 380, "extra": 80 / 380, "invalid": 0.015, "outside_vertical_fov": 0.005}
     assert check_frame(stats, QualityGates()) == []
-    tight = QualityGates(min_layer0_fraction=0.8, max_outside_vertical_fov_fraction=0.01)
+    tight = QualityGates(min_layer0_fraction=0.8, max_outside_vertical_fov_fraction=0.004)
     assert [f.gate for f in check_frame(stats, tight)] == ["min_layer0_fraction", "max_outside_vertical_fov_fraction"]
     assert check_frame({"input": 10, "outside_crop": 10}, tight) == []
+
+
+def test_an_organised_cloud_with_no_return_zeros_passes_cropped_to_the_front(tmp_path):
+    """A driver's organised cloud keeps a (0, 0, 0) point for each shot without a return (22 % of the
+    real Ouster scan's pixels); --fov front90 must not count the whole sweep's zeros against the crop."""
+    root = kitti_copy(tmp_path / "kitti", 1)
+    scan = root / "training" / "velodyne" / "000000.bin"
+    points = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    np.concatenate([points, np.zeros((len(points) // 4, 4), dtype="<f4")]).tofile(scan)
+    for fov in ("full", "front90"):
+        result = convert(ConvertConfig("kitti", [str(root)], intrinsics=str(INTRINSICS), fov=fov), tmp_path / fov,
+                         RunOptions(workers=1))
+        stats = result.manifest.frames[0].stats
+        assert stats["zero_range"] == len(points) // 4
+        assert abs(frame_fractions(stats)["invalid"] - 0.2) < 1e-3
 
 
 def test_gate_options_are_checked_when_the_config_is_built(tmp_path):

@@ -90,8 +90,13 @@ def read_velodyne(path: str | Path, drop_nonfinite: bool = False) -> np.ndarray:
 
 
 def _require_float32_layout(points: np.ndarray, path: Path) -> None:
-    """Refuse a ``.bin`` whose bytes, read as 4 float32 per point, are not LiDAR points."""
-    share = implausible_fraction(points)
+    """Refuse a ``.bin`` whose bytes, read as 4 float32 per point, are not LiDAR points.
+
+    Non-finite rows are left out of the judgement: organised clouds mark "no
+    return" with NaN, and :func:`_without_non_measurements` counts them.
+    """
+    measured = points if np.isfinite(points).all() else points[np.isfinite(points).all(axis=1)]
+    share = implausible_fraction(measured)
     if share > GARBAGE_FRACTION:
         as_float64 = points.view("<f8").reshape(-1, 4) if points.size % 8 == 0 else None
         hint = "a text file, float64 values or another layout"

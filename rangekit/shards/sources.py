@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError, EstimationError, InputError
 from ..fingerprints import InputSpan
 from ..quality import max_row_points, measured_shot_grid
 from ..range_image import RangeImage
@@ -95,8 +95,20 @@ class KittiSource:
                     raise
         if not clouds:
             raise InputError("no readable frame to estimate the laser intrinsics from", self.ds.root)
-        intrinsics = estimate_intrinsics(clouds, num_lasers=self.config.num_lasers)
+        try:
+            intrinsics = estimate_intrinsics(clouds, num_lasers=self.config.num_lasers)
+        except EstimationError as exc:
+            raise EstimationError(f"{self.ds.root}: the laser intrinsics cannot be estimated from the first "
+                                  f"{len(clouds)} scans: {exc}; pass --intrinsics FILE with this sensor's "
+                                  "calibration, or check that these are scans of a spinning lidar") from None
         return {"intrinsics": intrinsics.to_dict(), "origin": f"estimated from the first {len(clouds)} frames"}, tried
+
+    def sensor_layout(self, tried: int) -> list[str]:
+        """What decides which inputs ``sensor()`` reads: the intrinsics file, or the ids of the first ``tried``
+        frames (a frame added among them changes the estimate)."""
+        if self.config.intrinsics != "auto":
+            return [self.config.intrinsics]
+        return list(self.ds.frame_ids[:tried])
 
     def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
         """The intrinsics' measured shots per revolution (None where the estimate found no shot grid)."""
@@ -214,6 +226,10 @@ class WaymoSource:
     def frame_inputs(self, index: int) -> list[InputSpan]:
         """The frame's own record in its segment."""
         return [self.record_span(*self.frames[index])]
+
+    def sensor_layout(self, tried: int) -> list[int]:
+        """The record count of each segment (the sensor description lists them; a segment that grew changes it)."""
+        return [len(self.segment(s).records) for s in range(len(self.config.inputs))]
 
     def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
         """None: Waymo range images come as the lidar's own grid, one row per beam."""
