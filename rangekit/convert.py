@@ -436,32 +436,36 @@ def _load_json(path: Path) -> Any:
         return None
 
 
-def _sensor(source, out: Path, config: ConvertConfig) -> tuple[dict[str, Any], list[dict], list[dict]]:
+def _sensor(source, out: Path, config: ConvertConfig,
+            on_sensor: Callable[[dict[str, Any], list[dict]], None] | None) -> tuple[dict[str, Any], list[dict], list[dict]]:
     """The sensor description, its inputs' fingerprints and its estimate's gate failures.
 
     Computed once per output folder and config, and again whenever one of
     the inputs it was made from changed, or the inputs it would read now
     (``source.sensor_layout``) differ. An estimate that fails a gate raises
-    a ``QualityError`` unless the config accepts low quality.
+    a ``QualityError`` unless the config accepts low quality; ``on_sensor``
+    sees the description first (so its warnings show either way).
     """
     path = out / STATE_DIR / "sensor.json"
     stored = _load_json(path)
     if isinstance(stored, dict) and {"sensor", "inputs", "layout", "gate_failures"} <= set(stored):
         spans = [_span_of(fp) for fp in stored["inputs"]]
         if stored["layout"] == source.sensor_layout(len(spans)) and all_unchanged(stored["inputs"], spans):
+            if on_sensor:
+                on_sensor(stored["sensor"], stored["gate_failures"])
             return stored["sensor"], stored["inputs"], stored["gate_failures"]
     sensor, spans = source.sensor()
-    failures = []
+    found, where = [], config.intrinsics if config.intrinsics != "auto" else config.inputs[0]
     if "intrinsics" in sensor:
-        where = config.intrinsics if config.intrinsics != "auto" else config.inputs[0]
         try:
             found = check_estimate(LaserIntrinsics.from_dict(sensor["intrinsics"]), config.quality_gates())
         except InputError as exc:
             raise InputError(exc.reason, where) from None
-        if found and not config.accept_low_quality:
-            subject = f"the laser intrinsics ({sensor.get('origin', 'estimated')})"
-            raise QualityError(subject, found, where)
-        failures = [f.to_dict() for f in found]
+    failures = [f.to_dict() for f in found] if config.accept_low_quality else []
+    if on_sensor:
+        on_sensor(sensor, failures)
+    if found and not config.accept_low_quality:
+        raise QualityError(f"the laser intrinsics ({sensor.get('origin', 'estimated')})", found, where)
     stored = {"sensor": sensor, "inputs": [fingerprint(span) for span in spans],
               "layout": source.sensor_layout(len(spans)), "gate_failures": failures}
     _write_json(path, stored)
@@ -632,10 +636,8 @@ def _convert_locked(config, out, options, source, began, on_plan, on_progress, o
     _prepare_out(out, config, options.overwrite)
     if on_stage and config.dataset == "kitti" and config.intrinsics == "auto":
         on_stage(f"estimating the laser intrinsics from the first {min(config.intrinsics_frames, len(source))} frames")
-    sensor, sensor_inputs, estimate_failures = _sensor(source, out, config)
+    sensor, sensor_inputs, estimate_failures = _sensor(source, out, config, on_sensor)
     sensor_seconds = time.perf_counter() - began
-    if on_sensor:
-        on_sensor(sensor, estimate_failures)
     tasks = plan(config, sensor, out, len(source))
     _drop_unplanned(out, len(tasks))
     if on_plan:
