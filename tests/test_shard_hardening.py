@@ -438,6 +438,19 @@ def test_dataloader_takes_the_stream_as_written(folder):
     assert ids == ["000000", "000001"]
 
 
+def test_dataloader_batches_the_stream_with_its_default_collate(folder):
+    pytest.importorskip("torch")
+    from torch.utils.data import DataLoader
+
+    ds = ShardDataset(folder)
+    assert ds[0]["meta"]["fov"] is None  # what torch's default collate refuses
+    batches = list(DataLoader(ds.stream(shuffle=True), num_workers=2))
+    assert sorted(b["meta"]["frame_id"][0] for b in batches) == ["000000", "000001"]
+    first = next(b for b in batches if b["meta"]["frame_id"][0] == "000000")
+    np.testing.assert_array_equal(first["range_image"][0].numpy(), ds[0]["range_image"])
+    assert "fov" not in first["meta"]
+
+
 def test_sample_is_mapping_like_as_dataset_items(folder):
     ds = ShardDataset(folder)
     sample, item = ds.sample(1), ds[1]

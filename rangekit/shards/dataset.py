@@ -219,10 +219,30 @@ def _torch_stream_class() -> type:
     from torch.utils.data import IterableDataset
 
     class TorchShardStream(ShardStream, IterableDataset):
-        """A :class:`ShardStream` that torch's ``DataLoader`` takes as an iterable-style dataset."""
+        """A :class:`ShardStream` that torch's ``DataLoader`` takes as an iterable-style dataset.
+
+        torch's default collate cannot batch ``None``, so meta keys whose
+        value is None (``fov`` of a full sweep) are left out of its items:
+        ``DataLoader(ds.stream(shuffle=True))`` then works as written. Frames
+        hold different numbers of boxes, so batches of several frames need
+        ``collate_fn=rangekit.shards.collate`` (or ``batch_size=None``).
+        """
+
+        def __iter__(self) -> Iterator[dict[str, Any]]:
+            for item in super().__iter__():
+                yield {**item, "meta": _without_none(item["meta"])}
 
     TorchShardStream.__qualname__ = TorchShardStream.__name__  # found by pickle through the module __getattr__
     return TorchShardStream
+
+
+def _without_none(value: Any) -> Any:
+    """``value`` with every ``None`` left out of its dicts and lists (what torch's default collate refuses)."""
+    if isinstance(value, dict):
+        return {k: _without_none(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_without_none(v) for v in value if v is not None]
+    return value
 
 
 def __getattr__(name: str):
