@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from rangekit import augment
+from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
 from rangekit.assembly import assemble
 from rangekit.io import kitti
 from rangekit.sensor import LaserIntrinsics
@@ -115,8 +116,8 @@ def main() -> None:
         ("naive spherical projection (baseline)", timed(args.repeat, lambda: naive_projection(points))),
         ("assemble", timed(args.repeat, lambda: assemble(points, intrinsics, width=2048))),
         ("  of which intrinsics.assign", timed(args.repeat, lambda: intrinsics.assign(points, 2048))),
-        ("build_sample (targets)", timed(args.repeat, lambda: build_sample(image, boxes))),
-        ("assemble + build_sample", timed(args.repeat, lambda: build_sample(assemble(points, intrinsics, width=2048), boxes))),
+        ("build_sample (targets)", timed(args.repeat, lambda: build_sample(image, boxes, KITTI_CLASSES))),
+        ("assemble + build_sample", timed(args.repeat, lambda: build_sample(assemble(points, intrinsics, width=2048), boxes, KITTI_CLASSES))),
         ("naive spherical projection (again)", timed(args.repeat, lambda: naive_projection(points))),
     ]
     print(f"\n{'64 x 2048, one core':40s} {'best ms':>9s} {'median ms':>10s}")
@@ -128,14 +129,14 @@ def main() -> None:
 
     for name, fn in (
         ("assemble", lambda: assemble(points, intrinsics, width=2048)),
-        ("build_sample", lambda: build_sample(image, boxes)),
+        ("build_sample", lambda: build_sample(image, boxes, KITTI_CLASSES)),
     ):
         peak, held = peak_beyond_output(fn)
         print(f"memory, {name}: peak {peak:.1f} MB allocated, {held:.1f} MB of it the result: {peak - held:.1f} MB of intermediates")
 
-    sample = build_sample(image, boxes, meta={"frame_id": frame.frame_id})
-    single = build_sample(assemble(points, intrinsics, width=2048, layers=1), boxes)
-    front = build_sample(assemble(points, intrinsics, width=2048, fov="front90"), boxes)
+    sample = build_sample(image, boxes, KITTI_CLASSES, meta={"frame_id": frame.frame_id})
+    single = build_sample(assemble(points, intrinsics, width=2048, layers=1), boxes, KITTI_CLASSES)
+    front = build_sample(assemble(points, intrinsics, width=2048, fov="front90"), boxes, KITTI_CLASSES)
     policy = augment.AugmentPolicy(flip_probability=0.5, seed=0)
     print(f"\naugment, per sample ({_mb(sample):.1f} MB of tensors, {int(sample['layers/layer'].max(initial=0))} extra layers, {len(sample['layers/points'])} points in them)")
     augment_rows = [

@@ -43,7 +43,7 @@ from rangekit.fingerprints import all_unchanged, fingerprint
 from rangekit.shards import ShardDataset, ShardReader, ShardWriter
 from rangekit.shards.codec import cast_for_storage
 from rangekit.shards.mcapio import COMPRESSIONS, ZSTD_LEVEL
-from rangekit.shards.sources import open_source
+from rangekit.convert.sources import open_source
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("RANGEKIT_SHARED_DATA", REPO.parent / "shared" / "data")) / "kitti"

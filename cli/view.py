@@ -34,8 +34,10 @@ def view_frame(
     rcd_lambda: float = typer.Option(1.0, "--rcd-lambda", help="RCD nominal width lambda in metres: dilation arctan(lambda / range)."),
     targets: bool = typer.Option(False, "--targets/--no-targets", help="Also log every per-pixel box target as an image."),
     color_by: str = typer.Option("row", "--color-by", help="Colour the 3D points by laser 'row' or by 'range'."),
-    width: int = typer.Option(2048, help="Raw KITTI only: columns of the full 360 degree sweep."),
-    fov: str | None = typer.Option(None, help="Raw KITTI only: horizontal crop, e.g. front90 (default: full sweep)."),
+    width: str = typer.Option("", help="Raw data: columns of the full 360 degree sweep, or 'native' (default: the "
+                              "dataset's, as `rangekit convert`: KITTI 2048, Waymo native)."),
+    fov: str | None = typer.Option(None, help="Raw data: horizontal crop, e.g. front90 (default: full sweep)."),
+    layers: int = typer.Option(0, help="Raw data: keep at most this many collision layers per pixel (0: all)."),
     intrinsics: Path | None = typer.Option(
         None, help="Raw KITTI only: laser intrinsics JSON from `rangekit calibrate` (default: estimate from the frame)."
     ),
@@ -51,7 +53,8 @@ def view_frame(
     overlay = viz.RcdOverlay(pixels=pixels, nominal_width=rcd_lambda)
     if rcd_pixels is not None and len(pixels) == 0:
         overlay = None
-    options = ViewOptions(width=width, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by)
+    options = ViewOptions(width=width or None, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by,
+                          layers=layers or None)
     kind = source_kind(source)
     if save is None and connect is None:
         viz.require_display()

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from rangekit.assembly import assemble
+from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
 from rangekit.calibration.hough import estimate_intrinsics
 from rangekit.io.kitti import KittiDataset
 from rangekit.targets import build_sample
@@ -36,7 +37,7 @@ def load():
     frame = dataset[min(2, len(dataset) - 1)]
     intrinsics = estimate_intrinsics(frame.points)
     image = assemble(frame.points, intrinsics, width=2048, fov="front90")
-    return build_sample(image, frame.boxes, meta={"frame_id": frame.frame_id}), f"{root.name} {frame.frame_id}"
+    return build_sample(image, frame.boxes, KITTI_CLASSES, meta={"frame_id": frame.frame_id}), f"{root.name} {frame.frame_id}"
 
 
 def colour_scalar(values: np.ndarray, valid: np.ndarray, low: float, high: float) -> np.ndarray:

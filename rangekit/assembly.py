@@ -323,3 +323,17 @@ def _scatter(image: RangeImage, channels: dict[str, np.ndarray], pix: np.ndarray
         tensor[CHANNEL_INDEX[name]][pix] = values if sel is None else values[sel]
     image.mask.reshape(-1)[pix] = True
     image.point_index.reshape(-1)[pix] = ids
+
+
+def crop_columns(image: RangeImage, offset: int, width: int) -> RangeImage:
+    """Columns ``offset .. offset + width - 1`` (wrapping) of a full-sweep image and its layers and fields."""
+    cols = (offset + np.arange(width)) % image.width
+    return RangeImage(
+        tensor=np.ascontiguousarray(image.tensor[:, :, cols]),
+        mask=np.ascontiguousarray(image.mask[:, cols]),
+        point_index=np.ascontiguousarray(image.point_index[:, cols]),
+        column_offset=offset,
+        full_width=image.width,
+        fields={k: np.ascontiguousarray(v[:, cols]) for k, v in image.fields.items()},
+        layers=[crop_columns(layer, offset, width) for layer in image.layers],
+    )

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -67,8 +67,6 @@ IGNORE = -1
 """Class id of boxes a trainer should neither learn nor penalise (e.g. KITTI Van for a Car detector)."""
 NEIGHBOUR_EMPTY = -1
 """``top_same`` / ``left_same`` value where this pixel or its neighbour is empty or off the image."""
-WAYMO_LEVEL_2_MAX_POINTS = 5
-"""Waymo's rule: a box with at most this many lidar points is LEVEL_2 (hard)."""
 
 
 @dataclass(frozen=True)
@@ -121,48 +119,38 @@ class ClassMap:
             raise ConfigError(f"not a class map: {exc}") from None
 
 
-KITTI_CLASS_MAP = ClassMap(
-    {"Car": 1, "Pedestrian": 2, "Cyclist": 3, "Van": IGNORE, "Truck": IGNORE, "Person_sitting": IGNORE, "Tram": IGNORE, "Misc": IGNORE}
-)
-"""KITTI default: Car 1, Pedestrian 2, Cyclist 3; Van, Truck, Person_sitting, Tram, Misc ignored (-1)."""
-WAYMO_CLASS_MAP = ClassMap({"Vehicle": 1, "Pedestrian": 2, "Cyclist": 3, "Sign": 4, "Unknown": IGNORE})
-"""Waymo default: Vehicle 1, Pedestrian 2, Cyclist 3, Sign 4; Unknown ignored (-1)."""
-DEFAULT_CLASS_MAPS: dict[str, ClassMap] = {"kitti": KITTI_CLASS_MAP, "waymo": WAYMO_CLASS_MAP}
-
-
-def class_map_for(dataset: str) -> ClassMap:
-    """The default class map of ``dataset`` ("kitti" or "waymo")."""
-    try:
-        return DEFAULT_CLASS_MAPS[dataset.lower()]
-    except KeyError:
-        raise ConfigError(f"no default class map for dataset {dataset!r}; pass class_map= (known: {', '.join(DEFAULT_CLASS_MAPS)})") from None
-
-
 def wrap_angle(angle):
     """Angle(s) wrapped into [-pi, pi), radians, computed in float64."""
     return np.mod(np.asarray(angle, dtype=np.float64) + math.pi, TWO_PI) - math.pi
 
 
+DifficultyRule = Callable[[Boxes, np.ndarray], np.ndarray]
+"""A dataset's difficulty rule: (boxes, box_points (M,) points inside each box) -> (M,) int8 levels."""
+
+
+def keep_difficulty(boxes: Boxes, box_points: np.ndarray) -> np.ndarray:
+    """The boxes' own difficulty levels (the reader's), as int8."""
+    return boxes.difficulty.astype(np.int8)
+
+
 def build_sample(
     range_image: RangeImage,
     boxes: Boxes,
-    class_map: ClassMap | None = None,
+    class_map: ClassMap,
     meta: Mapping[str, Any] | None = None,
-    dataset: str | None = None,
+    difficulty: DifficultyRule = keep_difficulty,
 ) -> Sample:
     """Pack a range image and its frame's boxes into a Sample with all training targets.
 
-    ``boxes`` in the image's sensor / vehicle frame. ``dataset`` ("kitti" or
-    "waymo"; default ``meta["dataset"]``, else "kitti") picks the default
-    class map and the difficulty rule: KITTI keeps the reader's easy /
-    moderate / hard (0 / 1 / 2, -1 unknown); Waymo keeps a labelled LEVEL_2
-    and makes every box with at most 5 points LEVEL_2, the rest LEVEL_1.
-    Boxes with non-finite parameters or a non-positive size raise an
-    :class:`InputError` naming the frame and the box.
+    ``boxes`` in the image's sensor / vehicle frame; ``class_map`` gives their
+    training ids and ``difficulty(boxes, box_points)`` their difficulty
+    levels (default: the boxes' own). A dataset's defaults for both are its
+    adapter's (``rangekit.datasets.get(name).class_map`` / ``.difficulty``).
+    ``meta`` is copied into the Sample's metadata, with the image's geometry,
+    stats and the class map added. Boxes with non-finite parameters or a
+    non-positive size raise an :class:`InputError` naming the frame and the box.
     """
     meta = dict(meta or {})
-    dataset = (dataset or meta.get("dataset") or "kitti").lower()
-    class_map = class_map or class_map_for(dataset)
     frame_id = meta.get("frame_id")
     params = np.asarray(boxes.params, dtype=np.float64)
     bad = ~(np.isfinite(params).all(axis=1) & (params[:, 3:6] > 0).all(axis=1))
@@ -183,10 +171,9 @@ def build_sample(
         tensors[FIELD_PREFIX + name] = value
     geometry = {"full_width": int(range_image.full_width), "column_offset": int(range_image.column_offset)}
     tensors.update(compute_targets(tensors, geometry["full_width"]))
-    tensors[BOX_DIFFICULTY] = _difficulty(boxes, tensors[BOX_POINTS], dataset)
+    tensors[BOX_DIFFICULTY] = np.asarray(difficulty(boxes, tensors[BOX_POINTS]), dtype=np.int8)
     meta.setdefault("frame_id", None)
     meta.update(
-        dataset=dataset,
         fov=_fov_edges(range_image),
         width=int(range_image.width),
         height=int(range_image.height),
@@ -204,25 +191,6 @@ def _fov_edges(range_image: RangeImage) -> list[float] | None:
     step = TWO_PI / range_image.full_width
     left = math.pi - range_image.column_offset * step
     return [float(wrap_angle(left)), float(wrap_angle(left - range_image.width * step))]
-
-
-def _difficulty(boxes: Boxes, box_points: np.ndarray, dataset: str) -> np.ndarray:
-    if dataset != "waymo":
-        return boxes.difficulty.astype(np.int8)
-    return waymo_difficulty(boxes.difficulty, boxes.attrs.get("num_lidar_points_in_box", box_points))
-
-
-def waymo_difficulty(detection_level: np.ndarray, num_points: np.ndarray) -> np.ndarray:
-    """WOD detection difficulty per box: 2 (LEVEL_2) or 1 (LEVEL_1).
-
-    LEVEL_2 are the boxes annotated LEVEL_2 and every box with at most
-    ``WAYMO_LEVEL_2_MAX_POINTS`` lidar points (the WOD paper's definition);
-    the rest are LEVEL_1. WOD's metrics tool applies the point rule only to
-    boxes without an annotated level; the two differ only for a box
-    annotated LEVEL_1 with at most 5 points.
-    """
-    level2 = (np.asarray(detection_level) == 2) | (np.asarray(num_points) <= WAYMO_LEVEL_2_MAX_POINTS)
-    return np.where(level2, 2, 1).astype(np.int8)
 
 
 def compute_targets(tensors: Mapping[str, np.ndarray], full_width: int) -> dict[str, np.ndarray]:

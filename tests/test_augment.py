@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from rangekit import Boxes, ConfigError
+from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
 from rangekit import augment as A
 from rangekit.assembly import assemble
 from rangekit.sample import Sample
@@ -38,7 +39,7 @@ def scene():
 
 
 def make_sample(spec, points, boxes, fov=None, width=WIDTH) -> Sample:
-    return build_sample(assemble(points, spec.intrinsics(), width=width, fov=fov), boxes, meta={"frame_id": "sim"})
+    return build_sample(assemble(points, spec.intrinsics(), width=width, fov=fov), boxes, KITTI_CLASSES, meta={"frame_id": "sim"})
 
 
 def assert_samples_equal(got: Sample, want: Sample, exact_floats: bool) -> None:
@@ -244,4 +245,4 @@ def test_kitti_augmented_targets_recompute(kitti_root):
 
 
 def make_sample_from(frame, intr, fov) -> Sample:
-    return build_sample(assemble(frame.points, intr, width=2048, fov=fov), frame.boxes, meta={"frame_id": frame.frame_id})
+    return build_sample(assemble(frame.points, intr, width=2048, fov=fov), frame.boxes, KITTI_CLASSES, meta={"frame_id": frame.frame_id})

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 
 from cli.main import app
 from rangekit.assembly import assemble
+from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.errors import ConfigError, InputError
 from rangekit.io.kitti import KittiDataset
@@ -76,7 +77,7 @@ def test_shards_hold_the_pipeline_output_of_each_frame(tmp_path, fixture_root):
     for i in range(len(ds_in)):
         frame = ds_in[i]
         image = assemble(frame.points, intrinsics, width=2048, fov="full")
-        want = build_sample(image, frame.boxes, None, {"frame_id": frame.frame_id, "dataset": "kitti"})
+        want = build_sample(image, frame.boxes, KITTI_CLASSES, {"frame_id": frame.frame_id, "dataset": "kitti"})
         item = ds[i]
         assert item["meta"]["frame_id"] == frame.frame_id
         for name, array in want.tensors.items():
@@ -331,7 +332,7 @@ def test_real_kitti_with_estimated_intrinsics(tmp_path, kitti_root):
     assert [s.frames for s in m.shards] == [2, 1]
     for i in range(3):
         frame = ds_in[i]
-        want = build_sample(assemble(frame.points, intrinsics, width=2048, fov="full"), frame.boxes, None,
+        want = build_sample(assemble(frame.points, intrinsics, width=2048, fov="full"), frame.boxes, KITTI_CLASSES,
                             {"frame_id": frame.frame_id, "dataset": "kitti"})
         for name in ("range_image", "mask", "point_index", *LAYER_NAMES, "target/class", "boxes"):
             np.testing.assert_array_equal(ds[i][name], want[name], err_msg=name)

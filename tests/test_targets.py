@@ -12,7 +12,10 @@ from rangekit import Boxes, ConfigError, InputError, LaserIntrinsics, points_in_
 from rangekit.assembly import assemble
 from rangekit.io import kitti
 from rangekit.synth import Scene, simulate
+from rangekit import datasets
 from rangekit import targets as T
+from rangekit.datasets import waymo as waymo_adapter
+from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
 from rangekit.targets import ClassMap, build_sample, compute_targets, relative_boxes
 
 from test_assembly import storage_order_intrinsics, symmetric_spec
@@ -36,7 +39,7 @@ def pixel_points(sample):
 def test_instances_are_points_in_boxes_of_the_pixels(sim):
     spec, scan = sim
     for fov in (None, "front90"):
-        sample = build_sample(assemble(scan.points, spec.intrinsics(), fov=fov), scan.boxes)
+        sample = build_sample(assemble(scan.points, spec.intrinsics(), fov=fov), scan.boxes, KITTI_CLASSES)
         xyz, flat = pixel_points(sample)
         expected = np.full(sample["mask"].size, -1, dtype=np.int32)
         expected[flat] = points_in_boxes(xyz, sample["boxes"])
@@ -59,7 +62,7 @@ def test_boxes_behind_across_the_seam_and_around_the_sensor():
     )
     boxes = Boxes(params, np.array(["Car", "Van", "Misc", "Cyclist"]), np.zeros(4))
     for fov in (None, (-3 * math.pi / 4, 3 * math.pi / 4)):
-        sample = build_sample(assemble(scan.points, spec.intrinsics(), fov=fov), boxes)
+        sample = build_sample(assemble(scan.points, spec.intrinsics(), fov=fov), boxes, KITTI_CLASSES)
         xyz, flat = pixel_points(sample)
         expected = np.full(sample["mask"].size, -1, dtype=np.int32)
         expected[flat] = points_in_boxes(xyz, sample["boxes"])
@@ -89,7 +92,7 @@ def test_owners_need_only_the_xyz_channels(sim):
     """Waymo-like images: x, y, z in a frame whose origin is 1.4 m behind the sensor, the
     azimuth channel the column's angle in the sensor frame (as Waymo stores it)."""
     spec, scan = sim
-    sample = build_sample(assemble(scan.points, spec.intrinsics()), Boxes.empty())
+    sample = build_sample(assemble(scan.points, spec.intrinsics()), Boxes.empty(), KITTI_CLASSES)
     image = sample["range_image"].copy()
     mask = sample["mask"]
     image[5] = np.where(mask, image[5] + 1.4, 0.0)
@@ -133,12 +136,12 @@ def test_instances_follow_simulator_truth(sim):
     grown = scan.boxes.params + [0, 0, 0, 0.2, 0.2, 0.2, 0]
     boxes = Boxes(grown, scan.boxes.class_names, scan.boxes.difficulty)
     ri = assemble(scan.points, spec.intrinsics())
-    sample = build_sample(ri, boxes)
+    sample = build_sample(ri, boxes, KITTI_CLASSES)
     truth = scan.box_index[ri.point_index[ri.mask]]
     got = sample["target/instance"][ri.mask]
     on_object = truth >= 0
     assert on_object.sum() > 1000 and np.array_equal(got[on_object], truth[on_object])
-    classes = T.KITTI_CLASS_MAP.lookup(scan.boxes.class_names)
+    classes = KITTI_CLASSES.lookup(scan.boxes.class_names)
     assert np.array_equal(sample["target/class"][ri.mask][on_object], classes[truth[on_object]])
     assert np.all(sample["target/class"][sample["target/instance"] < 0] == 0)
 
@@ -146,7 +149,7 @@ def test_instances_follow_simulator_truth(sim):
 def test_same_object_neighbours_brute_force(sim):
     spec, scan = sim
     for fov, wraps in (("front90", False), (None, True)):
-        sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1024, fov=fov), scan.boxes)
+        sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1024, fov=fov), scan.boxes, KITTI_CLASSES)
         inst, mask = sample["target/instance"], sample["mask"]
         top, left = sample["target/top_same"], sample["target/left_same"]
         h, w = mask.shape
@@ -165,7 +168,7 @@ def test_same_object_neighbours_brute_force(sim):
 
 def test_pixel_counts_and_box_targets(sim):
     spec, scan = sim
-    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=700), scan.boxes)
+    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=700), scan.boxes, KITTI_CLASSES)
     inst = sample["target/instance"]
     ids, counts = np.unique(inst[inst >= 0], return_counts=True)
     per_box = np.zeros(len(scan.boxes), dtype=np.int64)
@@ -203,7 +206,7 @@ def test_relative_boxes_hand_values():
 
 def test_relative_targets_rebuild_the_boxes(sim):
     spec, scan = sim
-    sample = build_sample(assemble(scan.points, spec.intrinsics()), scan.boxes)
+    sample = build_sample(assemble(scan.points, spec.intrinsics()), scan.boxes, KITTI_CLASSES)
     owned = sample["target/instance"] >= 0
     rel = sample["target/box_relative"][:, owned].astype(np.float64)
     ch = sample["range_image"][:, owned].astype(np.float64)
@@ -223,7 +226,7 @@ def test_kitti_frames(kitti_root):
     frame = ds[1]  # Truck, Car, Cyclist
     intr, _ = storage_order_intrinsics(frame.points)
     ri = assemble(frame.points, intr)
-    sample = build_sample(ri, frame.boxes, meta={"frame_id": frame.frame_id})
+    sample = build_sample(ri, frame.boxes, KITTI_CLASSES, meta={"frame_id": frame.frame_id, "dataset": "kitti"})
     assert list(frame.boxes.class_names) == ["Truck", "Car", "Cyclist"]
     assert list(sample["box_class"]) == [-1, 1, 3]
     assert np.array_equal(sample["box_difficulty"], frame.boxes.difficulty)
@@ -239,21 +242,21 @@ def test_kitti_frames(kitti_root):
     assert set(np.unique(cls[sample["target/instance"] == 1])) == {1}
     meta = sample.meta
     assert meta["frame_id"] == "000001" and meta["dataset"] == "kitti" and meta["width"] == 2048
-    assert meta["stats"] == ri.stats and ClassMap.from_dict(meta["class_map"]) == T.KITTI_CLASS_MAP
+    assert meta["stats"] == ri.stats and ClassMap.from_dict(meta["class_map"]) == KITTI_CLASSES
 
 
 def test_class_maps():
-    assert T.class_map_for("waymo").lookup(["Vehicle", "Pedestrian", "Cyclist", "Sign"]).tolist() == [1, 2, 3, 4]
-    assert T.KITTI_CLASS_MAP.lookup(["Car", "Van", "Pedestrian", "Person_sitting", "Cyclist"]).tolist() == [1, -1, 2, -1, 3]
-    assert T.KITTI_CLASS_MAP.names == {1: "Car", 2: "Pedestrian", 3: "Cyclist"}
+    assert waymo_adapter.CLASS_MAP.lookup(["Vehicle", "Pedestrian", "Cyclist", "Sign"]).tolist() == [1, 2, 3, 4]
+    assert KITTI_CLASSES.lookup(["Car", "Van", "Pedestrian", "Person_sitting", "Cyclist"]).tolist() == [1, -1, 2, -1, 3]
+    assert KITTI_CLASSES.names == {1: "Car", 2: "Pedestrian", 3: "Cyclist"}
     with pytest.raises(ConfigError, match="Boat"):
-        T.KITTI_CLASS_MAP.lookup(["Boat"])
+        KITTI_CLASSES.lookup(["Boat"])
     assert ClassMap({"Car": 1}, unknown=-1).lookup(["Boat", "Car"]).tolist() == [-1, 1]
     for bad in ({"Car": 0}, {"Car": 200}, {"Car": "1"}):
         with pytest.raises(ConfigError):
             ClassMap(bad)
     with pytest.raises(ConfigError):
-        T.class_map_for("nuscenes")
+        datasets.get("nuscenes")
     custom = ClassMap({"Car": 1, "Van": 1, "Pedestrian": 2})
     assert ClassMap.from_dict(custom.to_dict()) == custom and custom.names == {1: "Car", 2: "Pedestrian"}
 
@@ -262,9 +265,9 @@ def test_waymo_difficulty_by_point_count(sim):
     spec, scan = sim
     params = np.array([[10.0, 0.0, -1.0, 4.0, 2.0, 1.6, 0.0], [30.0, 5.0, -1.0, 4.0, 2.0, 1.6, 0.0], [200.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]])
     boxes = Boxes(params, np.array(["Vehicle", "Vehicle", "Sign"]), np.array([0, 2, 0]), {"num_lidar_points_in_box": np.array([50, 80, 3])})
-    sample = build_sample(assemble(scan.points, spec.intrinsics()), boxes, dataset="waymo")
+    sample = build_sample(assemble(scan.points, spec.intrinsics()), boxes, waymo_adapter.CLASS_MAP, difficulty=waymo_adapter.difficulty)
     assert sample["box_difficulty"].tolist() == [1, 2, 2]
-    assert sample["box_class"].tolist() == [1, 1, 4] and sample.meta["dataset"] == "waymo"
+    assert sample["box_class"].tolist() == [1, 1, 4]
 
 
 def test_bad_boxes_raise(sim):
@@ -273,21 +276,21 @@ def test_bad_boxes_raise(sim):
     for bad in ([1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 0.0], [1.0, 0.0, 0.0, 1.0, -1.0, 1.0, 0.0], [np.nan, 0, 0, 1, 1, 1, 0]):
         boxes = Boxes(np.array([[5.0, 0, 0, 1, 1, 1, 0], bad]), np.array(["Car", "Car"]), np.zeros(2))
         with pytest.raises(InputError, match="box 1"):
-            build_sample(ri, boxes, meta={"frame_id": "f7"})
+            build_sample(ri, boxes, KITTI_CLASSES, meta={"frame_id": "f7"})
 
 
 def test_no_boxes_and_empty_image(sim):
     spec, scan = sim
-    sample = build_sample(assemble(scan.points, spec.intrinsics()), Boxes.empty())
+    sample = build_sample(assemble(scan.points, spec.intrinsics()), Boxes.empty(), KITTI_CLASSES)
     assert sample["boxes"].shape == (0, 7) and np.all(sample["target/instance"] == -1) and np.all(sample["target/class"] == 0)
-    empty = build_sample(assemble(np.zeros((0, 4), np.float32), spec.intrinsics()), scan.boxes)
+    empty = build_sample(assemble(np.zeros((0, 4), np.float32), spec.intrinsics()), scan.boxes, KITTI_CLASSES)
     assert np.all(empty["box_points"] == 0) and empty["target/num_valid"][0] == 0
 
 
 def test_recomputed_targets_equal_the_built_ones(sim):
     spec, scan = sim
     for fov in (None, "front90"):
-        sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1500, fov=fov), scan.boxes)
+        sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1500, fov=fov), scan.boxes, KITTI_CLASSES)
         again = compute_targets(sample.tensors, sample.meta["full_width"])
         assert set(again) == set(T.TARGET_NAMES)
         for name, value in again.items():
@@ -297,6 +300,6 @@ def test_recomputed_targets_equal_the_built_ones(sim):
 def test_documented_tensor_names(sim):
     """docs/targets.md lists exactly the tensors a sample holds, with their dtypes."""
     spec, scan = sim
-    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=512), scan.boxes)
+    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=512), scan.boxes, KITTI_CLASSES)
     documented = dict(re.findall(r"^\| `([a-z_/]+)` \| [^|]+ \| (\w+) \|", DOCS.read_text(), flags=re.M))
     assert documented == {name: str(value.dtype) for name, value in sample.tensors.items()}

@@ -11,7 +11,7 @@ import rangekit
 from rangekit import CHANNELS, InputError
 from rangekit.boxes import points_in_boxes
 from rangekit.io.waymo import LASER_IDS, WaymoDataset, WaymoSegment
-from rangekit.targets import WAYMO_CLASS_MAP
+from rangekit.datasets.waymo import CLASS_MAP as WAYMO_CLASS_MAP
 
 
 @pytest.fixture(scope="module")

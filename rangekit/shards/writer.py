@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..sample import Sample
 from .codec import cast_for_storage, encode_pieces, image_shape_of, is_per_pixel
 from .mcapio import McapChunkWriter

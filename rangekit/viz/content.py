@@ -10,7 +10,7 @@ from ..errors import InputError
 from ..range_image import LayerPoints, RangeImage
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
-from ..targets import LAYER_NAMES
+from ..targets import LAYER_NAMES, ClassMap
 
 
 @dataclass
@@ -41,7 +41,9 @@ class ViewContent:
     ``intrinsics`` the estimator's result (KITTI raw data only) and
     ``accumulator`` its ``rangekit.calibration.hough.HoughAccumulator`` when it was estimated here;
     ``full_width`` columns of the full sweep (for the horizontal resolution);
-    ``title`` names the source and ``notes`` further lines of the summary.
+    ``title`` names the source and ``notes`` further lines of the summary;
+    ``sample`` the Sample shown, when it came from one (exactly what a
+    shard of the same frame and options holds).
     """
 
     points: np.ndarray
@@ -62,6 +64,7 @@ class ViewContent:
     full_width: int | None = None
     title: str = ""
     notes: dict[str, str] = field(default_factory=dict)
+    sample: Sample | None = None
 
 
 def _xyz(tensor: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -109,8 +112,6 @@ def content_from_sample(
     mask = np.asarray(t["mask"]).astype(bool)
     names = dict(class_names or {})
     if not names and isinstance(sample.meta.get("class_map"), dict):
-        from ..targets import ClassMap
-
         names = ClassMap.from_dict(sample.meta["class_map"]).names
     box_ids = np.asarray(t.get("box_class", np.zeros(0)), dtype=np.int64).reshape(-1)
     boxes = np.asarray(t.get("boxes", np.zeros((0, 7))), dtype=np.float64).reshape(-1, 7)
@@ -146,4 +147,5 @@ def content_from_sample(
         class_names=names,
         full_width=sample.meta.get("full_width"),
         title=title,
+        sample=sample,
     )

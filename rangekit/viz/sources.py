@@ -1,20 +1,27 @@
 """Open any source the viewer takes as a :class:`~rangekit.viz.ViewContent`.
 
-A SOURCE is a shards folder (``manifest.json`` from ``rangekit convert``), a
-KITTI object root or split folder (``training/velodyne/*.bin``), one KITTI
-``.bin`` scan, or a Waymo ``.tfrecord`` segment. Raw KITTI data goes through
-the whole pipeline: laser intrinsics (estimated from the frame, or loaded),
-assembly and per-pixel targets.
+A SOURCE is a shards folder (``manifest.json`` from ``rangekit convert``),
+or anything a dataset adapter detects (``rangekit.datasets``): a KITTI
+object root or split folder (``training/velodyne/*.bin``), one KITTI
+``.bin`` scan, or a Waymo ``.tfrecord`` segment. Raw data goes through the
+adapter's own frame -> Sample step, the one conversion uses, so the viewer
+shows exactly what a shard of the same frame and options holds.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
+from .. import datasets
+from ..boxes import Boxes
+from ..datasets import kitti, waymo
+from ..datasets.base import estimate_from_scans, parse_width
 from ..errors import ConfigError, InputError
 from ..frame import Frame
 from ..io.kitti import KittiDataset, read_velodyne
+from ..io.waymo import WaymoSegment
 from ..sensor import LaserIntrinsics
+from ..shards import ShardDataset
 from .content import ViewContent, content_from_sample
 
 SOURCE_HELP = (
@@ -25,20 +32,28 @@ SOURCE_HELP = (
 
 @dataclass
 class ViewOptions:
-    """How raw data becomes an image: ``width`` columns of the full sweep, ``fov`` crop
-    (None, ``"front90"``, ...), ``intrinsics`` a JSON file from ``rangekit calibrate``
-    (None: estimate from the frame), ``with_targets`` log every ``target/*`` tensor,
+    """How raw data becomes an image, as ``rangekit convert`` makes it: ``width`` columns of the full
+    sweep or ``"native"`` (None: the dataset's default, KITTI 2048, Waymo native), ``fov`` crop (None,
+    ``"front90"``, ...), ``layers`` cap on collision layers (None: all), ``split`` named in the metadata
+    (None: the KITTI split, or a Waymo segment's folder name), ``intrinsics`` a JSON file from
+    ``rangekit calibrate`` (None: estimate from the frame), ``with_targets`` log every ``target/*`` tensor,
     ``color_by`` ``"row"`` (laser row) or ``"range"`` for the 3D points."""
 
-    width: int = 2048
+    width: int | str | None = None
     fov: str | None = None
     intrinsics: Path | None = None
     with_targets: bool = False
     color_by: str = "row"
+    layers: int | None = None
+    split: str | None = None
 
     def __post_init__(self) -> None:
         if self.color_by not in ("row", "range"):
             raise ConfigError(f"points are coloured by 'row' or 'range', not {self.color_by!r}")
+        if self.width is not None:
+            self.width = parse_width(self.width)
+        if self.layers is not None and self.layers <= 0:
+            raise ConfigError(f"layers must be positive or None, got {self.layers}")
 
 
 def source_kind(source: str | Path) -> str:
@@ -46,17 +61,14 @@ def source_kind(source: str | Path) -> str:
     path = Path(source)
     if not path.exists():
         raise InputError(f"no such file or folder; {SOURCE_HELP}", path)
+    if path.is_dir() and (path / "manifest.json").is_file():
+        return "shards"
+    for adapter in datasets.ADAPTERS.values():
+        if adapter.detect(path):
+            return f"{adapter.name}-bin" if adapter is kitti.ADAPTER and path.is_file() else adapter.name
     if path.is_file():
         suffix = path.suffix.lower()
-        if suffix == ".bin":
-            return "kitti-bin"
-        if suffix == ".tfrecord" or path.name.endswith(".tfrecord.gz"):
-            return "waymo"
         raise InputError(f"unsupported file type {suffix or '(no extension)'!r}; {SOURCE_HELP}", path)
-    if (path / "manifest.json").is_file():
-        return "shards"
-    if (path / "velodyne").is_dir() or (path / "training" / "velodyne").is_dir() or (path / "testing" / "velodyne").is_dir():
-        return "kitti"
     entries = sorted(p.name for p in path.iterdir())
     if not entries:
         raise InputError(f"the folder is empty; {SOURCE_HELP}", path)
@@ -79,7 +91,7 @@ def open_view(source: str | Path, index: int = 0, options: ViewOptions | None = 
     elif kind == "waymo":
         content = _waymo_view(Path(source), index, options)
     else:
-        content = _kitti_view(_kitti_frame(Path(source), index, kind), options)
+        content = _kitti_view(Path(source), index, kind, options)
     if options.color_by == "range":
         content.rows = None
     content.notes = {"source": f"{source} ({kind}), frame {index}", **content.notes}
@@ -91,50 +103,46 @@ def _check_index(index: int, count: int, what: str, path: Path) -> None:
         raise ConfigError(f"--index {index} is out of range: {path} holds {count} {what} (0..{count - 1})")
 
 
-def _kitti_frame(path: Path, index: int, kind: str) -> Frame:
+def _kitti_frame(path: Path, index: int, kind: str) -> tuple[Frame, KittiDataset | None]:
+    """The frame, and the dataset it belongs to (None for a lone scan outside a KITTI layout)."""
     if kind == "kitti":
         ds = KittiDataset(path)
         _check_index(index, len(ds), "frames", path)
-        return ds[index]
+        return ds[index], ds
     # A .bin inside a KITTI layout (.../velodyne/NNNNNN.bin) gets its labels and calibration.
     split = path.parent.parent
     if path.parent.name == "velodyne" and (split / "calib" / f"{path.stem}.txt").is_file():
         ds = KittiDataset(split)
         if path.stem in ds.frame_ids:
-            return ds[ds.frame_ids.index(path.stem)]
-    from ..boxes import Boxes
-
-    return Frame(frame_id=path.stem, points=read_velodyne(path), boxes=Boxes.empty(), source=str(path))
+            return ds[ds.frame_ids.index(path.stem)], ds
+    return Frame(frame_id=path.stem, points=read_velodyne(path), boxes=Boxes.empty(), source=str(path)), None
 
 
 def _intrinsics(frame: Frame, options: ViewOptions):
     """(intrinsics, Hough accumulator or None): loaded from ``options.intrinsics`` or estimated from the frame."""
     if options.intrinsics is not None:
         return LaserIntrinsics.from_json(options.intrinsics), None
-    from ..calibration.hough import hough_estimate
-
-    result = hough_estimate([frame.points])
+    result = estimate_from_scans(lambda _: frame.points, 1, 1, where=frame.source)[0]
     return result.intrinsics, result.accumulator
 
 
-def _kitti_view(frame: Frame, options: ViewOptions) -> ViewContent:
-    from ..assembly import assemble
-    from ..targets import build_sample
-
+def _kitti_view(path: Path, index: int, kind: str, options: ViewOptions) -> ViewContent:
+    frame, ds = _kitti_frame(path, index, kind)
     intrinsics, accumulator = _intrinsics(frame, options)
-    image = assemble(frame, intrinsics, width=options.width, fov=options.fov)
-    sample = build_sample(image, frame.boxes, meta={"frame_id": frame.frame_id, "dataset": "kitti"})
+    split = options.split if options.split is not None else (ds.split if ds else "")
+    sample_options = kitti.ADAPTER.sample_options(split=split, width=options.width, fov=options.fov,
+                                                  layers=options.layers)
+    name = kitti.source_name(frame, ds.root) if ds else Path(frame.source).name
+    sample, _ = kitti.frame_sample(frame, intrinsics, sample_options, name)
     content = content_from_sample(sample, with_targets=options.with_targets, title=frame.source)
-    content.full_width = image.full_width
     content.points = frame.points
-    content.rows = intrinsics.assign(frame.points, image.full_width)[0]
+    content.rows = intrinsics.assign(frame.points, content.full_width)[0]
     content.boxes = frame.boxes.params
     content.box_names = frame.boxes.class_names  # the dataset's own names; box_class_ids keep the training ids
     content.intrinsics = intrinsics
     content.accumulator = accumulator
-    content.point_index = image.point_index
     where = f"loaded from {options.intrinsics}" if options.intrinsics is not None else "estimated from this frame alone"
-    content.notes = {"frame id": frame.frame_id, "intrinsics": where, "assembly": _stats(image.stats)}
+    content.notes = {"frame id": frame.frame_id, "intrinsics": where, "assembly": _stats(sample.meta["stats"])}
     return content
 
 
@@ -143,8 +151,6 @@ def _stats(stats: dict) -> str:
 
 
 def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
-    from ..shards import ShardDataset
-
     ds = ShardDataset(path)
     _check_index(index, len(ds), "frames", path)
     sample = ds.sample(index)
@@ -155,14 +161,16 @@ def _shards_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
 
 def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
     """The TOP lidar's first return as the range image (second return as its layer), every laser in 3D."""
-    from ..io.waymo import WaymoSegment
-
     segment = WaymoSegment(path)
     _check_index(index, len(segment), "frames", path)
     frame = segment[index]
-    if ("TOP", 1) not in frame.range_images:
-        raise InputError("frame has no TOP lidar range image", path, f"frame {index}")
-    content = content_from_sample(frame.sample("TOP"), with_targets=options.with_targets, title=f"{path}[{index}]")
+    if (waymo.LASER, 1) not in frame.range_images:
+        raise InputError(f"frame has no {waymo.LASER} lidar range image", path, f"frame {index}")
+    split = options.split if options.split is not None else Path(frame.source).resolve().parent.name
+    sample_options = waymo.ADAPTER.sample_options(split=split, width=options.width, fov=options.fov,
+                                                  layers=options.layers)
+    sample, _ = waymo.frame_sample(frame, sample_options)
+    content = content_from_sample(sample, with_targets=options.with_targets, title=f"{path}[{index}]")
     content.points = frame.points[:, :3]
     content.rows = None  # five lasers: colour by range
     content.box_names = frame.boxes.class_names

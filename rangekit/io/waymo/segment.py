@@ -15,7 +15,6 @@ from ...conventions import CHANNEL_INDEX
 from ...errors import ConfigError, InputError
 from ...frame import Frame
 from ...range_image import RangeImage
-from ...targets import build_sample, waymo_difficulty
 from . import f32math
 from .frame import (
     LABEL_TYPES,
@@ -92,37 +91,44 @@ class WaymoFrame(Frame):
             self._points = np.concatenate(parts) if parts else np.zeros((0, len(POINT_FIELDS)), np.float32)
         return self._points
 
-    def sample(self, laser: str = "TOP", class_map=None):
+    def sample(self, laser: str = "TOP", class_map=None, split: str | None = None):
         """A ``rangekit.Sample``: ``laser``'s return-1 image (return 2 as the extra layer) with box targets.
 
-        Goes through ``rangekit.targets.build_sample``, the same target code as
-        KITTI, with the Waymo class map unless ``class_map`` is given. Its
+        Exactly the sample ``rangekit convert waymo`` stores for this frame
+        (native width, full sweep; ``rangekit.datasets.waymo.frame_sample``),
+        with the Waymo class map unless ``class_map`` is given and ``split``
+        (default: the segment's folder name) in its metadata. Its
         ``InputError`` names this frame's file and record.
         """
-        first = self.range_images[(laser, 1)]
-        second = self.range_images.get((laser, 2))
-        layers = [] if second is None or not second.mask.any() else [second]
-        image = RangeImage(
-            first.tensor, first.mask, first.point_index, fields=dict(first.fields), layers=layers, stats=dict(first.stats)
-        )
-        meta = {
-            "frame_id": self.frame_id,
-            "dataset": "waymo",
-            "source": self.source,
-            "record": self.record,
-            "laser": laser,
-            "context_name": self.context_name,
-            "timestamp_micros": int(self.timestamp_micros),
-            "pose": self.pose.tolist(),
-        }
+        from ...datasets import waymo as adapter  # the adapter builds on this reader: imported when used
+
+        options = adapter.ADAPTER.sample_options(class_map=class_map, split=split or Path(self.source).resolve().parent.name,
+                                                 width="native")
         try:
-            return build_sample(image, self.boxes, class_map, meta)
+            return adapter.frame_sample(self, options, laser)[0]
         except InputError as exc:
             raise InputError(exc.reason, exc.path or self.source or None, f"record {self.record}") from None
 
     def __repr__(self) -> str:
         images = ", ".join(f"{name}/{r}: {ri.height}x{ri.width}" for (name, r), ri in self.range_images.items())
         return f"WaymoFrame({self.frame_id!r}, {images}, {self.boxes!r})"
+
+
+LEVEL_2_MAX_POINTS = 5
+"""WOD's rule: a box with at most this many lidar points is LEVEL_2 (hard)."""
+
+
+def waymo_difficulty(detection_level: np.ndarray, num_points: np.ndarray) -> np.ndarray:
+    """WOD detection difficulty per box: 2 (LEVEL_2) or 1 (LEVEL_1).
+
+    LEVEL_2 are the boxes annotated LEVEL_2 and every box with at most
+    ``LEVEL_2_MAX_POINTS`` lidar points (the WOD paper's definition);
+    the rest are LEVEL_1. WOD's metrics tool applies the point rule only to
+    boxes without an annotated level; the two differ only for a box
+    annotated LEVEL_1 with at most 5 points.
+    """
+    level2 = (np.asarray(detection_level) == 2) | (np.asarray(num_points) <= LEVEL_2_MAX_POINTS)
+    return np.where(level2, 2, 1).astype(np.int8)
 
 
 def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:

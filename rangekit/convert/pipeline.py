@@ -1,4 +1,4 @@
-"""Convert a dataset split into shards: plan, resume, run tasks on an engine, write the manifest.
+"""The conversion pipeline: plan, resume, run tasks on an engine, write the manifest.
 
 A task is ``(shard number, frame range)``: it reads, assembles and targets
 those frames, checks each against the frame quality gates
@@ -24,148 +24,27 @@ import re
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-from . import __version__
-from .conventions import CHANNELS
-from .errors import ConfigError, InputError, OutputError
-from .fingerprints import InputSpan, all_unchanged, fingerprint
-from .quality import GateFailure, QualityError, QualityGates, check_estimate, check_frame
-from .sensor import LaserIntrinsics
-from .shards.codec import STORE_DTYPES
-from .shards.engines import frame_done, run_local, run_ray
-from .shards.files import plain_file_inside
-from .shards.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
-from .shards.mcapio import COMPRESSIONS
-from .shards.sources import class_map, open_source, read_sample
-from .shards.writer import PARTIAL_SUFFIX, ShardWriter, merge_specs, sha256_file
+from .._version import __version__
+from ..conventions import CHANNELS
+from ..errors import ConfigError, InputError, OutputError
+from ..fingerprints import InputSpan, all_unchanged, fingerprint
+from ..quality import GateFailure, QualityError, QualityGates, check_estimate, check_frame
+from ..sensor import LaserIntrinsics
+from ..shards.files import plain_file_inside
+from ..shards.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
+from ..shards.writer import PARTIAL_SUFFIX, ShardWriter, merge_specs, sha256_file
+from .config import ConvertConfig, RunOptions, config_differences
+from .engines import frame_done, run_local, run_ray
+from .sources import open_source, read_sample
 
 STATE_DIR = ".rangekit"
 LOCK_NAME = "lock"
-FOVS = ("full", "front90")
-ENGINES = ("local", "ray")
 _SHARD_FILE = re.compile(r"shard-\d{5}\.mcap")
 _RECORD_FILE = re.compile(r"shard-\d{5}\.json")
-
-
-@dataclass
-class ConvertConfig:
-    """Everything that decides a conversion's output (stored whole in the manifest).
-
-    ``width``: columns of the full sweep, or ``"native"`` (the sensor's own
-    shots per revolution); ``fov``: ``"full"`` (360 degrees) or ``"front90"``
-    (the 90 degrees straight ahead); ``intrinsics``: a ``LaserIntrinsics``
-    JSON file, or ``"auto"`` to estimate them from the first
-    ``intrinsics_frames`` frames; ``dtype``: storage dtype of per-pixel float
-    tensors; ``layers``: cap on collision layers per pixel (None: all);
-    ``limit``: convert at most this many frames (0: all);
-    ``class_map``: ``{"ids": {name: id}, "unknown": id}`` as
-    ``rangekit.targets.ClassMap.to_dict`` writes it (None: the dataset's default);
-    ``num_lasers``: the lasers the sensor has (None: the estimate finds the
-    count), estimated for and checked by the quality gates; ``gates``:
-    ``QualityGates`` thresholds to change (None: the defaults);
-    ``accept_low_quality``: write frames and estimates that fail a gate
-    (their failures are recorded in the manifest) instead of failing;
-    ``compression``: each shard chunk's compression (``zstd``, ``lz4`` or
-    ``none``); ``drop_nonfinite``: drop a KITTI scan's non-finite points and
-    points beyond ``rangekit.point_checks.MAX_RANGE_M`` (counted) instead of
-    refusing the frame. Input paths are stored absolute and resolved, so two
-    spellings of one folder are one config.
-    """
-
-    dataset: str
-    inputs: list[str]
-    split: str = "training"
-    width: int | str = 2048
-    fov: str = "full"
-    intrinsics: str = "auto"
-    intrinsics_frames: int = 10
-    frames_per_shard: int = 64
-    dtype: str = "float32"
-    layers: int | None = None
-    skip_bad: bool = False
-    limit: int = 0
-    class_map: dict[str, Any] | None = None
-    num_lasers: int | None = None
-    gates: dict[str, Any] | None = None
-    accept_low_quality: bool = False
-    compression: str = "zstd"
-    drop_nonfinite: bool = False
-
-    def __post_init__(self) -> None:
-        self.inputs = [str(Path(p).expanduser().resolve()) for p in self.inputs]
-        if self.intrinsics != "auto":
-            self.intrinsics = str(Path(self.intrinsics).expanduser().resolve())
-        if self.compression not in COMPRESSIONS:
-            raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
-        self.quality_gates()  # refuses bad thresholds now, not in the first task
-        if isinstance(self.width, str) and self.width != "native":
-            if not self.width.isdigit():
-                raise ConfigError(f"width must be a positive number of columns or 'native', got {self.width!r}")
-            self.width = int(self.width)
-        if isinstance(self.width, int) and self.width <= 0:
-            raise ConfigError(f"width must be positive, got {self.width}")
-        if self.fov not in FOVS:
-            raise ConfigError(f"fov must be one of {', '.join(FOVS)}, got {self.fov!r}")
-        if self.dtype not in STORE_DTYPES:
-            raise ConfigError(f"dtype must be one of {', '.join(STORE_DTYPES)}, got {self.dtype!r}")
-        if self.frames_per_shard <= 0:
-            raise ConfigError(f"frames_per_shard must be positive, got {self.frames_per_shard}")
-        if self.layers is not None and self.layers <= 0:
-            raise ConfigError(f"layers must be positive or None, got {self.layers}")
-        if self.intrinsics_frames <= 0:
-            raise ConfigError(f"intrinsics_frames must be positive, got {self.intrinsics_frames}")
-        if not self.inputs:
-            raise ConfigError("no inputs given")
-
-    def quality_gates(self) -> QualityGates:
-        """The gates this conversion applies: ``gates`` over the defaults, with ``num_lasers`` expected."""
-        gates = dict(self.gates or {})
-        known = {f.name for f in fields(QualityGates)} - {"num_lasers"}
-        unknown = sorted(set(gates) - known)
-        if unknown:
-            raise ConfigError(f"unknown quality gates {unknown} (known: {', '.join(sorted(known))}; "
-                              "the expected laser count is num_lasers)")
-        return QualityGates(**{**gates, "num_lasers": self.num_lasers})
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ConvertConfig":
-        return cls(**data)
-
-
-def config_differences(stored: dict[str, Any], config: dict[str, Any]) -> list[str]:
-    """``key: stored -> now`` for every config key whose value differs (missing keys count as differing)."""
-    missing = object()
-    out = []
-    for key in sorted(set(stored) | set(config)):
-        before, now = stored.get(key, missing), config.get(key, missing)
-        if before != now:
-            show = lambda v: "(absent)" if v is missing else json.dumps(v)  # noqa: E731
-            out.append(f"{key}: {show(before)} -> {show(now)}")
-    return out
-
-
-@dataclass
-class RunOptions:
-    """How to run (never changes the output): engine, worker processes, Ray address, overwrite."""
-
-    engine: str = "local"
-    workers: int = 0
-    address: str | None = None
-    overwrite: bool = False
-
-    def __post_init__(self) -> None:
-        if self.engine not in ENGINES:
-            raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
-        if not isinstance(self.workers, int) or self.workers < 0:
-            raise ConfigError(f"workers must be a positive number of processes, or 0 for one per core; got {self.workers!r}")
-        if self.workers == 0:
-            self.workers = os.cpu_count() or 1
 
 
 @dataclass
@@ -495,7 +374,7 @@ def build_manifest(config: ConvertConfig, source, sensor: dict[str, Any], record
                 "sensor_inputs": list(sensor_inputs or [])},
         sensor=sensor,
         channels=list(CHANNELS),
-        class_map=class_map(config).to_dict(),
+        class_map=config.target_class_map().to_dict(),
         tensors=tensors,
         config=config.to_dict(),
         shards=shards,
@@ -601,8 +480,9 @@ def _remove_if_empty_run(out: Path, created: list[Path]) -> None:
 
 def _convert_locked(config, out, options, source, began, on_plan, on_progress, on_stage, on_sensor) -> ConvertResult:
     _prepare_out(out, config, options.overwrite)
-    if on_stage and config.dataset == "kitti" and config.intrinsics == "auto":
-        on_stage(f"estimating the laser intrinsics from the first {min(config.intrinsics_frames, len(source))} frames")
+    stage = source.sensor_stage()
+    if on_stage and stage:
+        on_stage(stage)
     sensor, sensor_inputs, estimate_failures = _sensor(source, out, config)
     sensor_seconds = time.perf_counter() - began
     if on_sensor:

@@ -1,0 +1,112 @@
+"""What every dataset adapter provides (:class:`DatasetAdapter`), and the pieces adapters share.
+
+An adapter is the one place a dataset's knowledge lives: how to recognise
+its files (``detect``), its default :class:`~rangekit.targets.ClassMap` and
+difficulty rule, the option checks a conversion config gets when it is
+built (``check_options``), its conversion frame source (``source``, a class
+built from the config in every worker) and, in its module, the one
+frame -> Sample function that conversion, the viewer and the library all use.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable
+
+import numpy as np
+
+from ..calibration.hough import HoughConfig, HoughResult, hough_estimate
+from ..errors import ConfigError, InputError
+from ..targets import ClassMap, DifficultyRule
+
+if TYPE_CHECKING:
+    from ..convert.config import ConvertConfig
+
+
+@dataclass(frozen=True)
+class SampleOptions:
+    """How a frame becomes a Sample: the class map, the split named in the metadata, and the image geometry.
+
+    ``width``: columns of the full sweep or ``"native"``; ``fov``: the
+    horizontal crop (``"full"``, ``"front90"``, ...); ``layers``: the cap on
+    collision layers per pixel (None: all).
+    """
+
+    class_map: ClassMap
+    split: str
+    width: int | str = 2048
+    fov: str = "full"
+    layers: int | None = None
+
+
+@dataclass(frozen=True)
+class DatasetAdapter:
+    """One dataset's plug into rangekit (see the module docstring).
+
+    ``detect(path)`` is True when ``path`` (a file or folder) holds this
+    dataset; ``has_points`` whether its frames carry a raw point cloud (what
+    ``calibrate`` and ``inspect`` read); ``source`` the conversion frame
+    source class, called as ``source(config, sensor, threads)``.
+    """
+
+    name: str
+    description: str
+    class_map: ClassMap
+    difficulty: DifficultyRule
+    detect: Callable[[Path], bool]
+    check_options: Callable[["ConvertConfig"], None]
+    source: type
+    has_points: bool = True
+    default_width: int | str = 2048
+
+    def sample_options(self, class_map: ClassMap | None = None, split: str = "", width: int | str | None = None,
+                       fov: str | None = None, layers: int | None = None) -> SampleOptions:
+        """:class:`SampleOptions` with this dataset's defaults where an argument is None."""
+        return SampleOptions(class_map or self.class_map, split, self.default_width if width is None else width,
+                             fov or "full", layers)
+
+
+def parse_width(width: int | str) -> int | str:
+    """A width option as given on a command line or in a config: a positive column count, or ``"native"``."""
+    if isinstance(width, str) and width != "native":
+        if not width.isdigit():
+            raise ConfigError(f"width must be a positive number of columns or 'native', got {width!r}")
+        width = int(width)
+    if isinstance(width, int) and width <= 0:
+        raise ConfigError(f"width must be positive, got {width}")
+    return width
+
+
+def frame_stats(range_image, class_names) -> dict[str, int]:
+    """The image's point counts plus ``boxes/<class>`` label counts of one frame."""
+    stats = {str(k): int(v) for k, v in range_image.stats.items()}
+    names, counts = np.unique(np.asarray(class_names, dtype=str), return_counts=True)
+    stats.update({f"boxes/{name}": int(c) for name, c in zip(names, counts)})
+    return dict(sorted(stats.items()))
+
+
+def estimate_from_scans(read: Callable[[int], np.ndarray], count: int, frames: int, num_lasers: int | None = None,
+                        skip_bad: bool = False, where: str | Path = "",
+                        config: HoughConfig | None = None) -> tuple[HoughResult, list[int], int]:
+    """Estimate laser intrinsics from the first ``frames`` readable scans of ``count``.
+
+    ``read(i)`` returns scan ``i`` (N, >=3) in the sensor frame, metres.
+    A scan that raises ``InputError`` fails the estimate, or with
+    ``skip_bad`` is passed over (the next one is read instead). Returns the
+    Hough result, the indices of every scan tried (read or not), in order,
+    and how many scans the estimate used.
+    An ``InputError`` naming ``where`` when no scan could be read.
+    """
+    clouds, tried = [], []
+    for index in range(count):
+        if len(clouds) == frames:
+            break
+        tried.append(index)
+        try:
+            clouds.append(read(index))
+        except InputError:
+            if not skip_bad:
+                raise
+    if not clouds:
+        raise InputError("no readable frame to estimate the laser intrinsics from", where or None)
+    return hough_estimate(clouds, num_lasers, config), tried, len(clouds)

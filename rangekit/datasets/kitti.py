@@ -1,0 +1,143 @@
+"""The KITTI object dataset's adapter: ``velodyne/*.bin`` scans, ``label_2`` boxes, ``calib`` files.
+
+A KITTI scan is a raw point cloud: its frames become range images through
+the laser intrinsics (loaded from a file or estimated from the first scans)
+and :func:`rangekit.assembly.assemble`. :func:`frame_sample` is the one
+frame -> Sample step of conversion, the viewer and the library.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from ..assembly import assemble
+from ..errors import ConfigError
+from ..fingerprints import InputSpan
+from ..frame import Frame
+from ..io.kitti import KittiDataset, read_velodyne
+from ..quality import max_row_points, measured_shot_grid
+from ..sample import Sample
+from ..sensor import LaserIntrinsics
+from ..targets import IGNORE, ClassMap, build_sample, keep_difficulty
+from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
+
+if TYPE_CHECKING:
+    from ..convert.config import ConvertConfig
+
+NAME = "kitti"
+CLASS_MAP = ClassMap(
+    {"Car": 1, "Pedestrian": 2, "Cyclist": 3, "Van": IGNORE, "Truck": IGNORE, "Person_sitting": IGNORE, "Tram": IGNORE, "Misc": IGNORE}
+)
+"""KITTI default: Car 1, Pedestrian 2, Cyclist 3; Van, Truck, Person_sitting, Tram, Misc ignored (-1)."""
+
+
+def detect(path: Path) -> bool:
+    """A ``.bin`` scan, or a KITTI object root or split folder (holding ``velodyne/``)."""
+    if path.is_file():
+        return path.suffix.lower() == ".bin"
+    return any((path / sub / "velodyne").is_dir() for sub in (".", "training", "testing"))
+
+
+def check_options(config: "ConvertConfig") -> None:
+    """A KITTI conversion reads one dataset root."""
+    if len(config.inputs) != 1:
+        raise ConfigError(f"kitti conversion takes one dataset root, got {len(config.inputs)} inputs")
+
+
+def source_name(frame: Frame, split_root: Path) -> str:
+    """The frame's scan relative to the folder above its split (``training/velodyne/000000.bin``).
+
+    Where the data sits never changes a shard.
+    """
+    return Path(frame.source).relative_to(split_root.parent).as_posix()
+
+
+def frame_sample(frame: Frame, intrinsics: LaserIntrinsics, options: SampleOptions,
+                 source: str) -> tuple[Sample, dict[str, int]]:
+    """Frame -> (training Sample, stats): assembled with ``intrinsics`` into a range image, with box targets.
+
+    ``source`` is the scan's name in the metadata (:func:`source_name`).
+    The stats are the assembly's point counts, the ``boxes/<class>`` counts
+    and ``max_row_points`` (the quality gates' row fill).
+    """
+    image = assemble(frame.points, intrinsics, width=options.width, fov=options.fov, layers=options.layers)
+    meta = {"frame_id": frame.frame_id, "dataset": NAME, "split": options.split, "source": source}
+    sample = build_sample(image, frame.boxes, options.class_map, meta, keep_difficulty)
+    return sample, {**frame_stats(image, frame.boxes.class_names), "max_row_points": max_row_points(image)}
+
+
+class KittiSource:
+    """A KITTI object split (``config.inputs[0]``) for conversion; frames in sorted frame-id order."""
+
+    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
+        self.config = config
+        self.ds = KittiDataset(config.inputs[0], split=config.split, drop_nonfinite=config.drop_nonfinite)
+        self.split = self.ds.split
+        self.options = config.sample_options(self.split)
+        n = len(self.ds)
+        self.count = n if config.limit <= 0 else min(config.limit, n)
+        self._intrinsics: tuple[dict[str, Any], LaserIntrinsics] | None = None
+
+    def __len__(self) -> int:
+        return self.count
+
+    def frame_id(self, index: int) -> str:
+        return self.ds.frame_ids[index]
+
+    def source_path(self, index: int) -> str:
+        return str(self.ds.velodyne_path(index))
+
+    def skipped(self) -> list[dict[str, str]]:
+        return []
+
+    def frame_inputs(self, index: int) -> list[InputSpan]:
+        """The scan, and the calibration and label files (present or not) of frame ``index``."""
+        frame_id = self.ds.frame_ids[index]
+        spans = [InputSpan(str(self.ds.velodyne_path(index))), InputSpan(str(self.ds.root / "calib" / f"{frame_id}.txt"))]
+        if self.ds.has_labels:
+            spans.append(InputSpan(str(self.ds.root / "label_2" / f"{frame_id}.txt")))
+        return spans
+
+    def sensor_stage(self) -> str | None:
+        """What ``sensor()`` is about to do when it takes a while (estimating), for progress displays."""
+        if self.config.intrinsics != "auto":
+            return None
+        return f"estimating the laser intrinsics from the first {min(self.config.intrinsics_frames, len(self))} frames"
+
+    def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
+        """``{"intrinsics": LaserIntrinsics dict}`` loaded from a file or estimated from the first frames,
+        and the files it came from (the intrinsics file, or every scan tried for the estimate)."""
+        choice = self.config.intrinsics
+        if choice != "auto":
+            return {"intrinsics": LaserIntrinsics.from_json(Path(choice)).to_dict(), "origin": str(choice)}, [InputSpan(choice)]
+        result, tried, used = estimate_from_scans(
+            lambda i: read_velodyne(self.ds.velodyne_path(i), drop_nonfinite=self.config.drop_nonfinite),
+            len(self), self.config.intrinsics_frames, self.config.num_lasers, self.config.skip_bad, self.ds.root)
+        spans = [InputSpan(str(self.ds.velodyne_path(i))) for i in tried]
+        return {"intrinsics": result.intrinsics.to_dict(), "origin": f"estimated from the first {used} frames"}, spans
+
+    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
+        """The intrinsics' measured shots per revolution (None where the estimate found no shot grid)."""
+        return measured_shot_grid(self.intrinsics(sensor))
+
+    def intrinsics(self, sensor: dict[str, Any]) -> LaserIntrinsics:
+        """``sensor``'s LaserIntrinsics, kept between frames (its row lookup table costs more than a frame)."""
+        if self._intrinsics is None or self._intrinsics[0] != sensor["intrinsics"]:
+            self._intrinsics = (sensor["intrinsics"], LaserIntrinsics.from_dict(sensor["intrinsics"]))
+        return self._intrinsics[1]
+
+    def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
+        """Frame ``index`` read and made a training sample by :func:`frame_sample`."""
+        frame = self.ds[index]
+        return frame_sample(frame, self.intrinsics(sensor), self.options, source_name(frame, self.ds.root))
+
+
+ADAPTER = DatasetAdapter(
+    name=NAME,
+    description="a KITTI object root (holding training/velodyne/NNNNNN.bin) or a KITTI .bin scan",
+    class_map=CLASS_MAP,
+    difficulty=keep_difficulty,
+    detect=detect,
+    check_options=check_options,
+    source=KittiSource,
+)

@@ -1,0 +1,198 @@
+"""The Waymo Open Dataset (v1 perception ``.tfrecord`` segments) adapter.
+
+Waymo frames come as the lidars' own range images: the sample is the
+chosen laser's first return (the sensor's native columns, vehicle frame)
+with the second return as its extra layer, cropped to the field of view.
+:func:`frame_sample` is the one frame -> Sample step of conversion, the
+viewer and the library (``WaymoFrame.sample``).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..assembly import crop_columns, fov_columns
+from ..boxes import Boxes
+from ..errors import ConfigError
+from ..fingerprints import InputSpan
+from ..io.waymo import WaymoFrame, WaymoSegment
+from ..io.waymo.segment import waymo_difficulty
+from ..range_image import RangeImage
+from ..sample import Sample
+from ..targets import IGNORE, ClassMap, build_sample
+from .base import DatasetAdapter, SampleOptions, frame_stats
+
+if TYPE_CHECKING:
+    from ..convert.config import ConvertConfig
+
+NAME = "waymo"
+LASER = "TOP"
+TOP_COLUMNS = 2650
+"""The TOP lidar's shots per revolution in WOD v1: the only width its range images come at."""
+CLASS_MAP = ClassMap({"Vehicle": 1, "Pedestrian": 2, "Cyclist": 3, "Sign": 4, "Unknown": IGNORE})
+"""Waymo default: Vehicle 1, Pedestrian 2, Cyclist 3, Sign 4; Unknown ignored (-1)."""
+
+
+def difficulty(boxes: Boxes, box_points: np.ndarray) -> np.ndarray:
+    """WOD LEVEL_1 / LEVEL_2 (1 / 2): a labelled LEVEL_2, and every box with at most 5 lidar points, is LEVEL_2.
+
+    The points are the label's ``num_lidar_points_in_box`` where the boxes
+    carry it, else the points found inside each box (``box_points``).
+    """
+    return waymo_difficulty(boxes.difficulty, boxes.attrs.get("num_lidar_points_in_box", box_points))
+
+
+def detect(path: Path) -> bool:
+    """A ``.tfrecord`` (or ``.tfrecord.gz``) segment file."""
+    return path.is_file() and (path.suffix.lower() == ".tfrecord" or path.name.endswith(".tfrecord.gz"))
+
+
+def check_options(config: "ConvertConfig") -> None:
+    """Waymo range images come at the lidar's native width, with their own calibration."""
+    if config.width not in ("native", TOP_COLUMNS):
+        raise ConfigError(f"Waymo range images come at the lidar's native {TOP_COLUMNS} columns; "
+                          f"use --width native (got {config.width})")
+    if config.intrinsics != "auto":
+        raise ConfigError("Waymo segments carry their own lidar calibration: intrinsics files are for KITTI scans")
+
+
+def frame_sample(frame: WaymoFrame, options: SampleOptions, laser: str = LASER) -> tuple[Sample, dict[str, int]]:
+    """Frame -> (training Sample, stats): ``laser``'s returns 1 (image) and 2 (layer), cropped to the fov.
+
+    The stats count the points of both returns: ``input``, ``layer0``,
+    ``extra_layers``, ``outside_crop``, ``layers``, and ``boxes/<class>``.
+    A ``ConfigError`` when ``options.width`` is neither ``"native"`` nor the
+    image's own width.
+    """
+    first = frame.range_images[(laser, 1)]
+    second = frame.range_images.get((laser, 2))
+    if options.width not in ("native", first.width):
+        raise ConfigError(f"Waymo range images come at the lidar's native {first.width} columns; "
+                          f"use --width native (got {options.width})")
+    image = RangeImage(first.tensor, first.mask, first.point_index, fields=dict(first.fields),
+                       layers=[] if second is None or not second.mask.any() else [second])
+    offset, width = fov_columns(options.fov, first.width)
+    cropped = crop_columns(image, offset, width) if width < first.width else image
+    layer0 = int(cropped.mask.sum())
+    extra = int(sum(int(layer.mask.sum()) for layer in cropped.layers))
+    total = int(first.mask.sum()) + (0 if second is None else int(second.mask.sum()))
+    cropped.stats = {"input": total, "layer0": layer0, "extra_layers": extra, "outside_crop": total - layer0 - extra,
+                     "layers": 1 + len(cropped.layers)}
+    meta = {"frame_id": frame.frame_id, "dataset": NAME, "split": options.split, "source": Path(frame.source).name,
+            "record": frame.record, "context_name": frame.context_name,
+            "timestamp_micros": int(frame.timestamp_micros), "pose": np.asarray(frame.pose, dtype=float).tolist()}
+    sample = build_sample(cropped, frame.boxes, options.class_map, meta, difficulty)
+    return sample, frame_stats(cropped, frame.boxes.class_names)
+
+
+def _calibration_dict(calibration) -> dict[str, Any]:
+    beams = calibration.beam_inclinations
+    return {
+        "extrinsic": np.asarray(calibration.extrinsic, dtype=float).tolist(),
+        "beam_inclinations": None if beams is None else np.asarray(beams, dtype=float).tolist(),
+        "beam_inclination_min": float(calibration.beam_inclination_min),
+        "beam_inclination_max": float(calibration.beam_inclination_max),
+    }
+
+
+class WaymoSource:
+    """Waymo segments (``config.inputs``, in the order given) for conversion: the TOP lidar's range images.
+
+    Frames are numbered through the segments in order, records in file order.
+    """
+
+    laser = LASER
+
+    def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
+        self.config = config
+        self.threads = threads
+        self.split = config.split
+        self.options = config.sample_options(self.split)
+        self._segments: dict[int, WaymoSegment] = {}
+        if sensor is None:  # the driver: scan every segment's record headers once
+            counts = [len(self.segment(s).records) for s in range(len(config.inputs))]
+        else:  # a task: the counts the driver stored, and only the segments it reads get opened
+            counts = [entry["frames"] for entry in sensor["segments"]]
+        self.frames = [(s, r) for s, n in enumerate(counts) for r in range(n)]
+        if config.limit > 0:
+            self.frames = self.frames[: config.limit]
+
+    def segment(self, s: int) -> WaymoSegment:
+        """The ``WaymoSegment`` of input ``s``, opened on first use."""
+        if s not in self._segments:
+            self._segments[s] = WaymoSegment(self.config.inputs[s], skip_bad=self.config.skip_bad, lasers=(self.laser,),
+                                             workers=self.threads or None)
+        return self._segments[s]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def frame_id(self, index: int) -> str:
+        s, r = self.frames[index]
+        return f"{Path(self.config.inputs[s]).name}:{r}"
+
+    def source_path(self, index: int) -> str:
+        return self.config.inputs[self.frames[index][0]]
+
+    def skipped(self) -> list[dict[str, str]]:
+        """Unreadable tails of segments whose record framing breaks (``skip_bad`` only)."""
+        out = []
+        for s, path in enumerate(self.config.inputs):
+            error = self.segment(s).records.framing_error
+            if error is not None:
+                out.append({"frame_id": f"{Path(path).name}:{error.record}..", "source": path,
+                            "reason": error.reason + " (the rest of the segment is unreadable)"})
+        return out
+
+    def record_span(self, s: int, r: int) -> InputSpan:
+        """The bytes of record ``r`` of segment ``s`` (its payload, inside the TFRecord framing)."""
+        offset, length = self.segment(s).records.offsets()[r]
+        return InputSpan(self.config.inputs[s], offset, length)
+
+    def frame_inputs(self, index: int) -> list[InputSpan]:
+        """The frame's own record in its segment."""
+        return [self.record_span(*self.frames[index])]
+
+    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
+        """None: Waymo range images come as the lidar's own grid, one row per beam."""
+        return None
+
+    def sensor_stage(self) -> str | None:
+        """None: reading the calibrations is quick."""
+        return None
+
+    def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
+        """``{"segments": [{path, context_name, calibrations: {laser: ...}}]}`` from each segment's first record's
+        context (checked: ``InputError`` fails the segment, see ``WaymoSegment.context``), and the records read
+        for it."""
+        out, spans = [], []
+        for s, path in enumerate(self.config.inputs):
+            seg = self.segment(s)
+            entry: dict[str, Any] = {"path": path, "frames": len(seg.records)}
+            if len(seg.records):
+                used, context_name, calibrations = seg.context()
+                entry["context_name"] = context_name
+                entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(calibrations.items())}
+                spans += [self.record_span(s, r) for r in range(used + 1)]
+            out.append(entry)
+        return {"laser": self.laser, "segments": out}, spans
+
+    def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
+        """Frame ``index`` decoded and made a training sample by :func:`frame_sample`."""
+        s, r = self.frames[index]
+        return frame_sample(self.segment(s).decode(r), self.options, self.laser)
+
+
+ADAPTER = DatasetAdapter(
+    name=NAME,
+    description="a Waymo .tfrecord segment",
+    class_map=CLASS_MAP,
+    difficulty=difficulty,
+    detect=detect,
+    check_options=check_options,
+    source=WaymoSource,
+    has_points=False,
+    default_width="native",
+)
