@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 DOCS = Path(__file__).resolve().parent
 sys.path.insert(0, str(DOCS.parent))
 
-from cli.main import app  # noqa: E402
+from rangekit.cli.main import app  # noqa: E402
 
 WIDTH = 100
 HEADER = """# CLI reference

@@ -81,3 +81,51 @@ def test_library_waymo_sample_is_the_shards(tmp_path, waymo_dir):
     convert(ConvertConfig("waymo", [str(segment)], split=segment.resolve().parent.name, width="native"), tmp_path,
             RunOptions(workers=1))
     assert_same_sample(WaymoSegment(segment)[0].sample(), ShardDataset(tmp_path).sample(0))
+
+
+# ---- one CLI shape: the dataset detected through the registry, or named first ------------------
+
+
+def test_convert_detects_the_dataset_and_writes_the_same_bytes(tmp_path):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+
+    for name, words in (("detected", []), ("named", ["kitti"])):
+        out = tmp_path / name
+        result = CliRunner().invoke(app, ["convert", *words, str(FIXTURES), "--out", str(out),
+                                          "--intrinsics", str(TRUE_INTRINSICS)])
+        assert result.exit_code == 0, result.output
+        assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.glob("shard-*.mcap")} == FIXTURE_SHARDS
+
+
+def test_convert_of_an_unknown_folder_names_it_and_the_datasets(tmp_path):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "cat.png").write_bytes(b"\x89PNG")
+    result = CliRunner().invoke(app, ["convert", str(other), "--out", str(tmp_path / "out")])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "Traceback" not in text
+    assert str(other) in text and "KITTI object root" in text and "Waymo .tfrecord segment" in text
+    assert not (tmp_path / "out").exists()
+
+
+def test_inspect_and_calibrate_take_the_registered_datasets(tmp_path, waymo_dir):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+
+    segment = str(waymo_dir / "segment.tfrecord")
+    result = CliRunner().invoke(app, ["inspect", segment, "--limit", "1"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    from rangekit.io.waymo import WaymoSegment
+
+    levels = np.bincount(WaymoSegment(segment)[0].boxes.difficulty, minlength=3)
+    assert levels[1] > 0 and levels[2] > 0  # both WOD levels, in the words of the Waymo adapter
+    assert f"LEVEL_1 {levels[1]}, LEVEL_2 {levels[2]}" in result.output
+    result = CliRunner().invoke(app, ["calibrate", segment, "--out", str(tmp_path / "i.json")])
+    assert result.exit_code == 2 and "not raw scans" in result.output and not (tmp_path / "i.json").exists()

@@ -7,7 +7,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from cli.main import app
+from rangekit.cli.main import app
 
 runner = CliRunner()
 

@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 import rangekit
-from cli.main import app
+from rangekit.cli.main import app
 from rangekit import InputError, kitti
 
 from conftest import FIXTURES

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from rangekit.cli.main import app
 from rangekit.assembly import assemble
 from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
 from rangekit.convert import ConvertConfig, RunOptions, convert
@@ -159,7 +159,7 @@ def test_a_run_that_failed_before_converting_does_not_pin_its_config(tmp_path, f
 
 
 def _run_cli_until_shards(root: Path, out: Path, min_shards: int, sig: int) -> subprocess.CompletedProcess | int:
-    cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
+    cmd = [sys.executable, "-m", "rangekit.cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
            str(INTRINSICS), "--frames-per-shard", "1", "--workers", "1"]
     proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60

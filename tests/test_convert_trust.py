@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from rangekit.cli.main import app
 
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.errors import ConfigError, OutputError
@@ -233,7 +233,7 @@ def _children(pid: int) -> list[int]:
 def test_workers_exit_when_the_driver_is_killed(tmp_path):
     root = kitti_copy(tmp_path / "kitti", 24)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
+    cmd = [sys.executable, "-m", "rangekit.cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
            str(INTRINSICS), "--frames-per-shard", "4", "--workers", "2"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60

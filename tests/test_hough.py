@@ -370,7 +370,7 @@ def test_cli_calibrate_writes_json_png_and_a_table(kitti_root, tmp_path):
     import cv2
     from typer.testing import CliRunner
 
-    from cli.main import app
+    from rangekit.cli.main import app
 
     out = tmp_path / "intrinsics.json"
     result = CliRunner().invoke(app, ["calibrate", "kitti", str(kitti_root), "--frames", "1", "--out", str(out)])

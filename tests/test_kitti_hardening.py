@@ -335,7 +335,7 @@ def test_assigning_far_points_warns_of_no_overflow():
 
 def test_import_rangekit_and_the_kitti_path_never_import_open3d(kitti_root):
     code = (
-        "import sys, rangekit, cli.main\n"
+        "import sys, rangekit, rangekit.cli.main\n"
         "from rangekit.io.kitti import KittiDataset\n"
         f"frame = KittiDataset({str(kitti_root)!r})[0]\n"
         "rangekit.estimate_intrinsics(frame.points)\n"

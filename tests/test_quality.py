@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
+from rangekit.cli.main import app
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.errors import ConfigError
 from rangekit.quality import QualityError, QualityGates, check_estimate, check_frame, frame_fractions, measured_shot_grid

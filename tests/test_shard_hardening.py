@@ -14,7 +14,7 @@ from mcap.writer import CompressionType, Writer
 from typer.testing import CliRunner
 
 import rangekit
-from cli.main import app
+from rangekit.cli.main import app
 from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.errors import InputError
 from rangekit.sample import Sample

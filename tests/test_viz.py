@@ -14,7 +14,7 @@ import pytest
 from rerun.chunk import RrdReader
 from typer.testing import CliRunner
 
-from cli.main import app
+from rangekit.cli.main import app
 from rangekit.conventions import CHANNEL_INDEX
 from rangekit.io.kitti import KittiDataset
 from rangekit.rcd import horizontal_resolution, vertical_resolution

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
 from ..calibration.hough import HoughConfig, HoughResult, hough_estimate
 from ..errors import ConfigError, InputError
+from ..frame import Frame
 from ..targets import ClassMap, DifficultyRule
 
 if TYPE_CHECKING:
@@ -44,9 +45,14 @@ class DatasetAdapter:
     """One dataset's plug into rangekit (see the module docstring).
 
     ``detect(path)`` is True when ``path`` (a file or folder) holds this
-    dataset; ``has_points`` whether its frames carry a raw point cloud (what
-    ``calibrate`` and ``inspect`` read); ``source`` the conversion frame
-    source class, called as ``source(config, sensor, threads)``.
+    dataset; ``reader(path, split, drop_nonfinite)`` opens one input as a
+    sequence of :class:`~rangekit.frame.Frame` (what ``inspect`` reads);
+    ``has_scans`` whether its frames are raw sensor-frame scans the laser
+    intrinsics are estimated from (the reader's ``scan(i)``: what
+    ``calibrate`` reads); ``source`` the conversion frame source class,
+    called as ``source(config, sensor, threads)``; ``default_split(inputs)``
+    the split a conversion names when none is given; ``difficulty_names``
+    the words for its difficulty levels.
     """
 
     name: str
@@ -56,7 +62,10 @@ class DatasetAdapter:
     detect: Callable[[Path], bool]
     check_options: Callable[["ConvertConfig"], None]
     source: type
-    has_points: bool = True
+    reader: Callable[[Path, str, bool], Sequence[Frame]]
+    default_split: Callable[[Sequence[Path]], str]
+    difficulty_names: Mapping[int, str]
+    has_scans: bool = True
     default_width: int | str = 2048
 
     def sample_options(self, class_map: ClassMap | None = None, split: str = "", width: int | str | None = None,

@@ -14,7 +14,7 @@ from ..assembly import assemble
 from ..errors import ConfigError
 from ..fingerprints import InputSpan
 from ..frame import Frame
-from ..io.kitti import KittiDataset, read_velodyne
+from ..io.kitti import DIFFICULTY_NAMES, KittiDataset
 from ..quality import max_row_points, measured_shot_grid
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
@@ -111,8 +111,7 @@ class KittiSource:
         if choice != "auto":
             return {"intrinsics": LaserIntrinsics.from_json(Path(choice)).to_dict(), "origin": str(choice)}, [InputSpan(choice)]
         result, tried, used = estimate_from_scans(
-            lambda i: read_velodyne(self.ds.velodyne_path(i), drop_nonfinite=self.config.drop_nonfinite),
-            len(self), self.config.intrinsics_frames, self.config.num_lasers, self.config.skip_bad, self.ds.root)
+            self.ds.scan, len(self), self.config.intrinsics_frames, self.config.num_lasers, self.config.skip_bad, self.ds.root)
         spans = [InputSpan(str(self.ds.velodyne_path(i))) for i in tried]
         return {"intrinsics": result.intrinsics.to_dict(), "origin": f"estimated from the first {used} frames"}, spans
 
@@ -140,4 +139,7 @@ ADAPTER = DatasetAdapter(
     detect=detect,
     check_options=check_options,
     source=KittiSource,
+    reader=lambda path, split, drop_nonfinite: KittiDataset(path, split=split, drop_nonfinite=drop_nonfinite),
+    default_split=lambda inputs: "training",
+    difficulty_names=DIFFICULTY_NAMES,
 )

@@ -193,6 +193,9 @@ ADAPTER = DatasetAdapter(
     detect=detect,
     check_options=check_options,
     source=WaymoSource,
-    has_points=False,
+    reader=lambda path, split, drop_nonfinite: WaymoSegment(path),
+    default_split=lambda inputs: Path(inputs[0]).resolve().parent.name,
+    difficulty_names={1: "LEVEL_1", 2: "LEVEL_2"},
+    has_scans=False,
     default_width="native",
 )

@@ -416,6 +416,10 @@ class KittiDataset:
     def velodyne_path(self, index: int) -> Path:
         return self.root / "velodyne" / f"{self.frame_ids[index]}.bin"
 
+    def scan(self, index: int) -> np.ndarray:
+        """Frame ``index``'s scan alone, (N, 4) float32 x, y, z, intensity in the sensor frame (see :func:`read_velodyne`)."""
+        return read_velodyne(self.velodyne_path(index), drop_nonfinite=self.drop_nonfinite)
+
     def __getitem__(self, index: int) -> Frame:
         if not -len(self) <= index < len(self):
             raise IndexError(f"frame index {index} out of range for {len(self)} frames")

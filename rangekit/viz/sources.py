@@ -166,7 +166,7 @@ def _waymo_view(path: Path, index: int, options: ViewOptions) -> ViewContent:
     frame = segment[index]
     if (waymo.LASER, 1) not in frame.range_images:
         raise InputError(f"frame has no {waymo.LASER} lidar range image", path, f"frame {index}")
-    split = options.split if options.split is not None else Path(frame.source).resolve().parent.name
+    split = options.split if options.split is not None else waymo.ADAPTER.default_split([path])
     sample_options = waymo.ADAPTER.sample_options(split=split, width=options.width, fov=options.fov,
                                                   layers=options.layers)
     sample, _ = waymo.frame_sample(frame, sample_options)

@@ -102,8 +102,8 @@ class WaymoFrame(Frame):
         """
         from ...datasets import waymo as adapter  # the adapter builds on this reader: imported when used
 
-        options = adapter.ADAPTER.sample_options(class_map=class_map, split=split or Path(self.source).resolve().parent.name,
-                                                 width="native")
+        split = split or adapter.ADAPTER.default_split([self.source])
+        options = adapter.ADAPTER.sample_options(class_map=class_map, split=split, width="native")
         try:
             return adapter.frame_sample(self, options, laser)[0]
         except InputError as exc:

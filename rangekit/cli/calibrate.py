@@ -8,28 +8,27 @@ from pathlib import Path
 import numpy as np
 import typer
 from rich import box
-from rich.progress import track
 from rich.table import Table
 
-from rangekit.errors import ConfigError
-from rangekit.calibration.hough import HoughConfig, hough_estimate
+from rangekit import datasets
+from rangekit.calibration.hough import HoughConfig
 from rangekit.calibration.plot import write_accumulator_png
+from rangekit.datasets import estimate_from_scans
+from rangekit.errors import ConfigError
 from rangekit.quality import QualityError, QualityGates, check_estimate
-from rangekit.io.kitti import KittiDataset, read_velodyne
 
-from .common import console, err_console, plain, reports_errors
+from .common import console, dataset_inputs, plain, reports_errors
 from .convert import DROP_NONFINITE, GATE, SENSOR, expected_lasers, report_sensor
 
-app = typer.Typer(help="Estimate per-laser inclination, height and shot grid (Hough voting).", no_args_is_help=True)
 
 
-@app.command("kitti")
 @reports_errors
-def calibrate_kitti(
-    root: Path = typer.Argument(..., help="KITTI object root (holding training/velodyne) or a split folder."),
+def calibrate_command(
+    inputs: list[str] = typer.Argument(..., metavar="PATH", help="A dataset of raw scans: a KITTI object root "
+                                       "(holding training/velodyne) or split folder. Detected, or named first (kitti)."),
     out: Path = typer.Option(..., "--out", "-o", help="Where to write the intrinsics JSON."),
     frames: int = typer.Option(3, help="Frames that vote together (the first N of the split)."),
-    split: str = typer.Option("training", help="Split folder under ROOT."),
+    split: str = typer.Option("training", help="Split folder under PATH."),
     num_lasers: int = typer.Option(0, help="Lasers to find (0: detect the count)."),
     sensor: str = SENSOR,
     gate: list[str] = GATE,
@@ -38,7 +37,7 @@ def calibrate_kitti(
     png: Path = typer.Option(None, help="Accumulator picture (default: next to --out, .hough.png)."),
     drop_nonfinite: bool = DROP_NONFINITE,
 ) -> None:
-    """Estimate a KITTI scanner's intrinsics; print a per-laser table, write JSON and the accumulator PNG.
+    """Estimate a scanner's laser intrinsics; print a per-laser table, write JSON and the accumulator PNG.
 
     The estimate must pass the quality gates (docs/quality.md); otherwise the
     table and picture are still shown and written, the JSON only with
@@ -46,13 +45,16 @@ def calibrate_kitti(
     """
     if frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {frames}")
+    adapter, paths = dataset_inputs(inputs, "calibrate")
+    if not adapter.has_scans:
+        raise ConfigError(f"{adapter.name} frames are not raw scans (they come with their own lidar calibration); "
+                          "calibrate takes: " + ", ".join(a.description for a in datasets.ADAPTERS.values() if a.has_scans))
     expected = expected_lasers(num_lasers, sensor)
     gates = QualityGates(num_lasers=expected).with_overrides(gate or [])
-    ds = KittiDataset(root, split=split)
+    ds = adapter.reader(paths[0], split, drop_nonfinite)
     n = min(frames, len(ds))
-    clouds = [read_velodyne(ds.velodyne_path(i), drop_nonfinite=drop_nonfinite) for i in track(range(n), description="reading", console=err_console)]
     started = time.perf_counter()
-    result = hough_estimate(clouds, expected, HoughConfig())
+    result = estimate_from_scans(ds.scan, n, n, expected, where=ds.root, config=HoughConfig())[0]
     elapsed = time.perf_counter() - started
     intr = result.intrinsics
     failures = check_estimate(intr, gates)
@@ -69,7 +71,7 @@ def calibrate_kitti(
     out.parent.mkdir(parents=True, exist_ok=True)
     intr.to_json(out)
     console.print(
-        f"{intr.num_lasers} lasers, {intr.azimuth_steps} shots per revolution, estimated in {elapsed:.2f} s; "
+        f"{intr.num_lasers} lasers, {intr.azimuth_steps} shots per revolution, read and estimated in {elapsed:.2f} s; "
         f"wrote [bold]{plain(out)}[/] and [bold]{plain(png)}[/]"
     )
 

@@ -13,9 +13,7 @@ from rangekit.errors import ConfigError
 from rangekit.quality import SENSOR_PRESETS, QualityGates
 from rangekit.sensor import LaserIntrinsics
 
-from .common import console, err_console, plain, reports_errors
-
-app = typer.Typer(help="Convert a dataset into sharded training data (see docs/format.md).", no_args_is_help=True)
+from .common import console, dataset_inputs, err_console, plain, reports_errors
 
 OUT = typer.Option(..., "--out", "-o", help="Output folder for the shards and manifest.json.")
 WIDTH = typer.Option("2048", help="Columns of the full 360 degree sweep, or 'native'.")
@@ -148,20 +146,23 @@ def _summary(result: ConvertResult) -> None:
         err_console.print(f"[yellow]skipped[/] {plain(f'{s.source} [{s.frame_id}]: {s.reason}')}")
 
 
-def _options(workers: int, engine: str, address: str | None, overwrite: bool) -> RunOptions:
-    return RunOptions(engine=engine, workers=workers, address=address, overwrite=overwrite)
+INPUTS = typer.Argument(..., metavar="PATH",
+                        help="The inputs: a KITTI object root (holding training/velodyne) or split folder, or Waymo "
+                        ".tfrecord segments. The dataset is detected from the first PATH, or named first: kitti, waymo.")
 
 
-@app.command("kitti")
 @reports_errors
-def convert_kitti(
-    root: Path = typer.Argument(..., help="KITTI object root (holding training/velodyne) or a split folder."),
+def convert_command(
+    inputs: list[str] = INPUTS,
     out: Path = OUT,
-    split: str = typer.Option("training", help="Split folder under ROOT."),
-    width: str = WIDTH,
+    split: str = typer.Option("", help="KITTI: the split folder under the root (default training); Waymo: the split "
+                              "named in the manifest (default: the segments' folder name)."),
+    width: str = typer.Option("", help="Columns of the full 360 degree sweep, or 'native' (default: the dataset's: "
+                              "KITTI 2048, Waymo native, the TOP lidar's own 2650)."),
     fov: str = FOV,
-    intrinsics: str = typer.Option("auto", help="LaserIntrinsics JSON file, or 'auto' to estimate from the first frames."),
-    intrinsics_frames: int = typer.Option(10, help="Frames to estimate the intrinsics from (with --intrinsics auto)."),
+    intrinsics: str = typer.Option("auto", help="KITTI: LaserIntrinsics JSON file, or 'auto' to estimate from the "
+                                   "first frames."),
+    intrinsics_frames: int = typer.Option(10, help="KITTI: frames to estimate the intrinsics from (with --intrinsics auto)."),
     frames_per_shard: int = FRAMES_PER_SHARD,
     dtype: str = DTYPE,
     layers: int = LAYERS,
@@ -178,41 +179,17 @@ def convert_kitti(
     compression: str = COMPRESSION,
     drop_nonfinite: bool = DROP_NONFINITE,
 ) -> None:
-    """Convert a KITTI object split: estimate (or load) the laser intrinsics, assemble, write shards."""
-    config = ConvertConfig("kitti", [str(root)], split=split, width=width, fov=fov, intrinsics=intrinsics,
+    """Convert a dataset into shards: read (KITTI: estimate or load the laser intrinsics), assemble, write shards.
+
+    `rangekit convert PATH` detects the dataset; `rangekit convert kitti ROOT`
+    and `rangekit convert waymo SEGMENT...` name it.
+    """
+    adapter, paths = dataset_inputs(inputs)
+    config = ConvertConfig(adapter.name, [str(p) for p in paths], split=split or adapter.default_split(paths),
+                           width=width or adapter.default_width, fov=fov, intrinsics=intrinsics,
                            intrinsics_frames=intrinsics_frames, frames_per_shard=frames_per_shard, dtype=dtype,
                            layers=layers or None, skip_bad=skip_bad, limit=limit,
                            num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),
                            accept_low_quality=accept_low_quality, compression=compression,
                            drop_nonfinite=drop_nonfinite)
-    _run(config, out, _options(workers, engine, address, overwrite))
-
-
-@app.command("waymo")
-@reports_errors
-def convert_waymo(
-    segments: list[Path] = typer.Argument(..., help="Waymo Open Dataset segment .tfrecord files."),
-    out: Path = OUT,
-    split: str = typer.Option("", help="Split name for the manifest (default: the segments' folder name)."),
-    width: str = typer.Option("native", help="Columns of the full sweep, or 'native' (the TOP lidar's own 2650)."),
-    fov: str = FOV,
-    frames_per_shard: int = FRAMES_PER_SHARD,
-    dtype: str = DTYPE,
-    layers: int = LAYERS,
-    workers: int = WORKERS,
-    engine: str = ENGINE,
-    address: str = ADDRESS,
-    skip_bad: bool = SKIP_BAD,
-    limit: int = LIMIT,
-    overwrite: bool = OVERWRITE,
-    gate: list[str] = GATE,
-    accept_low_quality: bool = ACCEPT_LOW_QUALITY,
-    compression: str = COMPRESSION,
-) -> None:
-    """Convert Waymo segments: the TOP lidar's range images with box targets, into shards."""
-    split = split or segments[0].resolve().parent.name
-    config = ConvertConfig("waymo", [str(s) for s in segments], split=split, width=width, fov=fov,
-                           frames_per_shard=frames_per_shard, dtype=dtype, layers=layers or None,
-                           skip_bad=skip_bad, limit=limit, gates=gate_overrides(gate),
-                           accept_low_quality=accept_low_quality, compression=compression)
-    _run(config, out, _options(workers, engine, address, overwrite))
+    _run(config, out, RunOptions(engine=engine, workers=workers, address=address, overwrite=overwrite))

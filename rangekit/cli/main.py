@@ -19,9 +19,9 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-app.add_typer(inspect_cmd.app, name="inspect")
-app.add_typer(calibrate.app, name="calibrate")
-app.add_typer(convert_cmd.app, name="convert")
+app.command("inspect", no_args_is_help=True)(inspect_cmd.inspect_command)
+app.command("calibrate", no_args_is_help=True)(calibrate.calibrate_command)
+app.command("convert", no_args_is_help=True)(convert_cmd.convert_command)
 app.command("info")(info_cmd.info)
 app.add_typer(view.app, name="view")
 
