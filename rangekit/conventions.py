@@ -1,4 +1,4 @@
-"""Conventions shared by every room of rangekit: frames, channels, image axes.
+"""Conventions shared by every module of rangekit: frames, channels, image axes.
 
 Frames
     KITTI points and boxes are in the velodyne (sensor) frame: x forward,

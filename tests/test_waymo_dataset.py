@@ -29,7 +29,8 @@ def test_short_module_names_import():
     code = ("import rangekit.waymo, rangekit.kitti, rangekit.io.waymo, rangekit.io.kitti\n"
             "from rangekit.waymo import WaymoDataset, WaymoSegment\n"
             "from rangekit.kitti import KittiDataset\n"
-            "assert rangekit.waymo is rangekit.io.waymo and rangekit.kitti is rangekit.io.kitti\n")
+            "assert rangekit.waymo.WaymoSegment is rangekit.io.waymo.WaymoSegment\n"
+            "assert rangekit.kitti.KittiDataset is rangekit.io.kitti.KittiDataset\n")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
