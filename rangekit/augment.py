@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from . import targets as T
+from . import tensors
 from .conventions import CHANNEL_INDEX, TWO_PI
 from .errors import ConfigError
 from .sample import Sample
@@ -36,7 +37,8 @@ _PIXEL_IMAGES = (
     T.TARGET_TOP_SAME,
     T.TARGET_N_POINTS,
 )
-_UNCHANGED = (T.BOX_CLASS, T.BOX_DIFFICULTY, T.BOX_POINTS, T.BOX_PIXELS, T.TARGET_NUM_VALID)
+_UNCHANGED = (*tensors.names_where(kind="per-box"), *tensors.names_where(kind="count"))
+"""Per-box values and counts: a flip or shift leaves them as they are."""
 
 
 def rotate_xy(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:

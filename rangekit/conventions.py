@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 CHANNELS: tuple[str, ...] = (
     "range",
     "intensity",
@@ -57,3 +59,8 @@ def column_to_azimuth(column, width: int):
 
     az = math.pi - (np.asarray(column, dtype=np.float64) + 0.5) * (TWO_PI / width)
     return np.mod(az + math.pi, TWO_PI) - math.pi
+
+
+def wrap_angle(angle):
+    """Angle(s) wrapped into [-pi, pi), radians, computed in float64."""
+    return np.mod(np.asarray(angle, dtype=np.float64) + math.pi, TWO_PI) - math.pi

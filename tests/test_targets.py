@@ -13,6 +13,7 @@ from rangekit.assembly import assemble
 from rangekit.io import kitti
 from rangekit.synth import Scene, simulate
 from rangekit import datasets
+from rangekit import box_search
 from rangekit import targets as T
 from rangekit.datasets import waymo as waymo_adapter
 from rangekit.datasets.kitti import CLASS_MAP as KITTI_CLASSES
@@ -81,11 +82,11 @@ def test_box_columns_equal_the_brute_force_test():
         span_middle = np.concatenate([rng.uniform(-2 * math.pi, 2 * math.pi, 12), [math.pi, -math.pi]])
         span_half = np.concatenate([rng.uniform(0, 1.0, 12), [0.05, 4.0]])  # 4.0: a box around the sensor
         brute = np.abs(T.wrap_angle(middle[None, :] - span_middle[:, None])) <= half[None, :] + span_half[:, None]
-        visits = T._box_columns(middle, half, span_middle, span_half)
+        visits = box_search._box_columns(middle, half, span_middle, span_half)
         assert [v.tolist() for v in visits] == [np.flatnonzero(row).tolist() for row in brute]
     # A window just short of a full turn once met itself across the wrap and listed a column twice.
     middle, half = np.array([-math.pi + 3e-10, 0.5]), np.array([0.1, 0.1])
-    assert [v.tolist() for v in T._box_columns(middle, half, np.array([0.0]), np.array([math.pi - 0.1 - 1e-10]))] == [[0, 1]]
+    assert [v.tolist() for v in box_search._box_columns(middle, half, np.array([0.0]), np.array([math.pi - 0.1 - 1e-10]))] == [[0, 1]]
 
 
 def test_owners_need_only_the_xyz_channels(sim):
@@ -101,7 +102,7 @@ def test_owners_need_only_the_xyz_channels(sim):
     params = scan.boxes.params.astype(np.float32) + np.float32([1.4, 0, 0, 0, 0, 0, 0])
     # On the ground 4.5 m from the sensor: azimuths 6 degrees (35 columns) apart in the two frames.
     params = np.vstack([params, [[5.4, 2.0, -1.73, 2.0, 1.0, 0.5, 0.0]]]).astype(np.float32)
-    owners = T.pixel_owners(image, mask, params)
+    owners = box_search.pixel_owners(image, mask, params)
     expected = np.full(mask.size, -1, dtype=np.int32)
     expected[np.flatnonzero(mask)] = points_in_boxes(xyz, params)
     assert np.array_equal(owners.reshape(-1), expected)
@@ -120,14 +121,14 @@ def test_point_owners_of_sparse_points():
         ],
         dtype=np.float32,
     )
-    got = T.point_owners(xyz.T, params)
+    got = box_search.point_owners(xyz.T, params)
     assert np.array_equal(got, points_in_boxes(xyz, params))
     assert all((got == m).sum() > 10 for m in range(4))
     assert (points_in_boxes(xyz, params[3:]) == 0).sum() > (got == 3).sum()  # the overlap went to box 2
     # Many boxes: the azimuth-sorted search.
     more = np.vstack([params, rng.uniform([-25, -25, -1, 1, 1, 1, -3], [25, 25, 1, 6, 3, 2, 3], size=(20, 7))]).astype(np.float32)
-    assert len(more) > T._FEW_BOXES
-    assert np.array_equal(T.point_owners(xyz.T, more), points_in_boxes(xyz, more))
+    assert len(more) > box_search._FEW_BOXES
+    assert np.array_equal(box_search.point_owners(xyz.T, more), points_in_boxes(xyz, more))
 
 
 def test_instances_follow_simulator_truth(sim):

@@ -18,7 +18,7 @@ from ..errors import ConfigError
 from ..quality import QualityGates
 from ..shards.codec import STORE_DTYPES
 from ..shards.mcapio import COMPRESSIONS
-from ..targets import ClassMap
+from ..class_map import ClassMap
 
 FOVS = ("full", "front90")
 ENGINES = ("local", "ray")

@@ -18,7 +18,8 @@ import numpy as np
 from ..calibration.hough import HoughConfig, HoughResult, hough_estimate
 from ..errors import ConfigError, InputError
 from ..frame import Frame
-from ..targets import ClassMap, DifficultyRule
+from ..class_map import ClassMap
+from ..targets import DifficultyRule
 
 if TYPE_CHECKING:
     from ..convert.config import ConvertConfig

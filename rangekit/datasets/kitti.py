@@ -18,7 +18,8 @@ from ..io.kitti import DIFFICULTY_NAMES, KittiDataset
 from ..quality import max_row_points, measured_shot_grid
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
-from ..targets import IGNORE, ClassMap, build_sample, keep_difficulty
+from ..class_map import IGNORE, ClassMap
+from ..targets import build_sample, keep_difficulty
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
 if TYPE_CHECKING:

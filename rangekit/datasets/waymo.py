@@ -21,7 +21,8 @@ from ..io.waymo import WaymoFrame, WaymoSegment
 from ..io.waymo.segment import waymo_difficulty
 from ..range_image import RangeImage
 from ..sample import Sample
-from ..targets import IGNORE, ClassMap, build_sample
+from ..class_map import IGNORE, ClassMap
+from ..targets import build_sample
 from .base import DatasetAdapter, SampleOptions, frame_stats
 
 if TYPE_CHECKING:

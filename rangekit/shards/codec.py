@@ -18,6 +18,7 @@ import struct
 
 import numpy as np
 
+from .. import tensors
 from ..errors import ConfigError, InputError
 from ..sample import Sample
 
@@ -32,10 +33,11 @@ def _contiguous(array: np.ndarray) -> np.ndarray:
 POINT_LIST_PREFIX = "layers/"
 """Tensors under this prefix are per-point lists (the extra layers), never per-pixel images."""
 FOREGROUND_PREFIX = "foreground/"
-FOREGROUND_TARGETS = ("target/box", "target/box_relative")
+FOREGROUND_TARGETS = tensors.names_where(storage="foreground")
 """(C, H, W) targets that are 0 off the boxes' pixels: stored as ``foreground/<name>`` (F, C)."""
-INSTANCE = "target/instance"
-HALF_PRECISION_LISTS = ("layers/points", *(FOREGROUND_PREFIX + name for name in FOREGROUND_TARGETS))
+INSTANCE = tensors.TARGET_INSTANCE
+HALF_PRECISION_LISTS = (*tensors.names_where(kind="points", float16=True),
+                        *(FOREGROUND_PREFIX + name for name in tensors.names_where(storage="foreground", float16=True)))
 """Float lists that ``dtype="float16"`` stores as float16, like the per-pixel floats they stand for."""
 
 

@@ -10,7 +10,8 @@ from ..errors import InputError
 from ..range_image import LayerPoints, RangeImage
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
-from ..targets import LAYER_NAMES, ClassMap
+from ..class_map import ClassMap
+from ..tensors import BOX_CLASS, BOXES, LAYER_NAMES, MASK, POINT_INDEX, RANGE_IMAGE, TARGET_CLASS, TARGET_INSTANCE
 
 
 @dataclass
@@ -106,15 +107,15 @@ def content_from_sample(
     ``meta["class_map"]``.
     """
     t = sample.tensors
-    if "range_image" not in t or "mask" not in t:
+    if RANGE_IMAGE not in t or MASK not in t:
         raise InputError(f"sample has no range_image / mask tensors (has: {', '.join(sorted(t))})", record=sample.meta.get("frame_id"))
-    tensor = np.asarray(t["range_image"], dtype=np.float32)
-    mask = np.asarray(t["mask"]).astype(bool)
+    tensor = np.asarray(t[RANGE_IMAGE], dtype=np.float32)
+    mask = np.asarray(t[MASK]).astype(bool)
     names = dict(class_names or {})
     if not names and isinstance(sample.meta.get("class_map"), dict):
         names = ClassMap.from_dict(sample.meta["class_map"]).names
-    box_ids = np.asarray(t.get("box_class", np.zeros(0)), dtype=np.int64).reshape(-1)
-    boxes = np.asarray(t.get("boxes", np.zeros((0, 7))), dtype=np.float64).reshape(-1, 7)
+    box_ids = np.asarray(t.get(BOX_CLASS, np.zeros(0)), dtype=np.int64).reshape(-1)
+    boxes = np.asarray(t.get(BOXES, np.zeros((0, 7))), dtype=np.float64).reshape(-1, 7)
     if len(box_ids) != len(boxes):
         raise InputError(f"{len(boxes)} boxes but {len(box_ids)} box_class entries", record=sample.meta.get("frame_id"))
     layers = []
@@ -127,7 +128,7 @@ def content_from_sample(
         targets = {
             k.removeprefix("target/"): np.asarray(v)
             for k, v in t.items()
-            if k.startswith("target/") and k not in ("target/class", "target/instance")
+            if k.startswith("target/") and k not in (TARGET_CLASS, TARGET_INSTANCE)
         }
     rows_grid = np.broadcast_to(np.arange(mask.shape[0])[:, None], mask.shape)
     stored = [(tensor, mask), *layers]  # every stored point: the main image, then each extra layer
@@ -139,10 +140,10 @@ def content_from_sample(
         box_class_ids=box_ids,
         tensor=tensor,
         mask=mask,
-        point_index=np.asarray(t["point_index"]) if "point_index" in t else None,
+        point_index=np.asarray(t[POINT_INDEX]) if POINT_INDEX in t else None,
         layers=layers,
-        class_image=t.get("target/class"),
-        instance_image=t.get("target/instance"),
+        class_image=t.get(TARGET_CLASS),
+        instance_image=t.get(TARGET_INSTANCE),
         targets=targets,
         class_names=names,
         full_width=sample.meta.get("full_width"),
