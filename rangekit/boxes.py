@@ -9,6 +9,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import ConfigError
+
 BOX_FIELDS: tuple[str, ...] = ("x", "y", "z", "length", "width", "height", "heading")
 
 
@@ -35,10 +37,10 @@ class Boxes:
         self.difficulty = np.asarray(self.difficulty, dtype=np.int8).reshape(-1)
         m = len(self.params)
         if len(self.class_names) != m or len(self.difficulty) != m:
-            raise ValueError("Boxes: params, class_names and difficulty must have the same length")
+            raise ConfigError("Boxes: params, class_names and difficulty must have the same length")
         for key, value in self.attrs.items():
             if len(value) != m:
-                raise ValueError(f"Boxes: attribute {key!r} has {len(value)} rows, expected {m}")
+                raise ConfigError(f"Boxes: attribute {key!r} has {len(value)} rows, expected {m}")
 
     @classmethod
     def empty(cls) -> "Boxes":

@@ -7,6 +7,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .conventions import CHANNEL_INDEX, CHANNELS
+from .errors import ConfigError
 
 
 @dataclass
@@ -60,14 +61,14 @@ class RangeImage:
 
     def __post_init__(self) -> None:
         if self.tensor.ndim != 3 or self.tensor.shape[0] != len(CHANNELS):
-            raise ValueError(f"RangeImage.tensor must be ({len(CHANNELS)}, H, W), got {self.tensor.shape}")
+            raise ConfigError(f"RangeImage.tensor must be ({len(CHANNELS)}, H, W), got {self.tensor.shape}")
         if self.mask.shape != self.tensor.shape[1:] or self.point_index.shape != self.tensor.shape[1:]:
-            raise ValueError("RangeImage: mask and point_index must be (H, W) like the tensor")
+            raise ConfigError("RangeImage: mask and point_index must be (H, W) like the tensor")
         if self.full_width is None:
             self.full_width = self.width
         for layer in self.layers:
             if layer.shape != self.shape:
-                raise ValueError(f"RangeImage: extra layer {layer.shape} differs from the image {self.shape}")
+                raise ConfigError(f"RangeImage: extra layer {layer.shape} differs from the image {self.shape}")
 
     @property
     def height(self) -> int:

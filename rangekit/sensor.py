@@ -21,13 +21,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_atomic
 from .conventions import TWO_PI, column_to_azimuth
 from .errors import ConfigError, InputError
 
@@ -60,22 +59,22 @@ class LaserIntrinsics:
         self.azimuth_offset = np.asarray(self.azimuth_offset, dtype=np.float64).reshape(-1)
         self.horizontal_offset = np.asarray(self.horizontal_offset, dtype=np.float64).reshape(-1)
         if n == 0:
-            raise ValueError("LaserIntrinsics: needs at least one laser")
+            raise ConfigError("LaserIntrinsics: needs at least one laser")
         if not (len(self.height) == len(self.azimuth_offset) == len(self.horizontal_offset) == n):
-            raise ValueError(
+            raise ConfigError(
                 "LaserIntrinsics: inclination, height, azimuth_offset and horizontal_offset need one entry per laser"
             )
         values = np.concatenate([self.inclination, self.height, self.azimuth_offset, self.horizontal_offset])
         if not np.all(np.isfinite(values)):
-            raise ValueError("LaserIntrinsics: every value must be finite")
+            raise ConfigError("LaserIntrinsics: every value must be finite")
         if np.any(np.abs(self.inclination) >= math.pi / 2):
-            raise ValueError("LaserIntrinsics: inclinations are radians strictly between -pi/2 and pi/2")
+            raise ConfigError("LaserIntrinsics: inclinations are radians strictly between -pi/2 and pi/2")
         if n > 1 and np.any(np.diff(self.inclination) > 0):
-            raise ValueError("LaserIntrinsics: rows must be ordered highest beam first (inclination decreasing)")
+            raise ConfigError("LaserIntrinsics: rows must be ordered highest beam first (inclination decreasing)")
         self.azimuth_steps = int(self.azimuth_steps)
         if self.azimuth_steps < 1:
-            raise ValueError(f"LaserIntrinsics: azimuth_steps must be positive, got {self.azimuth_steps}")
-        self._lut: tuple[bytes, _RowTable] | None = None
+            raise ConfigError(f"LaserIntrinsics: azimuth_steps must be positive, got {self.azimuth_steps}")
+        self._lut: tuple[bytes, RowTable] | None = None
 
     @property
     def num_lasers(self) -> int:
@@ -124,10 +123,10 @@ class LaserIntrinsics:
         _, _, z, inv_d, q = _coordinates(points, "rows")
         return self._table().rows(inv_d, q, z, self)
 
-    def _table(self) -> "_RowTable":
+    def _table(self) -> "RowTable":
         key = self.inclination.tobytes() + self.height.tobytes()
         if self._lut is None or self._lut[0] != key:
-            self._lut = (key, _RowTable.build(self))
+            self._lut = (key, RowTable.build(self))
         return self._lut[1]
 
     def _columns(self, x: np.ndarray, y: np.ndarray, inv_d: np.ndarray, row: np.ndarray, width: int) -> np.ndarray:
@@ -212,7 +211,7 @@ class LaserIntrinsics:
         """Serialise to a JSON string; also write it (atomically) to ``path`` when given."""
         text = json.dumps(self.to_dict(), indent=2, sort_keys=True)
         if path is not None:
-            _write_atomic(Path(path), (text + "\n").encode())
+            write_atomic(path, text + "\n", make_parents=True)
         return text
 
     @classmethod
@@ -303,23 +302,8 @@ def _fmt(value) -> str:
     return str(value)
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 @dataclass
-class _RowTable:
+class RowTable:
     """Lookup table from (1/d, z/d) cells to the laser row of least error.
 
     ``label[i, j]`` is the row for cell (i, j) when every corner of the cell
@@ -336,7 +320,7 @@ class _RowTable:
     q_scale: float
 
     @classmethod
-    def build(cls, intr: LaserIntrinsics, s_bins: int = _LUT_S_BINS, q_step: float = _LUT_Q_STEP) -> "_RowTable":
+    def build(cls, intr: LaserIntrinsics, s_bins: int = _LUT_S_BINS, q_step: float = _LUT_Q_STEP) -> "RowTable":
         """Table for ``intr`` with ``s_bins`` cells in 1/d over [0, 1/_LUT_MIN_DISTANCE] and ``q_step`` in z/d."""
         tan_i = np.tan(intr.inclination)
         s_max = 1.0 / _LUT_MIN_DISTANCE

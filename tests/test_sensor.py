@@ -130,7 +130,7 @@ def test_json_round_trip_keeps_every_value(tmp_path):
     assert back == intr
     assert back.diagnostics == intr.diagnostics
     assert LaserIntrinsics.from_json(text) == intr
-    assert not list(path.parent.glob("*.tmp"))
+    assert not list(path.parent.glob("*.partial"))
 
 
 def test_from_json_rejects_bad_files(tmp_path):

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import EstimationError
-from ..sensor import LaserIntrinsics, _RowTable
+from ..sensor import LaserIntrinsics, RowTable
 
 if TYPE_CHECKING:
     from .hough import HoughConfig
@@ -51,7 +51,7 @@ class KLines:
             self._assign_all(lines)
             return
         intr = LaserIntrinsics(np.arctan(lines[:, 1]), lines[:, 0])
-        table = _RowTable.build(intr, s_bins=128, q_step=5e-4)
+        table = RowTable.build(intr, s_bins=128, q_step=5e-4)
         self.row = table.rows(self.inv_d, self.q, self.z, intr).astype(np.int64)
 
     def _assign_all(self, lines: np.ndarray) -> None:

@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from .hough import HoughAccumulator
-from ..sensor import LaserIntrinsics, _write_atomic
+from ..atomic import write_atomic
+from ..sensor import LaserIntrinsics
 
 _MARGIN_LEFT, _MARGIN_BOTTOM, _MARGIN_TOP, _MARGIN_RIGHT = 90, 60, 40, 20
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -84,5 +85,5 @@ def write_accumulator_png(path: str | Path, acc: HoughAccumulator, intrinsics: L
     if not ok:
         raise RuntimeError("OpenCV could not encode the accumulator PNG")
     path = Path(path)
-    _write_atomic(path, data.tobytes())
+    write_atomic(path, data.tobytes(), make_parents=True)
     return path

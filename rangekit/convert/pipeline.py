@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .._version import __version__
+from ..atomic import PARTIAL_SUFFIX, write_atomic
 from ..conventions import CHANNELS
 from ..errors import ConfigError, InputError, OutputError
 from ..fingerprints import InputSpan, all_unchanged, fingerprint
@@ -36,7 +37,7 @@ from ..quality import GateFailure, QualityError, QualityGates, check_estimate, c
 from ..sensor import LaserIntrinsics
 from ..shards.files import plain_file_inside
 from ..shards.manifest import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, FrameEntry, Manifest, ShardEntry, SkippedFrame
-from ..shards.writer import PARTIAL_SUFFIX, ShardWriter, merge_specs, sha256_file
+from ..shards.writer import ShardWriter, merge_specs, sha256_file
 from .config import ConvertConfig, RunOptions, config_differences
 from .engines import frame_done, run_local, run_ray
 from .sources import open_source, read_sample
@@ -105,18 +106,8 @@ def _json_text(obj: Any) -> str:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    """Write ``obj`` as JSON atomically (temporary file, fsync, rename; no partial file left on failure)."""
-    text = _json_text(obj)
-    partial = path.with_name(path.name + PARTIAL_SUFFIX)
-    try:
-        with open(partial, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(partial, path)
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
+    """Write ``obj`` as JSON atomically (no partial file left on failure)."""
+    write_atomic(path, _json_text(obj))
 
 
 def _frame_gate(source, index: int, stats: dict[str, int], gates: QualityGates, sensor: dict[str, Any]) -> list[dict]:

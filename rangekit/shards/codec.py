@@ -75,7 +75,7 @@ def pack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         values = np.ascontiguousarray(flat[:, foreground].T)
         bits = f"u{dense.itemsize}"  # bit patterns: a -0.0 counts as non-zero, and integer counting is fast
         if np.count_nonzero(flat.view(bits)) != np.count_nonzero(values.view(bits)):
-            raise ValueError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
+            raise ConfigError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
                              "it cannot be stored foreground-only")
         out[FOREGROUND_PREFIX + name] = values
     return out
@@ -139,7 +139,7 @@ def encode_pieces(tensors: dict[str, np.ndarray], meta: dict) -> list[memoryview
         if array.dtype.byteorder == ">":
             array = array.astype(array.dtype.newbyteorder("<"))
         if array.dtype.name not in _CODES:
-            raise ValueError(f"tensor {name!r}: dtype {array.dtype} cannot be stored in safetensors")
+            raise ConfigError(f"tensor {name!r}: dtype {array.dtype} cannot be stored in safetensors")
         arrays[name] = array
     names = sorted(arrays, key=lambda n: (rank[_CODES[arrays[n].dtype.name]], n))
     text = json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False)

@@ -9,11 +9,11 @@ timestamps: the same input and config give the same bytes.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..atomic import write_atomic
 from ..errors import InputError
 from .files import plain_file_inside
 
@@ -118,15 +118,8 @@ class Manifest:
         return json.dumps(data, indent=1, sort_keys=True, allow_nan=False) + "\n"
 
     def write(self, root: str | Path) -> Path:
-        """Write ``root/manifest.json`` atomically (temporary file, fsync, rename)."""
-        path = Path(root) / MANIFEST_NAME
-        partial = path.with_name(path.name + ".partial")
-        with open(partial, "w") as f:
-            f.write(self.to_json())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(partial, path)
-        return path
+        """Write ``root/manifest.json`` atomically (``rangekit.atomic``)."""
+        return write_atomic(Path(root) / MANIFEST_NAME, self.to_json())
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "<manifest>") -> "Manifest":

@@ -37,6 +37,8 @@ from mcap.records import (
     SummaryOffset,
 )
 
+from ..errors import ConfigError
+
 MAGIC = b"\x89MCAP0\r\n"
 COMPRESSIONS = ("zstd", "lz4", "none")
 """Chunk compressions a shard may use (``--compression``); MCAP spells ``none`` as an empty name."""
@@ -85,7 +87,7 @@ class McapChunkWriter:
 
     def __init__(self, stream: BinaryIO, profile: str, library: str, compression: str = "zstd"):
         if compression not in COMPRESSIONS:
-            raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
+            raise ConfigError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
         self.stream = stream
         self.compression = "" if compression == "none" else compression
         self.profile = profile

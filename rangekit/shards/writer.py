@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
+from ..atomic import partial_path
+from ..errors import ConfigError
 from ..sample import Sample
 from .codec import cast_for_storage, encode_pieces, image_shape_of, is_per_pixel
 from .mcapio import McapChunkWriter
@@ -26,7 +28,6 @@ SCHEMA_NAME = "rangekit.Frame"
 SCHEMA_ENCODING = "rangekit-tensors+json"
 MESSAGE_ENCODING = "safetensors"
 SHARD_METADATA = "rangekit.shard"
-PARTIAL_SUFFIX = ".partial"
 
 
 def tensor_spec(tensors: dict[str, np.ndarray], image_shape: tuple[int, int] | None) -> dict[str, dict]:
@@ -54,7 +55,7 @@ def merge_specs(a: dict[str, dict], b: dict[str, dict]) -> dict[str, dict]:
             continue
         old = out[name]
         if old["dtype"] != entry["dtype"] or len(old["shape"]) != len(entry["shape"]):
-            raise ValueError(f"tensor {name!r} changes dtype or rank between frames: {old} vs {entry}")
+            raise ConfigError(f"tensor {name!r} changes dtype or rank between frames: {old} vs {entry}")
         out[name] = {"dtype": old["dtype"], "shape": [x if x == y else None for x, y in zip(old["shape"], entry["shape"])]}
     return dict(sorted(out.items()))
 
@@ -124,7 +125,7 @@ class ShardWriter:
                  compression: str = "zstd"):
         self.path = Path(path)
         self.compression = compression
-        self.partial = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        self.partial = partial_path(self.path)
         self.dtype = dtype
         self.channel_metadata = dict(channel_metadata or {})
         self.frame_ids: list[str] = []

@@ -12,7 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
-from .kitti_writer import write_atomic, write_kitti
+from ..atomic import write_atomic
+from .kitti_writer import write_kitti
 from .scene import Scene
 from .simulate import SimScan, simulate
 from .spec import SensorSpec

@@ -12,12 +12,12 @@ simulator's velodyne-frame boxes up to the 2-decimal rounding of the format.
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
+from ..atomic import write_atomic
 from ..boxes import Boxes, box_corners
 from ..io.kitti import KittiCalib
 from .simulate import SimScan
@@ -139,13 +139,6 @@ def write_kitti(
         write_atomic(folders["calib"] / f"{frame_id}.txt", calib_text)
         frame_ids.append(frame_id)
     return frame_ids
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` beside ``path`` and rename it into place."""
-    partial = path.with_name(path.name + ".partial")
-    partial.write_bytes(data)
-    os.replace(partial, path)
 
 
 def _round2(value: float) -> float:
