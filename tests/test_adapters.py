@@ -129,3 +129,31 @@ def test_inspect_and_calibrate_take_the_registered_datasets(tmp_path, waymo_dir)
     assert f"LEVEL_1 {levels[1]}, LEVEL_2 {levels[2]}" in result.output
     result = CliRunner().invoke(app, ["calibrate", segment, "--out", str(tmp_path / "i.json")])
     assert result.exit_code == 2 and "not raw scans" in result.output and not (tmp_path / "i.json").exists()
+
+
+# ---- option checks run when the config is built -----------------------------------------------
+
+
+def test_waymo_options_fail_when_the_config_is_built(waymo_dir):
+    from rangekit.errors import ConfigError
+
+    segment = [str(waymo_dir / "segment.tfrecord")]
+    for options, words in (({"width": 2048}, "native 2650 columns"), ({"intrinsics": str(TRUE_INTRINSICS)}, "calibration"),
+                           ({"num_lasers": 64}, "raw KITTI scans"), ({"drop_nonfinite": True}, "raw KITTI scans")):
+        with pytest.raises(ConfigError, match=words):
+            ConvertConfig("waymo", segment, **options)
+    with pytest.raises(ConfigError, match="one dataset root"):
+        ConvertConfig("kitti", [str(FIXTURES), str(FIXTURES)])
+
+
+def test_conversion_takes_every_crop_assemble_takes(tmp_path):
+    config = ConvertConfig("kitti", [str(FIXTURES)], intrinsics=str(TRUE_INTRINSICS), fov="front120", limit=1)
+    convert(config, tmp_path, RunOptions(workers=1))
+    sample = ShardDataset(tmp_path).sample(0)
+    assert sample["mask"].shape[1] == round(2048 * 120 / 360)
+    one_column = 2 * np.pi / 2048  # the edges snap to column boundaries
+    assert sample.meta["fov"] == pytest.approx([np.radians(60), -np.radians(60)], abs=one_column)
+    from rangekit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown fov"):
+        ConvertConfig("kitti", [str(FIXTURES)], fov="sideways")

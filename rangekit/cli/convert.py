@@ -17,7 +17,7 @@ from .common import console, dataset_inputs, err_console, plain, reports_errors
 
 OUT = typer.Option(..., "--out", "-o", help="Output folder for the shards and manifest.json.")
 WIDTH = typer.Option("2048", help="Columns of the full 360 degree sweep, or 'native'.")
-FOV = typer.Option("full", help="Horizontal field of view: full or front90.")
+FOV = typer.Option("full", help="Horizontal field of view: full, front90, or frontNN (NN degrees straight ahead).")
 FRAMES_PER_SHARD = typer.Option(64, help="Frames per shard file.")
 DTYPE = typer.Option("float32", help="Storage dtype of per-pixel float tensors: float32 or float16.")
 WORKERS = typer.Option(0, help="Worker processes (local) or CPUs (local Ray runtime); 0: all cores.")
@@ -186,7 +186,7 @@ def convert_command(
     """
     adapter, paths = dataset_inputs(inputs)
     config = ConvertConfig(adapter.name, [str(p) for p in paths], split=split or adapter.default_split(paths),
-                           width=width or adapter.default_width, fov=fov, intrinsics=intrinsics,
+                           width=width or None, fov=fov, intrinsics=intrinsics,
                            intrinsics_frames=intrinsics_frames, frames_per_shard=frames_per_shard, dtype=dtype,
                            layers=layers or None, skip_bad=skip_bad, limit=limit,
                            num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),

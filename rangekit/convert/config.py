@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from .. import datasets
+from ..assembly import fov_columns
 from ..datasets.base import SampleOptions, parse_width
 from ..errors import ConfigError
 from ..quality import QualityGates
@@ -21,6 +22,7 @@ from ..shards.mcapio import COMPRESSIONS
 from ..class_map import ClassMap
 
 FOVS = ("full", "front90")
+"""The named crops; ``frontNN`` (NN degrees centred straight ahead) is taken too, as by ``assemble``."""
 ENGINES = ("local", "ray")
 
 
@@ -29,8 +31,8 @@ class ConvertConfig:
     """Everything that decides a conversion's output (stored whole in the manifest).
 
     ``width``: columns of the full sweep, or ``"native"`` (the sensor's own
-    shots per revolution); ``fov``: ``"full"`` (360 degrees) or ``"front90"``
-    (the 90 degrees straight ahead); ``intrinsics``: a ``LaserIntrinsics``
+    shots per revolution; None: the dataset's default, KITTI 2048, Waymo native); ``fov``: ``"full"`` (360 degrees), ``"front90"``
+    (the 90 degrees straight ahead) or ``"frontNN"`` (NN degrees); ``intrinsics``: a ``LaserIntrinsics``
     JSON file, or ``"auto"`` to estimate them from the first
     ``intrinsics_frames`` frames; ``dtype``: storage dtype of per-pixel float
     tensors; ``layers``: cap on collision layers per pixel (None: all);
@@ -52,7 +54,7 @@ class ConvertConfig:
     dataset: str
     inputs: list[str]
     split: str = "training"
-    width: int | str = 2048
+    width: int | str | None = None
     fov: str = "full"
     intrinsics: str = "auto"
     intrinsics_frames: int = 10
@@ -75,9 +77,11 @@ class ConvertConfig:
         if self.compression not in COMPRESSIONS:
             raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
         self.quality_gates()  # refuses bad thresholds now, not in the first task
-        self.width = parse_width(self.width)
-        if self.fov not in FOVS:
-            raise ConfigError(f"fov must be one of {', '.join(FOVS)}, got {self.fov!r}")
+        adapter = datasets.get(self.dataset)
+        self.width = parse_width(adapter.default_width if self.width is None else self.width)
+        if not isinstance(self.fov, str):
+            raise ConfigError(f"fov must be a name ({', '.join(FOVS)}, or frontNN for NN degrees ahead), got {self.fov!r}")
+        fov_columns(self.fov, 360)  # a ConfigError for any crop assemble does not take
         if self.dtype not in STORE_DTYPES:
             raise ConfigError(f"dtype must be one of {', '.join(STORE_DTYPES)}, got {self.dtype!r}")
         if self.frames_per_shard <= 0:
@@ -88,7 +92,7 @@ class ConvertConfig:
             raise ConfigError(f"intrinsics_frames must be positive, got {self.intrinsics_frames}")
         if not self.inputs:
             raise ConfigError("no inputs given")
-        datasets.get(self.dataset).check_options(self)
+        adapter.check_options(self)
 
     def target_class_map(self) -> ClassMap:
         """The ``class_map`` given (its ``{"ids", "unknown"}`` dict), else the dataset's default."""

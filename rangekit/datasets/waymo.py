@@ -51,12 +51,15 @@ def detect(path: Path) -> bool:
 
 
 def check_options(config: "ConvertConfig") -> None:
-    """Waymo range images come at the lidar's native width, with their own calibration."""
+    """Waymo range images come at the lidar's native width, with their own calibration and beams."""
     if config.width not in ("native", TOP_COLUMNS):
         raise ConfigError(f"Waymo range images come at the lidar's native {TOP_COLUMNS} columns; "
                           f"use --width native (got {config.width})")
     if config.intrinsics != "auto":
         raise ConfigError("Waymo segments carry their own lidar calibration: intrinsics files are for KITTI scans")
+    if config.num_lasers is not None or config.drop_nonfinite:
+        raise ConfigError("num_lasers (--num-lasers / --sensor) and drop_nonfinite (--drop-nonfinite) are for raw "
+                          "KITTI scans; Waymo range images come checked, at the lidar's own beams")
 
 
 def frame_sample(frame: WaymoFrame, options: SampleOptions, laser: str = LASER) -> tuple[Sample, dict[str, int]]:
