@@ -43,7 +43,7 @@ def view_frame(
     ),
 ) -> None:
     """Show one frame: 3D points and boxes beside the range image, masks, labels, layers and RCD fields."""
-    from rangekit import rcd, viz
+    from rangekit import datasets, rcd, viz  # the viewer (Rerun) loads only for this command
     from rangekit.errors import ConfigError
     from rangekit.viz import ViewOptions, open_view, source_kind
 
@@ -58,7 +58,8 @@ def view_frame(
     kind = source_kind(source)
     if save is None and connect is None:
         viz.require_display()
-    if intrinsics is None and kind.startswith("kitti"):
+    raw_scans = kind != "shards" and datasets.get(kind.removesuffix("-bin")).has_scans
+    if intrinsics is None and raw_scans:
         err_console.print("estimating the laser intrinsics from this frame (pass --intrinsics FILE.json to reuse an estimate)")
     content = open_view(source, index, options)
     if save is not None:
