@@ -9,16 +9,18 @@ frame -> Sample function that conversion, the viewer and the library all use.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Mapping, Sequence
 
 import numpy as np
 
 from ..calibration.hough import HoughConfig, HoughResult, hough_estimate
+from ..class_map import ClassMap
 from ..errors import ConfigError, InputError
 from ..frame import Frame
-from ..class_map import ClassMap
+from ..sample import Sample
+from ..sensor import LaserIntrinsics
 from ..targets import DifficultyRule
 
 if TYPE_CHECKING:
@@ -53,7 +55,8 @@ class DatasetAdapter:
     ``calibrate`` reads); ``source`` the conversion frame source class,
     called as ``source(config, sensor, threads)``; ``default_split(inputs)``
     the split a conversion names when none is given; ``difficulty_names``
-    the words for its difficulty levels.
+    the words for its difficulty levels; ``view(path, index, request)`` one
+    frame of an input as the viewer shows it (:class:`ViewFrame`).
     """
 
     name: str
@@ -66,6 +69,7 @@ class DatasetAdapter:
     reader: Callable[[Path, str, bool], Sequence[Frame]]
     default_split: Callable[[Sequence[Path]], str]
     difficulty_names: Mapping[int, str]
+    view: Callable[[Path, int, "ViewRequest"], "ViewFrame"]
     has_scans: bool = True
     default_width: int | str = 2048
 
@@ -74,6 +78,53 @@ class DatasetAdapter:
         """:class:`SampleOptions` with this dataset's defaults where an argument is None."""
         return SampleOptions(class_map or self.class_map, split, self.default_width if width is None else width,
                              fov or "full", layers)
+
+
+@dataclass(frozen=True)
+class ViewRequest:
+    """How the viewer wants a raw frame: as ``rangekit convert`` would make it (see :class:`SampleOptions`).
+
+    None: the dataset's default. ``intrinsics``: a LaserIntrinsics JSON file
+    for raw scans (None: estimate from the frame itself).
+    """
+
+    width: int | str | None = None
+    fov: str | None = None
+    layers: int | None = None
+    split: str | None = None
+    intrinsics: Path | None = None
+
+
+@dataclass
+class ViewFrame:
+    """One raw frame as the viewer shows it: its ``sample`` (the shard's, for the same options) and the frame.
+
+    ``points`` (N, >=3) metres, the frame's own cloud; ``rows`` (N,) laser
+    row per point or None (colour by range); ``boxes`` (M, 7) (None: the
+    sample's box list) and ``box_names`` the dataset's boxes and class names; ``intrinsics`` and
+    ``accumulator`` where raw scans were calibrated; ``notes`` lines of the summary.
+    """
+
+    sample: Sample
+    points: np.ndarray
+    rows: np.ndarray | None
+    boxes: np.ndarray | None
+    box_names: np.ndarray
+    title: str
+    notes: dict[str, str] = field(default_factory=dict)
+    intrinsics: LaserIntrinsics | None = None
+    accumulator: object | None = None
+
+
+def check_index(index: int, count: int, path: Path) -> None:
+    """A ``ConfigError`` when frame ``index`` is not one of the ``count`` frames of ``path``."""
+    if not 0 <= index < count:
+        raise ConfigError(f"--index {index} is out of range: {path} holds {count} frames (0..{count - 1})")
+
+
+def stats_text(stats: Mapping[str, int]) -> str:
+    """A frame's stats as one line of the viewer's summary."""
+    return ", ".join(f"{key} {value}" for key, value in sorted(stats.items()))
 
 
 def parse_width(width: int | str) -> int | str:

@@ -14,13 +14,23 @@ from ..assembly import assemble
 from ..errors import ConfigError
 from ..fingerprints import InputSpan
 from ..frame import Frame
-from ..io.kitti import DIFFICULTY_NAMES, KittiDataset
+from ..boxes import Boxes
+from ..io.kitti import DIFFICULTY_NAMES, KittiDataset, read_velodyne
 from ..quality import max_row_points, measured_shot_grid
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
 from ..class_map import IGNORE, ClassMap
 from ..targets import build_sample, keep_difficulty
-from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
+from .base import (
+    DatasetAdapter,
+    SampleOptions,
+    ViewFrame,
+    ViewRequest,
+    check_index,
+    estimate_from_scans,
+    frame_stats,
+    stats_text,
+)
 
 if TYPE_CHECKING:
     from ..convert.config import ConvertConfig
@@ -65,6 +75,44 @@ def frame_sample(frame: Frame, intrinsics: LaserIntrinsics, options: SampleOptio
     meta = {"frame_id": frame.frame_id, "dataset": NAME, "split": options.split, "source": source}
     sample = build_sample(image, frame.boxes, options.class_map, meta, keep_difficulty)
     return sample, {**frame_stats(image, frame.boxes.class_names), "max_row_points": max_row_points(image)}
+
+
+def _view_frame(path: Path, index: int) -> tuple[Frame, KittiDataset | None]:
+    """The frame to view, and the dataset it belongs to (None for a lone scan outside a KITTI layout)."""
+    if path.is_dir():
+        ds = KittiDataset(path)
+        check_index(index, len(ds), path)
+        return ds[index], ds
+    # A .bin inside a KITTI layout (.../velodyne/NNNNNN.bin) gets its labels and calibration.
+    split = path.parent.parent
+    if path.parent.name == "velodyne" and (split / "calib" / f"{path.stem}.txt").is_file():
+        ds = KittiDataset(split)
+        if path.stem in ds.frame_ids:
+            return ds[ds.frame_ids.index(path.stem)], ds
+    return Frame(frame_id=path.stem, points=read_velodyne(path), boxes=Boxes.empty(), source=str(path)), None
+
+
+def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
+    """Frame ``index`` of a KITTI root (or the scan ``path``), assembled as conversion assembles it.
+
+    The laser intrinsics are loaded from ``request.intrinsics`` or estimated
+    from this frame alone (with the Hough accumulator, for the viewer).
+    """
+    frame, ds = _view_frame(path, index)
+    if request.intrinsics is not None:
+        intrinsics, accumulator = LaserIntrinsics.from_json(request.intrinsics), None
+        where = f"loaded from {request.intrinsics}"
+    else:
+        result = estimate_from_scans(lambda _: frame.points, 1, 1, where=frame.source)[0]
+        intrinsics, accumulator, where = result.intrinsics, result.accumulator, "estimated from this frame alone"
+    split = request.split if request.split is not None else (ds.split if ds else "")
+    options = ADAPTER.sample_options(split=split, width=request.width, fov=request.fov, layers=request.layers)
+    name = source_name(frame, ds.root) if ds else Path(frame.source).name
+    sample, _ = frame_sample(frame, intrinsics, options, name)
+    return ViewFrame(sample, frame.points, intrinsics.assign(frame.points, sample.meta["full_width"])[0],
+                     frame.boxes.params, frame.boxes.class_names, frame.source,
+                     {"frame id": frame.frame_id, "intrinsics": where, "assembly": stats_text(sample.meta["stats"])},
+                     intrinsics, accumulator)
 
 
 class KittiSource:
@@ -143,4 +191,5 @@ ADAPTER = DatasetAdapter(
     reader=lambda path, split, drop_nonfinite: KittiDataset(path, split=split, drop_nonfinite=drop_nonfinite),
     default_split=lambda inputs: "training",
     difficulty_names=DIFFICULTY_NAMES,
+    view=view,
 )

@@ -15,7 +15,7 @@ import numpy as np
 
 from ..assembly import crop_columns, fov_columns
 from ..boxes import Boxes
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 from ..fingerprints import InputSpan
 from ..io.waymo import WaymoFrame, WaymoSegment
 from ..io.waymo.segment import waymo_difficulty
@@ -23,7 +23,7 @@ from ..range_image import RangeImage
 from ..sample import Sample
 from ..class_map import IGNORE, ClassMap
 from ..targets import build_sample
-from .base import DatasetAdapter, SampleOptions, frame_stats
+from .base import DatasetAdapter, SampleOptions, ViewFrame, ViewRequest, check_index, frame_stats
 
 if TYPE_CHECKING:
     from ..convert.config import ConvertConfig
@@ -89,6 +89,21 @@ def frame_sample(frame: WaymoFrame, options: SampleOptions, laser: str = LASER) 
             "timestamp_micros": int(frame.timestamp_micros), "pose": np.asarray(frame.pose, dtype=float).tolist()}
     sample = build_sample(cropped, frame.boxes, options.class_map, meta, difficulty)
     return sample, frame_stats(cropped, frame.boxes.class_names)
+
+
+def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
+    """Frame ``index`` of a segment: the TOP lidar's sample as conversion makes it, every laser's points in 3D."""
+    segment = WaymoSegment(path)
+    check_index(index, len(segment), path)
+    frame = segment[index]
+    if (LASER, 1) not in frame.range_images:
+        raise InputError(f"frame has no {LASER} lidar range image", path, f"frame {index}")
+    split = request.split if request.split is not None else ADAPTER.default_split([path])
+    options = ADAPTER.sample_options(split=split, width=request.width, fov=request.fov, layers=request.layers)
+    sample, _ = frame_sample(frame, options)
+    lasers = ", ".join(f"{n}/{r}" for n, r in sorted(frame.range_images))
+    return ViewFrame(sample, frame.points[:, :3], None, None, frame.boxes.class_names, f"{path}[{index}]",
+                     {"frame id": frame.frame_id, "lasers": lasers})  # five lasers: rows None, coloured by range
 
 
 def _calibration_dict(calibration) -> dict[str, Any]:
@@ -200,6 +215,7 @@ ADAPTER = DatasetAdapter(
     reader=lambda path, split, drop_nonfinite: WaymoSegment(path),
     default_split=lambda inputs: Path(inputs[0]).resolve().parent.name,
     difficulty_names={1: "LEVEL_1", 2: "LEVEL_2"},
+    view=view,
     has_scans=False,
     default_width="native",
 )
