@@ -1,4 +1,4 @@
-"""Conventions shared by every room of rangekit: frames, channels, image axes.
+"""Conventions shared by every module of rangekit: frames, channels, image axes.
 
 Frames
     KITTI points and boxes are in the velodyne (sensor) frame: x forward,
@@ -22,6 +22,8 @@ Units
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 CHANNELS: tuple[str, ...] = (
     "range",
@@ -57,3 +59,8 @@ def column_to_azimuth(column, width: int):
 
     az = math.pi - (np.asarray(column, dtype=np.float64) + 0.5) * (TWO_PI / width)
     return np.mod(az + math.pi, TWO_PI) - math.pi
+
+
+def wrap_angle(angle):
+    """Angle(s) wrapped into [-pi, pi), radians, computed in float64."""
+    return np.mod(np.asarray(angle, dtype=np.float64) + math.pi, TWO_PI) - math.pi

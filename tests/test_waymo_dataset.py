@@ -11,7 +11,7 @@ import rangekit
 from rangekit import CHANNELS, InputError
 from rangekit.boxes import points_in_boxes
 from rangekit.io.waymo import LASER_IDS, WaymoDataset, WaymoSegment
-from rangekit.targets import WAYMO_CLASS_MAP
+from rangekit.datasets.waymo import CLASS_MAP as WAYMO_CLASS_MAP
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,8 @@ def test_short_module_names_import():
     code = ("import rangekit.waymo, rangekit.kitti, rangekit.io.waymo, rangekit.io.kitti\n"
             "from rangekit.waymo import WaymoDataset, WaymoSegment\n"
             "from rangekit.kitti import KittiDataset\n"
-            "assert rangekit.waymo is rangekit.io.waymo and rangekit.kitti is rangekit.io.kitti\n")
+            "assert rangekit.waymo.WaymoSegment is rangekit.io.waymo.WaymoSegment\n"
+            "assert rangekit.kitti.KittiDataset is rangekit.io.kitti.KittiDataset\n")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -18,6 +18,7 @@ import struct
 
 import numpy as np
 
+from .. import tensors
 from ..errors import ConfigError, InputError
 from ..sample import Sample
 
@@ -32,10 +33,11 @@ def _contiguous(array: np.ndarray) -> np.ndarray:
 POINT_LIST_PREFIX = "layers/"
 """Tensors under this prefix are per-point lists (the extra layers), never per-pixel images."""
 FOREGROUND_PREFIX = "foreground/"
-FOREGROUND_TARGETS = ("target/box", "target/box_relative")
+FOREGROUND_TARGETS = tensors.names_where(storage="foreground")
 """(C, H, W) targets that are 0 off the boxes' pixels: stored as ``foreground/<name>`` (F, C)."""
-INSTANCE = "target/instance"
-HALF_PRECISION_LISTS = ("layers/points", *(FOREGROUND_PREFIX + name for name in FOREGROUND_TARGETS))
+INSTANCE = tensors.TARGET_INSTANCE
+HALF_PRECISION_LISTS = (*tensors.names_where(kind="points", float16=True),
+                        *(FOREGROUND_PREFIX + name for name in tensors.names_where(storage="foreground", float16=True)))
 """Float lists that ``dtype="float16"`` stores as float16, like the per-pixel floats they stand for."""
 
 
@@ -73,7 +75,7 @@ def pack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         values = np.ascontiguousarray(flat[:, foreground].T)
         bits = f"u{dense.itemsize}"  # bit patterns: a -0.0 counts as non-zero, and integer counting is fast
         if np.count_nonzero(flat.view(bits)) != np.count_nonzero(values.view(bits)):
-            raise ValueError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
+            raise ConfigError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
                              "it cannot be stored foreground-only")
         out[FOREGROUND_PREFIX + name] = values
     return out
@@ -137,7 +139,7 @@ def encode_pieces(tensors: dict[str, np.ndarray], meta: dict) -> list[memoryview
         if array.dtype.byteorder == ">":
             array = array.astype(array.dtype.newbyteorder("<"))
         if array.dtype.name not in _CODES:
-            raise ValueError(f"tensor {name!r}: dtype {array.dtype} cannot be stored in safetensors")
+            raise ConfigError(f"tensor {name!r}: dtype {array.dtype} cannot be stored in safetensors")
         arrays[name] = array
     names = sorted(arrays, key=lambda n: (rank[_CODES[arrays[n].dtype.name]], n))
     text = json.dumps(meta, sort_keys=True, separators=(",", ":"), allow_nan=False)
