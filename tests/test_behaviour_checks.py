@@ -1,0 +1,260 @@
+"""Behaviour checks that need no shared data, each written against a bug the rest of the suite once let through.
+
+Every test here was checked by planting its bug by hand once (see the issue
+"Tests that catch real bugs") and seeing it fail; the expected values come
+from definitions (a frame is yielded once, a face point is inside its box),
+not from the code under test.
+"""
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rangekit import Boxes, ConfigError, LaserIntrinsics
+from rangekit import augment as A
+from rangekit import targets as T
+from rangekit.assembly import assemble
+from rangekit.convert import ConvertConfig, RunOptions, convert
+from rangekit.io import kitti
+from rangekit.sample import Sample
+from rangekit.shards import ShardDataset, collate
+from rangekit.synth import Scene, simulate
+from rangekit.targets import build_sample
+
+from conftest import FIXTURES
+from test_assembly import symmetric_spec
+from test_shards import make_folder
+
+KITTI_FIXTURE = FIXTURES / "kitti"
+
+
+# -- shards: collate order, shuffled multi-consumer streams ------------------------------------
+def _tiny_sample(k: int) -> Sample:
+    return Sample({"value": np.full((2, 3), k, dtype=np.float32), "boxes": np.zeros((k % 3, 7), np.float32)},
+                  {"frame_id": f"{k:06d}", "dataset": "test"})
+
+
+def _folder(root: Path, frames: int, per_shard: int) -> Path:
+    """A shard folder of ``frames`` tiny frames (frame k holds the value k), ``per_shard`` frames a shard."""
+    root.mkdir(parents=True)
+    make_folder(root, [_tiny_sample(k) for k in range(frames)], per_shard=per_shard)
+    return root
+
+
+def test_collate_stacks_items_in_their_order(tmp_path):
+    ds = ShardDataset(_folder(tmp_path / "ds", 5, 5))
+    items = [ds[k] for k in (3, 0, 4)]
+    batch = collate(items)
+    assert [float(v[0, 0]) for v in batch["value"]] == [3.0, 0.0, 4.0]
+    assert [m["frame_id"] for m in batch["meta"]] == ["000003", "000000", "000004"]
+    assert [len(b) for b in batch["boxes"]] == [0, 0, 1]  # ragged box lists stay per item, in order
+
+
+@pytest.mark.parametrize("frames, per_shard, consumers", [(12, 2, 3), (12, 6, 4), (10, 10, 3)],
+                         ids=["whole-shards", "frame-split", "one-shard"])
+def test_shuffled_streams_split_every_frame_once_per_epoch_and_follow_the_seed(tmp_path, frames, per_shard, consumers):
+    root = _folder(tmp_path / "ds", frames, per_shard)
+
+    def epoch_order(seed: int, epoch: int) -> list[list[int]]:
+        ds = ShardDataset(root, seed=seed)
+        ds.set_epoch(epoch)
+        parts = [ds.stream(shuffle=True, rank=r, world_size=consumers).indices() for r in range(consumers)]
+        values = [[int(item["value"][0, 0]) for item in ds.stream(shuffle=True, rank=r, world_size=consumers)]
+                  for r in range(consumers)]
+        assert values == parts  # the stream yields the frames its indices name
+        return parts
+
+    orders = {}
+    for seed in (0, 1, 2):
+        for epoch in (0, 1):
+            parts = epoch_order(seed, epoch)
+            flat = [i for part in parts for i in part]
+            assert sorted(flat) == list(range(frames)), (seed, epoch)  # each frame once, by exactly one consumer
+            orders[seed, epoch] = flat
+    assert orders[0, 0] == [i for part in epoch_order(0, 0) for i in part]  # reproducible
+    assert len({tuple(o) for o in orders.values()}) == len(orders)  # every seed and epoch its own order
+
+
+def test_stream_without_shuffle_is_in_manifest_order(tmp_path):
+    ds = ShardDataset(_folder(tmp_path / "ds", 6, 3))
+    assert ds.stream().indices() == list(range(6))
+    assert ds.stream(rank=1, world_size=2).indices() == [3, 4, 5]
+
+
+# -- augmentation --------------------------------------------------------------------------------
+def test_indexed_policy_draws_follow_the_policy_seed():
+    draws = {seed: [A.AugmentPolicy(seed=seed).draw(2048, index=i) for i in range(20)] for seed in (0, 1, 7)}
+    assert draws[0] == [A.AugmentPolicy(seed=0).draw(2048, index=i) for i in range(20)]
+    assert draws[0] != draws[1] and draws[1] != draws[7] and draws[0] != draws[7]
+    assert len(set(draws[0])) > 10  # and the index matters too
+
+
+@pytest.fixture(scope="module")
+def sim():
+    spec = symmetric_spec(1024)
+    return spec, simulate(spec, Scene.random(6), seed=5)
+
+
+def test_flip_keeps_headings_of_exactly_pi_in_range(sim):
+    """Stored headings of exactly -pi (float32) read +pi once negated, which is outside [-pi, pi): it must wrap."""
+    spec, scan = sim
+    built = build_sample(assemble(scan.points, spec.intrinsics(), width=1024), scan.boxes, meta={"frame_id": "sim"})
+    pi32 = np.float32(math.pi)
+    tensors = dict(built.tensors)
+    tensors["boxes"] = built["boxes"].copy()
+    tensors["boxes"][:, 6] = np.where(np.arange(len(scan.boxes)) % 2, pi32, -pi32)
+    foreground = built["target/instance"] >= 0
+    tensors["target/box"] = built["target/box"].copy()
+    tensors["target/box"][6][foreground] = -pi32
+    flipped = A.flip(Sample(tensors, dict(built.meta)))
+    # mirrored about the x-z plane, -pi and pi are both the heading -pi of [-pi, pi)
+    assert np.array_equal(flipped["boxes"][:, 6], np.full(len(scan.boxes), -pi32))
+    assert foreground.any() and np.array_equal(flipped["target/box"][6][flipped["target/instance"] >= 0],
+                                                np.full(int(foreground.sum()), -pi32))
+
+
+# -- targets: face points at a box's azimuth edges ----------------------------------------------------
+def _inside_brute_force(xyz: np.ndarray, params: np.ndarray) -> np.ndarray:
+    """(K,) lowest box index holding each point (faces included), float64 on the float32 coordinates."""
+    owner = np.full(len(xyz), -1)
+    p = np.asarray(params, dtype=np.float64)
+    for m in range(len(p) - 1, -1, -1):
+        d = xyz.astype(np.float64) - p[m, :3]
+        c, s = math.cos(p[m, 6]), math.sin(p[m, 6])
+        along, across = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        inside = (np.abs(along) <= p[m, 3] / 2) & (np.abs(across) <= p[m, 4] / 2) & (np.abs(d[:, 2]) <= p[m, 5] / 2)
+        owner[inside] = m
+    return owner
+
+
+def _face_points(params: np.ndarray, per_edge: int, rng) -> np.ndarray:
+    """float32 points on the four side faces of each box, corners included (many exactly at the corners)."""
+    out = []
+    for cx, cy, cz, length, width, height, heading in params.astype(np.float64):
+        t = np.concatenate([np.linspace(-0.5, 0.5, per_edge), [-0.5, 0.5] * 4])
+        z = cz + rng.uniform(-0.45, 0.45, len(t)) * height
+        c, s = math.cos(heading), math.sin(heading)
+        for along, across in ((t * length, np.full_like(t, width / 2)), (t * length, np.full_like(t, -width / 2)),
+                              (np.full_like(t, length / 2), t * width), (np.full_like(t, -length / 2), t * width)):
+            out.append(np.stack([cx + c * along - s * across, cy + s * along + c * across, z], axis=1))
+    return np.concatenate(out).astype(np.float32)
+
+
+def _boxes_near_the_seam() -> np.ndarray:
+    """Boxes behind the sensor (azimuth near +-pi) and elsewhere, none holding the z axis, none overlapping."""
+    rows = []
+    for k, (r, azimuth) in enumerate([(8, math.pi - 0.05), (11, -math.pi + 0.08), (15, math.pi), (6, 2.9), (9, -2.8),
+                                      (20, 0.3), (14, -1.2), (7, 1.7), (25, -math.pi + 0.01), (12, 2.2)]):
+        rows.append([r * math.cos(azimuth), r * math.sin(azimuth), -0.5, 3.0 + 0.3 * k, 1.6 + 0.1 * k, 1.5, 0.37 * k - 1.5])
+    return np.array(rows, dtype=np.float32)
+
+
+def test_face_points_on_every_side_of_boxes_near_the_seam_are_owned():
+    """Dense images (pixel_owners) and sparse points (point_owners, > _FEW_BOXES boxes) give every face point inside."""
+    rng = np.random.default_rng(11)
+    params = _boxes_near_the_seam()
+    assert len(params) > T._FEW_BOXES
+    xyz = _face_points(params, 41, rng)
+    want = _inside_brute_force(xyz, params)
+    assert (want >= 0).sum() > 0.4 * len(xyz) and set(want[want >= 0]) == set(range(len(params)))
+    assert np.array_equal(T.point_owners(xyz.T, params), want)
+    # the same points as a range image: columns in azimuth order (column 0 at +pi), 16 rows a column
+    order = np.argsort(-np.arctan2(xyz[:, 1], xyz[:, 0]), kind="stable")
+    rows = 16
+    width = -(-len(xyz) // rows)
+    image = np.zeros((8, rows, width), dtype=np.float32)
+    mask = np.zeros((rows, width), dtype=bool)
+    col, row = np.divmod(np.arange(len(xyz)), rows)
+    image[5:8, row, col] = xyz[order].T
+    mask[row, col] = True
+    owners = T.pixel_owners(image, mask, params)
+    assert np.array_equal(owners[row, col], want[order])
+    assert np.all(owners[~mask] == -1)
+
+
+# -- assembly: the vertical margin at its boundary ------------------------------------------------------
+def test_vertical_margin_keeps_points_within_it_and_drops_the_rest():
+    inclination = np.array([0.10, 0.05, 0.0, -0.05])  # row 0 the top beam; spacing 0.05 rad at both edges
+    intrinsics = LaserIntrinsics(inclination, np.zeros(4), azimuth_steps=64)
+    beyond = np.array([0.2, 0.45, 0.55, 0.9, 1.4])  # beam spacings past the edge beam
+    seen = np.concatenate([0.10 + 0.05 * beyond, -0.05 - 0.05 * beyond])
+    r = 20.0
+    points = np.stack([r * np.cos(seen), np.zeros_like(seen), r * np.sin(seen), np.zeros_like(seen)], 1).astype(np.float32)
+    for margin, kept_per_edge in ((0.5, 2), (1.0, 4), (0.0, 0), (2.0, 5)):
+        image = assemble(points, intrinsics, width=64, vertical_margin=margin)
+        assert image.stats["outside_vertical_fov"] == 2 * (5 - kept_per_edge), margin
+        kept_rows = image.point_row[image.point_layer >= 0]
+        assert sorted(kept_rows.tolist()) == [0] * kept_per_edge + [3] * kept_per_edge, margin
+
+
+# -- conversion: the layer cap and the config checks ---------------------------------------------------
+def _kitti_one_frame(root: Path) -> Path:
+    for sub, ext in (("velodyne", "bin"), ("calib", "txt"), ("label_2", "txt")):
+        (root / "training" / sub).mkdir(parents=True)
+        shutil.copyfile(KITTI_FIXTURE / "training" / sub / f"000000.{ext}", root / "training" / sub / f"000000.{ext}")
+    return root
+
+
+def test_layer_cap_reaches_the_conversion(tmp_path):
+    root = _kitti_one_frame(tmp_path / "kitti")
+    outputs = {}
+    for cap in (None, 1, 2):
+        config = ConvertConfig("kitti", [str(root)], intrinsics=str(KITTI_FIXTURE / "intrinsics_true.json"),
+                               width=1024, layers=cap)
+        result = convert(config, tmp_path / f"out-{cap}", RunOptions(workers=1))
+        outputs[cap] = ShardDataset(tmp_path / f"out-{cap}")[0], result.manifest.frames[0].stats
+    (full, full_stats), (one, one_stats), (two, two_stats) = outputs[None], outputs[1], outputs[2]
+    layer_counts = np.bincount(full["layers/layer"])
+    assert len(layer_counts) > 2 and layer_counts[2:].sum() > 0  # uncapped, some pixels hold 3+ points
+    assert len(one["layers/points"]) == 0 and one_stats["dropped"] == full_stats["extra_layers"]
+    assert two["layers/layer"].max() == 1 and len(two["layers/points"]) == layer_counts[1]
+    assert two_stats["dropped"] == layer_counts[2:].sum() and two_stats["layers"] == 2
+    assert np.array_equal(one["range_image"], full["range_image"])  # layer 0 is untouched
+
+
+@pytest.mark.parametrize(
+    "changes, words",
+    [
+        ({"width": 0}, "width must be positive"),
+        ({"width": "wide"}, "width must be a positive number of columns or 'native'"),
+        ({"fov": "left"}, "fov must be one of"),
+        ({"dtype": "int8"}, "dtype must be one of"),
+        ({"frames_per_shard": 0}, "frames_per_shard must be positive"),
+        ({"layers": 0}, "layers must be positive or None"),
+        ({"intrinsics_frames": 0}, "intrinsics_frames must be positive"),
+        ({"compression": "gzip"}, "compression must be one of"),
+        ({"gates": {"no_such_gate": 1}}, "unknown quality gates"),
+        ({"inputs": []}, "no inputs given"),
+    ],
+)
+def test_convert_config_refuses_bad_values(tmp_path, changes, words):
+    kw = {"dataset": "kitti", "inputs": [str(tmp_path)], **changes}
+    with pytest.raises(ConfigError, match=words):
+        ConvertConfig(**kw)
+
+
+def test_convert_config_accepts_its_documented_values(tmp_path):
+    config = ConvertConfig("kitti", [str(tmp_path)], width="512", layers=1, frames_per_shard=1, fov="front90")
+    assert config.width == 512 and config.layers == 1
+    assert ConvertConfig("kitti", [str(tmp_path)], width="native").width == "native"
+
+
+# -- KITTI: difficulty from the 2D box height, on a hand-written label file ------------------------------
+def test_kitti_difficulty_comes_from_the_2d_box_height(tmp_path):
+    calib = kitti.read_calib(KITTI_FIXTURE / "training" / "calib" / "000000.txt")
+    rest = "1.50 1.60 3.90 2.00 1.50 20.00 0.10"
+    rows = [  # left top right bottom: (width, height) px
+        "Car 0.00 0 0.00 100.00 100.00 110.00 140.00",  # 10 x 40: easy (height >= 40)
+        "Car 0.00 0 0.00 100.00 100.00 190.00 139.50",  # 90 x 39.5: moderate
+        "Car 0.00 0 0.00 100.00 100.00 300.00 124.90",  # 200 x 24.9: too small for any level
+        "Car 0.10 1 0.00 100.00 200.00 105.00 225.00",  # 5 x 25, occluded 1: moderate
+        "Car 0.40 2 0.00 100.00 200.00 160.00 250.00",  # truncated 0.4, occluded 2: hard
+    ]
+    path = tmp_path / "label.txt"
+    path.write_text("".join(f"{row} {rest}\n" for row in rows))
+    boxes, _ = kitti.read_labels(path, calib)
+    assert list(boxes.difficulty) == [0, 1, -1, 1, 2]
