@@ -17,6 +17,16 @@ def _label_fields(root: Path, frame_id: str) -> list[list[str]]:
     return [line.split() for line in text.splitlines() if line.strip() and not line.startswith("DontCare")]
 
 
+def calib_matrices(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(P2 3x4, velodyne -> rectified camera 4x4 = R0_rect @ Tr_velo_to_cam), read from the file text here."""
+    rows = dict(line.split(":", 1) for line in path.read_text().splitlines() if ":" in line)
+    values = {key: np.array(text.split(), dtype=np.float64) for key, text in rows.items()}
+    rect, velo_to_cam = np.eye(4), np.eye(4)
+    rect[:3, :3] = values["R0_rect"].reshape(3, 3)
+    velo_to_cam[:3] = values["Tr_velo_to_cam"].reshape(3, 4)
+    return values["P2"].reshape(3, 4), rect @ velo_to_cam
+
+
 def test_read_velodyne_shape_and_bytes(kitti_root):
     path = kitti_root / "training" / "velodyne" / "000000.bin"
     points = kitti.read_velodyne(path)
@@ -39,12 +49,18 @@ def test_read_calib(kitti_root):
 
 
 def test_labels_in_velodyne_frame_project_into_their_2d_boxes(kitti_root):
-    """Each box centre, taken back to the camera and projected with P2, lies inside its 2D box."""
+    """Each box centre, taken back to the camera with the file's own matrices, is the label's location
+    (bottom-face centre) raised by half the height, and projects with P2 inside its 2D box."""
     ds = kitti.KittiDataset(kitti_root)
     for frame in ds:
-        calib = frame.calib
+        p2, velo_to_rect = calib_matrices(kitti_root / "training" / "calib" / f"{frame.frame_id}.txt")
         centers = np.c_[frame.boxes.centers, np.ones(len(frame.boxes))]
-        uvw = (calib.P2 @ calib.velo_to_rect @ centers.T).T
+        rect = (velo_to_rect @ centers.T).T[:, :3]
+        fields = _label_fields(kitti_root, frame.frame_id)
+        location = np.array([[float(v) for v in f[11:14]] for f in fields])
+        height = np.array([float(f[8]) for f in fields])
+        np.testing.assert_allclose(rect, location - np.c_[0 * height, height / 2, 0 * height], atol=1e-6)
+        uvw = (p2 @ np.c_[rect, np.ones(len(rect))].T).T
         uv = uvw[:, :2] / uvw[:, 2:3]
         box2d = frame.boxes.attrs["bbox2d"]
         assert np.all(uvw[:, 2] > 0)
@@ -54,17 +70,24 @@ def test_labels_in_velodyne_frame_project_into_their_2d_boxes(kitti_root):
 
 def test_label_sizes_and_heading_follow_the_file(kitti_root):
     ds = kitti.KittiDataset(kitti_root)
-    frame = ds[1]
-    fields = _label_fields(kitti_root, "000001")
-    assert list(frame.boxes.class_names) == [f[0] for f in fields]
-    h, w, l = (np.array([float(f[i]) for f in fields]) for i in (8, 9, 10))
-    np.testing.assert_allclose(frame.boxes.sizes, np.c_[l, w, h])
-    # KITTI's camera y points down and its x right: heading about +z is -rotation_y - pi/2
-    # up to the small rotation between the velodyne and camera frames.
-    ry = np.array([float(f[14]) for f in fields])
-    expected = np.angle(np.exp(1j * (-ry - np.pi / 2)))
-    diff = np.angle(np.exp(1j * (frame.boxes.headings - expected)))
-    assert np.all(np.abs(diff) < 0.02)
+    turned = 0
+    for frame in ds:
+        fields = _label_fields(kitti_root, frame.frame_id)
+        assert list(frame.boxes.class_names) == [f[0] for f in fields]
+        h, w, l = (np.array([float(f[i]) for f in fields]) for i in (8, 9, 10))
+        np.testing.assert_allclose(frame.boxes.sizes, np.c_[l, w, h])
+        # The length axis is (cos ry, 0, -sin ry) in the rectified camera frame (y down, x right);
+        # taken to the velodyne frame with the file's matrices, its yaw is the heading.
+        ry = np.array([float(f[14]) for f in fields])
+        _, velo_to_rect = calib_matrices(kitti_root / "training" / "calib" / f"{frame.frame_id}.txt")
+        axis = np.linalg.inv(velo_to_rect)[:3, :3] @ np.stack([np.cos(ry), 0 * ry, -np.sin(ry)])
+        diff = np.angle(np.exp(1j * (frame.boxes.headings - np.arctan2(axis[1], axis[0]))))
+        assert np.all(np.abs(diff) < 1e-6), frame.frame_id
+        # roughly -rotation_y - pi/2, up to the small rotation between the velodyne and camera frames
+        rough = np.angle(np.exp(1j * (frame.boxes.headings - (-ry - np.pi / 2))))
+        assert np.all(np.abs(rough) < 0.02), frame.frame_id
+        turned += int((np.abs(np.sin(frame.boxes.headings)) > 0.3).sum())
+    assert turned >= 1  # a heading well away from 0 and pi, where a flipped sign shows most
 
 
 def test_every_labelled_object_in_frame_000001_holds_points_and_sits_on_the_ground(kitti_root):

@@ -15,6 +15,7 @@ from rangekit.synth.fixtures import make_fixtures
 from rangekit.synth.kitti_writer import IMAGE_SIZE, format_calib, label_rows, typical_calib, write_kitti
 
 from conftest import FIXTURES
+from test_kitti import calib_matrices
 
 GROUND, STRUCTURE, OBJECT = (SURFACE_NAMES.index(name) for name in ("ground", "structure", "object"))
 FLOAT32_SLACK = 2e-5  # m: float32 storage of coordinates up to ~120 m
@@ -243,6 +244,12 @@ def test_labels_read_back_as_the_simulated_boxes(tmp_path, hdl_scan):
     assert np.linalg.norm(boxes.centers - truth.centers, axis=1).max() <= math.sqrt(3) * 0.005 + 1e-3
     assert np.abs(boxes.sizes - truth.sizes).max() <= 0.005 + 1e-9
     assert np.abs(_wrap(boxes.headings - truth.headings)).max() <= 0.005 + 1e-3
+    # The written locations are the true centres in the rectified camera frame, by the file's own matrices.
+    _, velo_to_rect = calib_matrices(tmp_path / "training" / "calib" / "000000.txt")
+    fields = [line.split() for line in (tmp_path / "training" / "label_2" / "000000.txt").read_text().splitlines()]
+    written = np.array([[float(v) for v in f[11:14]] for f in fields])
+    rect = truth.centers @ velo_to_rect[:3, :3].T + velo_to_rect[:3, 3] + np.c_[0 * truth.sizes[:, 2], truth.sizes[:, 2] / 2, 0 * truth.sizes[:, 2]]
+    assert np.abs(written - rect).max() <= 0.005 + 1e-9
     bbox = boxes.attrs["bbox2d"]
     assert np.all(bbox[:, :2] >= 0) and np.all(bbox[:, 2] <= IMAGE_SIZE[0] - 1) and np.all(bbox[:, 3] <= IMAGE_SIZE[1] - 1)
     assert np.all(bbox[:, 2] > bbox[:, 0]) and np.all(bbox[:, 3] > bbox[:, 1])

@@ -285,13 +285,24 @@ def test_no_boxes_and_empty_image(sim):
 
 
 def test_recomputed_targets_equal_the_built_ones(sim):
+    """compute_targets from a sample's inputs alone (targets deleted, box list edited) follows the new boxes."""
     spec, scan = sim
     for fov in (None, "front90"):
         sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1500, fov=fov), scan.boxes)
-        again = compute_targets(sample.tensors, sample.meta["full_width"])
+        inputs = {k: v for k, v in sample.tensors.items() if k not in T.TARGET_NAMES}
+        order = np.arange(len(scan.boxes))[::-1]  # boxes reversed: every box gets another index
+        inputs["boxes"], inputs["box_class"] = sample["boxes"][order], sample["box_class"][order]
+        again = compute_targets(inputs, sample.meta["full_width"])
         assert set(again) == set(T.TARGET_NAMES)
-        for name, value in again.items():
-            assert value.dtype == sample[name].dtype and np.array_equal(value, sample[name]), name
+        xyz, flat = pixel_points(sample)
+        expected = np.full(sample["mask"].size, -1, dtype=np.int32)
+        expected[flat] = points_in_boxes(xyz, inputs["boxes"])
+        assert np.array_equal(again["target/instance"].reshape(-1), expected) and (expected >= 0).sum() > 500
+        inst = again["target/instance"]
+        assert np.array_equal(again["target/class"], np.where(inst >= 0, inputs["box_class"][np.maximum(inst, 0)], 0))
+        for name in ("target/box", "target/n_points", "target/top_same", "target/left_same"):
+            assert again[name].dtype == sample[name].dtype, name
+        assert np.array_equal(again["target/box"][:, inst >= 0], inputs["boxes"][inst[inst >= 0]].T)
 
 
 def test_documented_tensor_names(sim):
