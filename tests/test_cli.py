@@ -118,9 +118,13 @@ def test_view_unfinished_conversion_says_rerun(tmp_path):
 
 
 def test_view_index_out_of_range(kitti_root, tmp_path):
-    result = runner.invoke(app, ["view", "frame", str(kitti_root), "--index", "3", "--save", str(tmp_path / "x.rrd")])
-    assert result.exit_code == 2
-    assert "--index 3 is out of range" in result.output and "3 frames" in result.output
+    deep = tmp_path / ("a-long-folder-name-" * 6) / "kitti"  # a long path: rich wraps the message
+    deep.parent.mkdir()
+    deep.symlink_to(kitti_root)
+    result = runner.invoke(app, ["view", "frame", str(deep), "--index", "3", "--save", str(tmp_path / "x.rrd")])
+    text = " ".join(result.output.split())  # rich wraps long lines
+    assert result.exit_code == 2, result.output
+    assert "--index 3 is out of range" in text and "3 frames" in text, result.output
 
 
 def test_view_without_a_display_says_save(tmp_path, monkeypatch):

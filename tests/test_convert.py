@@ -21,6 +21,7 @@ from rangekit.convert import ConvertConfig, RunOptions, convert
 from rangekit.errors import ConfigError, InputError
 from rangekit.io.kitti import KittiDataset
 from rangekit.sensor import LaserIntrinsics
+from rangekit.boxes import points_in_boxes
 from rangekit.shards import Manifest, ShardDataset, ShardReader, sha256_file
 from rangekit.targets import LAYER_NAMES, build_sample
 
@@ -75,18 +76,30 @@ def test_shards_hold_the_pipeline_output_of_each_frame(tmp_path, fixture_root):
     assert len(ds) == len(ds_in) == result.manifest.num_frames
     for i in range(len(ds_in)):
         frame = ds_in[i]
-        image = assemble(frame.points, intrinsics, width=2048, fov="full")
-        want = build_sample(image, frame.boxes, None, {"frame_id": frame.frame_id, "dataset": "kitti"})
+        points = frame.points  # (N, 4) x, y, z, reflectance of the file
         item = ds[i]
         assert item["meta"]["frame_id"] == frame.frame_id
-        for name, array in want.tensors.items():
-            assert item[name].dtype == array.dtype, name
-            np.testing.assert_array_equal(item[name], array, err_msg=name)
+        # every stored point is one of the file's points, bit for bit, each stored once
+        mask = item["mask"]
+        index = item["point_index"][mask]
+        assert np.array_equal(np.moveaxis(item["range_image"][5:8], 0, -1)[mask], points[index, :3])
+        assert np.array_equal(item["range_image"][1][mask], points[index, 3])
+        np.testing.assert_allclose(item["range_image"][0][mask], np.linalg.norm(points[index, :3], axis=1), rtol=1e-6)
+        layer_index = item["layers/point_index"]
+        assert np.array_equal(item["layers/points"][:, 5:8], points[layer_index, :3])
+        stored = np.concatenate([index, layer_index])
+        assert len(np.unique(stored)) == len(stored)
         stats = result.manifest.frames[i].stats
-        assert stats["input"] == os.path.getsize(ds_in.velodyne_path(i)) // 16  # every point of the file counted
-        assert stats["layer0"] == int(want["mask"].sum())
-        assert stats["extra_layers"] == len(want["layers/points"])
-        assert sum(v for k, v in stats.items() if k.startswith("boxes/")) == len(frame.boxes)
+        assert stats["input"] == len(points) == os.path.getsize(ds_in.velodyne_path(i)) // 16
+        assert stats["layer0"] == int(mask.sum()) and stats["extra_layers"] == len(layer_index)
+        assert stats["layer0"] + stats["extra_layers"] == len(points) - sum(
+            v for k, v in stats.items() if k in ("dropped", "outside_crop", "outside_vertical_fov", "zero_range", "nonfinite"))
+        # the labels' boxes, and the instance of each pixel is the box holding its point
+        assert len(item["boxes"]) == len(frame.boxes) == sum(v for k, v in stats.items() if k.startswith("boxes/"))
+        np.testing.assert_allclose(item["boxes"][:, :6], frame.boxes.params[:, :6], rtol=1e-6, atol=1e-6)
+        instance = np.full(mask.shape, -1)
+        instance[mask] = points_in_boxes(points[index, :3], item["boxes"])
+        assert np.array_equal(item["target/instance"], instance) and (instance >= 0).any()
     m = Manifest.load(out)
     assert m.sensor["intrinsics"] == LaserIntrinsics.from_json(INTRINSICS).to_dict()
     assert m.config == config(fixture_root, frames_per_shard=2).to_dict()
@@ -157,29 +170,43 @@ def test_a_run_that_failed_before_converting_does_not_pin_its_config(tmp_path, f
     assert result.manifest.num_frames == 2
 
 
-def _run_cli_until_shards(root: Path, out: Path, min_shards: int, sig: int) -> subprocess.CompletedProcess | int:
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default, which Python turns into KeyboardInterrupt
+    (a child started from a shell's background job inherits SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _run_cli_until_shards(root: Path, out: Path, min_shards: int, sig: int) -> tuple[subprocess.Popen, str]:
+    """Start ``rangekit convert``, send ``sig`` once ``min_shards`` shards are written; (process, its stderr)."""
     cmd = [sys.executable, "-m", "cli.main", "convert", "kitti", str(root), "--out", str(out), "--intrinsics",
            str(INTRINSICS), "--frames-per-shard", "1", "--workers", "1"]
-    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(cmd, cwd=REPO, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            preexec_fn=_default_sigint)
     deadline = time.monotonic() + 60
     while len(list(out.glob("shard-*.mcap"))) < min_shards and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.005)
-    assert proc.poll() is None, "the conversion finished before it could be killed: " + proc.stderr.read().decode()
+    if proc.poll() is not None:
+        _, stderr = proc.communicate()
+        pytest.fail("the conversion finished before it could be interrupted:\n" + stderr.decode())
     os.killpg(proc.pid, sig)
-    proc.wait(timeout=30)
-    return proc
+    _, stderr = proc.communicate(timeout=30)
+    return proc, stderr.decode()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
 def test_killed_conversion_leaves_no_partial_shard_and_resumes_to_the_same_bytes(tmp_path, reference, sig):
     root, ref_out, _ = reference
     out = tmp_path / "out"
-    proc = _run_cli_until_shards(root, out, 2, sig)
+    for attempt in range(3):  # under load the signal can land after the last shard: then try again afresh
+        proc, stderr = _run_cli_until_shards(root, out, 2, sig)
+        if not (out / "manifest.json").exists():
+            break
+        shutil.rmtree(out)
     if sig == signal.SIGINT:
-        assert proc.returncode == 130
-        assert b"run the same command again to resume" in proc.stderr.read()
+        assert proc.returncode == 130, f"exit {proc.returncode}, stderr:\n{stderr}"
+        assert "run the same command again to resume" in stderr, stderr
     else:
-        assert proc.returncode == -signal.SIGKILL
+        assert proc.returncode == -signal.SIGKILL, f"exit {proc.returncode}, stderr:\n{stderr}"
     assert not (out / "manifest.json").exists()
     finished = sorted(p.name for p in out.glob("shard-*.mcap"))
     assert 2 <= len(finished) < 6

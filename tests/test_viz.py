@@ -7,6 +7,11 @@ reports.
 from __future__ import annotations
 
 import math
+import os
+import signal
+import subprocess
+import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -290,7 +295,30 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_connect_to_a_running_viewer_and_to_none():
+def _proxy_contents(port: int, path: Path) -> dict[str, dict[str, list]]:
+    """What the gRPC proxy on ``port`` holds, as ``read_rrd`` gives it: the rerun CLI streams it into ``path``
+    (it never ends by itself; stopped once the points are in, or after 60 s)."""
+    proc = subprocess.Popen(["rerun", f"rerun+http://127.0.0.1:{port}/proxy", "--save", str(path)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    got: dict[str, dict[str, list]] = {}
+    try:
+        deadline = time.monotonic() + 60
+        while "/world/points" not in got and time.monotonic() < deadline:
+            time.sleep(0.5)
+            if path.exists():
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # a file still being written has no footer yet
+                    try:
+                        got = read_rrd(path)
+                    except Exception:  # a chunk half written: read again
+                        continue
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)
+    return got
+
+
+def test_connect_to_a_running_viewer_and_to_none(tmp_path):
     import rerun as rr
 
     port = free_port()
@@ -299,7 +327,13 @@ def test_connect_to_a_running_viewer_and_to_none():
     base = ["view", "frame", str(FIXTURE_KITTI), "--intrinsics", str(FIXTURE_INTRINSICS)]
     result = CliRunner().invoke(app, [*base, "--connect", f"127.0.0.1:{port}"])
     assert result.exit_code == 0, result.output
+    received = _proxy_contents(port, tmp_path / "received.rrd")
     server.disconnect()
+    saved = tmp_path / "saved.rrd"
+    assert CliRunner().invoke(app, [*base, "--save", str(saved)]).exit_code == 0
+    want = read_rrd(saved)
+    assert set(received) == set(want)  # the viewer got every entity that --save writes, and the same points
+    assert received["/world/points"]["Points3D:positions"] == want["/world/points"]["Points3D:positions"]
 
     closed = free_port()
     result = CliRunner().invoke(app, [*base, "--connect", f"127.0.0.1:{closed}"])
