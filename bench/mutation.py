@@ -50,11 +50,11 @@ REPO = Path(__file__).resolve().parents[1]
 EQUIVALENT_FILE = Path(__file__).with_name("mutation_equivalent.txt")
 
 TEST_MAP: dict[str, tuple[str, list[str]]] = {
-    "sensor": ("rangekit/sensor.py", ["tests/test_sensor.py", "tests/test_assembly.py"]),
+    "sensor": ("rangekit/sensor.py", ["tests/test_sensor.py", "tests/test_assembly.py", "tests/test_behaviour_checks.py"]),
     "assembly": ("rangekit/assembly.py", ["tests/test_assembly.py", "tests/test_behaviour_checks.py"]),
     "targets": ("rangekit/targets.py", ["tests/test_targets.py", "tests/test_behaviour_checks.py"]),
     "augment": ("rangekit/augment.py", ["tests/test_augment.py", "tests/test_behaviour_checks.py"]),
-    "writer": ("rangekit/shards/writer.py", ["tests/test_shards.py"]),
+    "writer": ("rangekit/shards/writer.py", ["tests/test_shards.py", "tests/test_behaviour_checks.py"]),
     "codec": ("rangekit/shards/codec.py", ["tests/test_shards.py"]),
     "dataset": ("rangekit/shards/dataset.py", ["tests/test_shards.py", "tests/test_behaviour_checks.py"]),
     "kitti": ("rangekit/io/kitti.py", ["tests/test_kitti.py", "tests/test_kitti_hardening.py",

@@ -7,8 +7,11 @@ not from the code under test.
 """
 from __future__ import annotations
 
+import json
 import math
+import os
 import shutil
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -258,3 +261,83 @@ def test_kitti_difficulty_comes_from_the_2d_box_height(tmp_path):
     path.write_text("".join(f"{row} {rest}\n" for row in rows))
     boxes, _ = kitti.read_labels(path, calib)
     assert list(boxes.difficulty) == [0, 1, -1, 1, 2]
+
+
+# -- rangekit inspect kitti ---------------------------------------------------------------------------
+def _official_difficulty(fields: list[str]) -> str:
+    truncation, occlusion, height = float(fields[1]), int(fields[2]), float(fields[7]) - float(fields[5])
+    for name, min_height, max_occlusion, max_truncation in (("easy", 40, 0, 0.15), ("moderate", 25, 1, 0.30),
+                                                            ("hard", 25, 2, 0.50)):
+        if height >= min_height and occlusion <= max_occlusion and truncation <= max_truncation:
+            return name
+    return "unknown"
+
+
+def test_inspect_kitti_summarises_each_frame_from_its_files(monkeypatch):
+    from collections import Counter
+
+    from typer.testing import CliRunner
+
+    import cli.common
+    from cli.main import app
+
+    monkeypatch.setattr(cli.common.console, "width", 300)  # one table row a line
+    result = CliRunner().invoke(app, ["inspect", "kitti", str(KITTI_FIXTURE)])
+    assert result.exit_code == 0, result.output
+    rows = {cells[0]: cells for cells in ([c.strip() for c in line.split("│")[1:-1]] for line in result.output.splitlines()
+                                          if line.startswith("│"))}
+    training = KITTI_FIXTURE / "training"
+    assert "(2 frames)" in result.output and sorted(rows) == ["000000", "000001"]
+    for frame_id, cells in rows.items():
+        points = np.fromfile(training / "velodyne" / f"{frame_id}.bin", dtype="<f4").reshape(-1, 4)
+        labels = [line.split() for line in (training / "label_2" / f"{frame_id}.txt").read_text().splitlines()
+                  if line.strip() and not line.startswith("DontCare")]
+        classes = Counter(f[0] for f in labels)
+        levels = Counter(_official_difficulty(f) for f in labels)
+        order = ["unknown", "easy", "moderate", "hard"]
+        assert cells[1] == str(len(points))
+        assert cells[2] == f"{np.linalg.norm(points[:, :3].astype(np.float64), axis=1).max():.1f}"
+        assert cells[3] == str(len(labels))
+        assert cells[4] == ", ".join(f"{name} {classes[name]}" for name in sorted(classes))
+        assert cells[5] == ", ".join(f"{name} {levels[name]}" for name in order if levels[name])
+    limited = CliRunner().invoke(app, ["inspect", "kitti", str(KITTI_FIXTURE), "--limit", "1"])
+    assert "000000" in limited.output and "000001" not in limited.output
+
+
+# -- gaps the mutation bench found (bench/mutation.py) ------------------------------------------------
+def test_intrinsics_compare_unequal_to_other_types_and_save_with_the_usual_permissions(tmp_path, monkeypatch):
+    intrinsics = LaserIntrinsics(np.array([0.1, 0.0]), np.zeros(2), azimuth_steps=64)
+    assert (intrinsics == "intrinsics") is False and (intrinsics != 3) is True
+    # written next to the target (atomic rename), so an unusable system temp folder does not matter
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path / "no-such-temp"))
+    path = tmp_path / "out" / "intrinsics.json"
+    intrinsics.to_json(path)
+    assert LaserIntrinsics.from_json(path) == intrinsics
+    assert [p.name for p in path.parent.iterdir()] == ["intrinsics.json"]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+
+
+def test_shard_metadata_is_canonical_json(tmp_path):
+    """The shard's metadata strings are sorted, compact JSON: the same frames give the same bytes in any version."""
+    from mcap.reader import make_reader
+
+    make_folder(tmp_path, [_tiny_sample(k) for k in range(3)], per_shard=3)
+    with open(tmp_path / "shard-00000.mcap", "rb") as f:
+        records = list(make_reader(f).iter_metadata())
+    assert records
+    for record in records:
+        for value in record.metadata.values():
+            if value[:1] in ("[", "{"):
+                assert value == json.dumps(json.loads(value), sort_keys=True, separators=(",", ":")), value
+
+
+def test_kitti_labels_may_mix_rows_with_and_without_a_score(tmp_path):
+    calib = kitti.read_calib(KITTI_FIXTURE / "training" / "calib" / "000000.txt")
+    row = "Car 0.00 0 0.00 100.00 100.00 110.00 140.00 1.50 1.60 3.90 2.00 1.50 20.00 0.10"
+    path = tmp_path / "label.txt"
+    path.write_text(f"{row} 0.75\n{row}\n")
+    boxes, _ = kitti.read_labels(path, calib)
+    score = boxes.attrs["score"]
+    assert score[0] == 0.75 and np.isnan(score[1])
