@@ -341,3 +341,15 @@ def test_kitti_labels_may_mix_rows_with_and_without_a_score(tmp_path):
     boxes, _ = kitti.read_labels(path, calib)
     score = boxes.attrs["score"]
     assert score[0] == 0.75 and np.isnan(score[1])
+
+
+def test_narrow_fovs_down_to_one_column_are_accepted(sim):
+    spec, scan = sim
+    intrinsics = spec.intrinsics()
+    one_degree = assemble(scan.points, intrinsics, width=1024, fov="front1")
+    assert one_degree.width == round(1024 / 360)  # 1 degree of 1024 columns: 3 columns
+    one_column = assemble(scan.points, intrinsics, width=1024, fov="front0.4")  # 1.1 columns
+    assert one_column.width == 1 and one_column.mask.any()
+    assert one_column.point_status.dtype == np.int8
+    with pytest.raises(ConfigError, match="narrower than one of 1024 columns"):
+        assemble(scan.points, intrinsics, width=1024, fov="front0.1")
