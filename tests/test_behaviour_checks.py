@@ -353,3 +353,14 @@ def test_narrow_fovs_down_to_one_column_are_accepted(sim):
     assert one_column.point_status.dtype == np.int8
     with pytest.raises(ConfigError, match="narrower than one of 1024 columns"):
         assemble(scan.points, intrinsics, width=1024, fov="front0.1")
+
+
+def test_class_ids_must_fit_int8_and_crops_record_their_edges(sim):
+    assert T.ClassMap({"Car": 127}).lookup(["Car"]).tolist() == [127]
+    with pytest.raises(ConfigError, match="ids are 1..127"):
+        T.ClassMap({"Car": 128})  # would read back as -128 in the int8 targets
+    spec, scan = sim
+    full = build_sample(assemble(scan.points, spec.intrinsics(), width=1024), scan.boxes)
+    crop = build_sample(assemble(scan.points, spec.intrinsics(), width=1024, fov="front90"), scan.boxes)
+    assert full.meta["fov"] is None
+    np.testing.assert_allclose(crop.meta["fov"], [math.pi / 4, -math.pi / 4], atol=1e-9)
