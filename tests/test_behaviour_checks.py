@@ -364,3 +364,16 @@ def test_class_ids_must_fit_int8_and_crops_record_their_edges(sim):
     crop = build_sample(assemble(scan.points, spec.intrinsics(), width=1024, fov="front90"), scan.boxes)
     assert full.meta["fov"] is None
     np.testing.assert_allclose(crop.meta["fov"], [math.pi / 4, -math.pi / 4], atol=1e-9)
+
+
+def test_a_zero_shift_returns_the_same_pixels_and_samples_without_layers_augment(sim):
+    spec, scan = sim
+    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1024), scan.boxes, meta={"frame_id": "sim"})
+    for columns in (0, 1024):
+        same = A.shift(sample, columns)
+        assert isinstance(same, Sample) and same.meta["column_offset"] == 0
+        assert all(np.array_equal(same[k], sample[k]) for k in sample.tensors)
+    bare = Sample({k: v for k, v in sample.tensors.items() if not k.startswith("layers/")}, dict(sample.meta))
+    flipped = A.flip(bare)
+    assert not any(k.startswith("layers/") for k in flipped.tensors)
+    assert np.array_equal(flipped["mask"], bare["mask"][:, ::-1])  # column c mirrors to W - 1 - c
