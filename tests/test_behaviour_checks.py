@@ -377,3 +377,32 @@ def test_a_zero_shift_returns_the_same_pixels_and_samples_without_layers_augment
     flipped = A.flip(bare)
     assert not any(k.startswith("layers/") for k in flipped.tensors)
     assert np.array_equal(flipped["mask"], bare["mask"][:, ::-1])  # column c mirrors to W - 1 - c
+
+
+def test_moved_layer_points_keep_their_own_azimuth_and_follow_the_rotation(sim):
+    """Extra-layer points (a 1024-shot scan in 512 columns collides) after shifts and flips:
+    the azimuth channel is atan2(y, x) of the moved point, and x, y are the original point rotated / mirrored;
+    the pixels move as reversed (flip: column c -> W - 1 - c) then rolled columns."""
+    spec, scan = sim
+    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=512), scan.boxes, meta={"frame_id": "sim"})
+    before = sample["layers/points"]
+    assert len(before) > 1000
+    by_index = dict(zip(sample["layers/point_index"].tolist(), range(len(before))))
+    for flip, columns in ((False, 37), (False, -200), (True, 0), (True, 1), (True, 91)):
+        moved = A.transform(sample, flip=flip, columns=columns)
+        mask = sample["mask"][:, ::-1] if flip else sample["mask"]
+        assert np.array_equal(moved["mask"], np.roll(mask, columns, axis=1)), (flip, columns)
+        points = moved["layers/points"]
+        az, x, y = points[:, 4].astype(np.float64), points[:, 5].astype(np.float64), points[:, 6].astype(np.float64)
+        assert np.abs(T.wrap_angle(az - np.arctan2(y, x))).max() < 1e-5, (flip, columns)
+        old = before[[by_index[i] for i in moved["layers/point_index"].tolist()]].astype(np.float64)
+        old_y = -old[:, 6] if flip else old[:, 6]
+        angle = A.shift_angle(columns, 512)
+        np.testing.assert_allclose(x, np.cos(angle) * old[:, 5] - np.sin(angle) * old_y, atol=1e-4)
+        np.testing.assert_allclose(y, np.sin(angle) * old[:, 5] + np.cos(angle) * old_y, atol=1e-4)
+
+
+def test_a_policy_may_always_or_never_flip():
+    always, never = A.AugmentPolicy(flip_probability=1.0, max_shift=0), A.AugmentPolicy(flip_probability=0.0)
+    assert all(always.draw(512, index=i)[0] for i in range(50))
+    assert not any(never.draw(512, index=i)[0] for i in range(50))
