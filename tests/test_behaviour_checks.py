@@ -406,3 +406,17 @@ def test_a_policy_may_always_or_never_flip():
     always, never = A.AugmentPolicy(flip_probability=1.0, max_shift=0), A.AugmentPolicy(flip_probability=0.0)
     assert all(always.draw(512, index=i)[0] for i in range(50))
     assert not any(never.draw(512, index=i)[0] for i in range(50))
+
+
+def test_full_sweep_shifts_draw_every_column_zero_included():
+    policy = A.AugmentPolicy(max_shift=None, seed=3)
+    assert {policy.draw(4, index=i)[1] for i in range(100)} == {0, 1, 2, 3}
+
+
+def test_dataset_indices_from_the_end_and_past_it(tmp_path):
+    ds = ShardDataset(_folder(tmp_path / "ds", 4, 2))
+    assert float(ds.sample(-4)["value"][0, 0]) == 0.0 and float(ds.sample(3)["value"][0, 0]) == 3.0
+    for bad in (4, -5):
+        with pytest.raises(IndexError, match="out of range for 4 frames"):
+            ds.sample(bad)
+    assert ds.seed == 0 and ds.stream(shuffle=True).indices() == ShardDataset(ds.root, seed=0).stream(shuffle=True).indices()
