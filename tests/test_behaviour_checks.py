@@ -85,7 +85,7 @@ def test_shuffled_streams_split_every_frame_once_per_epoch_and_follow_the_seed(t
 def test_stream_without_shuffle_is_in_manifest_order(tmp_path):
     ds = ShardDataset(_folder(tmp_path / "ds", 6, 3))
     assert ds.stream().indices() == list(range(6))
-    assert ds.stream(rank=1, world_size=2).indices() == [3, 4, 5]
+    assert ds.stream(rank=1, world_size=2).indices() == [3, 4, 5] and len(ds.stream(rank=1, world_size=2)) == 3
 
 
 # -- augmentation --------------------------------------------------------------------------------
@@ -135,7 +135,7 @@ def _inside_brute_force(xyz: np.ndarray, params: np.ndarray) -> np.ndarray:
 
 
 def _face_points(params: np.ndarray, per_edge: int, rng) -> np.ndarray:
-    """float32 points on the four side faces of each box, corners included (many exactly at the corners)."""
+    """float32 points on the faces of each box, corners and edges included (many exactly at the corners)."""
     out = []
     for cx, cy, cz, length, width, height, heading in params.astype(np.float64):
         t = np.concatenate([np.linspace(-0.5, 0.5, per_edge), [-0.5, 0.5] * 4])
@@ -144,6 +144,10 @@ def _face_points(params: np.ndarray, per_edge: int, rng) -> np.ndarray:
         for along, across in ((t * length, np.full_like(t, width / 2)), (t * length, np.full_like(t, -width / 2)),
                               (np.full_like(t, length / 2), t * width), (np.full_like(t, -length / 2), t * width)):
             out.append(np.stack([cx + c * along - s * across, cy + s * along + c * across, z], axis=1))
+        grid = np.linspace(-0.5, 0.5, 9)
+        along, across = (v.ravel() for v in np.meshgrid(grid * length, grid * width))
+        for top in (cz + height / 2, cz - height / 2):  # the top and bottom faces
+            out.append(np.stack([cx + c * along - s * across, cy + s * along + c * across, np.full_like(along, top)], 1))
     return np.concatenate(out).astype(np.float32)
 
 
