@@ -26,6 +26,10 @@ equivalent mutants (no behaviour can tell them apart) are listed in
     python bench/mutation.py [--modules sensor,assembly] [--max-mutants 40] [--seed 0]
                              [--timeout-factor 3] [--list]
 
+Measured on a shared 2-core machine (one mutant at a time): 4-10 s a mutant for the
+core modules (their mapped tests take 6-22 s unmutated; -x stops at the first
+failure), so 25 mutants of a module take 2-4 minutes.
+
 Run it from a copy of the tree if you keep working in the checkout meanwhile:
 it rewrites module files while it runs. Prints per-module kill rates and the
 surviving mutants. Not part of CI (it runs the tests once per mutant).
