@@ -47,7 +47,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -206,7 +206,14 @@ def find_mutants(module: str, source: str) -> list[Mutant]:
     index_spans = {(m.start, m.end) for m in found if m.kind == "slice"}
     found = [m for m in found if not (m.kind == "number" and (m.start, m.end) in index_spans)]
     unique = {(m.start, m.end, m.replacement): m for m in found}
-    return sorted(unique.values(), key=lambda m: (m.start, m.end, m.kind, m.replacement))
+    ordered = sorted(unique.values(), key=lambda m: (m.start, m.end, m.kind, m.replacement))
+    # the same change twice on one line (e.g. two ``dtype=str``): the later ones get "#2", "#3" in their kind
+    seen: dict[str, int] = {}
+    out = []
+    for m in ordered:
+        seen[m.ident] = seen.get(m.ident, 0) + 1
+        out.append(m if seen[m.ident] == 1 else replace(m, kind=f"{m.kind}#{seen[m.ident]}"))
+    return out
 
 
 def apply(source: str, mutant: Mutant) -> str:

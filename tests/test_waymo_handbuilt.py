@@ -180,3 +180,14 @@ def test_missing_laser_calibration_or_pixel_pose_is_an_input_error(tmp_path, pay
     with pytest.raises(InputError, match=words) as info:
         segment[0]
     assert info.value.path == str(tmp_path / "handbuilt.tfrecord") and info.value.record == "record 0"
+
+
+def test_unknown_box_fields_are_skipped_and_a_frame_without_labels_has_string_ids(tmp_path):
+    """Protobuf readers skip fields they do not know (a newer label.proto may add some)."""
+    box = pb_encode([_double(1, 2.0), _double(2, 3.0), _double(3, 0.5), _double(5, 4.0), _double(4, 2.0),
+                     _double(6, 1.5), _double(7, 0.1), _double(9, 99.0), (10, 0, 7)])
+    label = pb_encode([pb_len(1, box), (3, 0, 1), pb_len(4, b"new"), (7, 0, 12)])
+    boxes = segment_of(tmp_path, frame_payload(labels=[label]), lasers=("TOP",), workers=1)[0].boxes
+    assert np.array_equal(boxes.params, [[2.0, 3.0, 0.5, 4.0, 2.0, 1.5, 0.1]])
+    empty = segment_of(tmp_path, frame_payload(), lasers=("TOP",), workers=1)[0].boxes
+    assert len(empty) == 0 and empty.attrs["id"].dtype.kind == "U" and empty.params.shape == (0, 7)
