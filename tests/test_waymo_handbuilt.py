@@ -147,6 +147,26 @@ def test_every_output_element_is_written_whatever_the_memory_held(dense):
     for channel in ("range", "intensity", "elongation", "x", "y", "z"):
         assert not ri.tensor[CHANNEL_INDEX[channel]][~valid].any(), channel
     assert not ri.fields["no_label_zone"].any()
+    # every pixel holds its row's inclination and its column's azimuth (documented formulas)
+    inclination = INC_MIN + (H - 1 - np.arange(H) + 0.5) / H * (INC_MAX - INC_MIN)
+    azimuth = math.pi - (np.arange(W) + 0.5) * 2 * math.pi / W
+    np.testing.assert_allclose(ri.tensor[CHANNEL_INDEX["inclination"]], np.broadcast_to(inclination[:, None], (H, W)), atol=1e-6)
+    np.testing.assert_allclose(ri.tensor[CHANNEL_INDEX["azimuth"]], np.broadcast_to(azimuth[None, :], (H, W)), atol=1e-6)
+
+
+def test_point_index_runs_on_across_row_blocks():
+    """A wide dense image is computed a block of rows at a time: numbering continues row-major across blocks."""
+    height, width = 20, 4096  # blocks of 8 rows
+    rng = np.random.default_rng(4)
+    image = np.zeros((height, width, 4), dtype=np.float32)
+    valid = rng.random((height, width)) < 0.8
+    valid[:, -1] = True  # the last pixel of every block is valid
+    image[..., 0] = np.where(valid, rng.uniform(1, 50, (height, width)), 0).astype(np.float32)
+    image[..., 3] = -1.0
+    ri = build_range_image(image, LaserCalibration("FRONT", np.eye(4), None, INC_MIN, INC_MAX), dense=True)
+    want = np.full((height, width), -1)
+    want[valid] = np.arange(valid.sum())
+    assert np.array_equal(ri.point_index, want) and ri.stats["valid"] == valid.sum()
 
 
 def test_label_fields_speed_top_points_and_the_level_2_point_boundary(tmp_path):
