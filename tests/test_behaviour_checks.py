@@ -424,3 +424,19 @@ def test_dataset_indices_from_the_end_and_past_it(tmp_path):
         with pytest.raises(IndexError, match="out of range for 4 frames"):
             ds.sample(bad)
     assert ds.seed == 0 and ds.stream(shuffle=True).indices() == ShardDataset(ds.root, seed=0).stream(shuffle=True).indices()
+
+
+def test_drop_nonfinite_also_covers_the_scans_the_intrinsics_are_estimated_from(tmp_path):
+    root = _kitti_one_frame(tmp_path / "kitti")
+    scan = root / "training" / "velodyne" / "000000.bin"
+    points = np.fromfile(scan, dtype="<f4").reshape(-1, 4)
+    points[5, 0] = np.nan
+    points.tofile(scan)
+    options = dict(intrinsics="auto", intrinsics_frames=1, accept_low_quality=True, width=512)
+    with pytest.raises(kitti.InputError, match="000000.bin"):
+        convert(ConvertConfig("kitti", [str(root)], **options), tmp_path / "refused", RunOptions(workers=1))
+    result = convert(ConvertConfig("kitti", [str(root)], drop_nonfinite=True, **options), tmp_path / "out",
+                     RunOptions(workers=1))
+    assert result.manifest.num_frames == 1
+    stats = result.manifest.frames[0].stats
+    assert stats["input"] == len(points) - 1  # the NaN point was dropped when read, before assembly
