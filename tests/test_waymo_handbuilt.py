@@ -211,3 +211,19 @@ def test_unknown_box_fields_are_skipped_and_a_frame_without_labels_has_string_id
     assert np.array_equal(boxes.params, [[2.0, 3.0, 0.5, 4.0, 2.0, 1.5, 0.1]])
     empty = segment_of(tmp_path, frame_payload(), lasers=("TOP",), workers=1)[0].boxes
     assert len(empty) == 0 and empty.attrs["id"].dtype.kind == "U" and empty.params.shape == (0, 7)
+
+
+def test_a_hand_built_segment_converts_with_its_second_return_as_the_layer(tmp_path):
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+    from rangekit.shards import ShardDataset
+
+    path = tmp_path / "handbuilt.tfrecord"
+    write_tfrecord(path, [frame_payload(labels=[_label(5, 4, (1.0, 0.0))])])
+    result = convert(ConvertConfig("waymo", [str(path)], width="native", accept_low_quality=True),
+                     tmp_path / "out", RunOptions(workers=1))
+    stats = result.manifest.frames[0].stats
+    first, second = first_return()[..., 0] > 0, second_return()[..., 0] > 0
+    assert stats["layers"] == 2 and stats["layer0"] == first.sum() and stats["extra_layers"] == second.sum()
+    assert stats["input"] == first.sum() + second.sum() and stats["outside_crop"] == 0
+    item = ShardDataset(tmp_path / "out")[0]
+    assert np.array_equal(item["mask"], first) and len(item["layers/points"]) == second.sum()
