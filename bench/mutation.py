@@ -64,7 +64,7 @@ TEST_MAP: dict[str, tuple[str, list[str]]] = {
     "kitti": ("rangekit/io/kitti.py", ["tests/test_kitti.py", "tests/test_kitti_hardening.py",
                                        "tests/test_behaviour_checks.py"]),
     "sources": ("rangekit/shards/sources.py", ["tests/test_convert.py", "tests/test_behaviour_checks.py"]),
-    "convert": ("rangekit/convert.py", ["tests/test_convert.py", "tests/test_convert_trust.py",
+    "convert": ("rangekit/convert.py", ["tests/test_convert.py", "tests/test_convert_trust.py", "tests/test_quality.py",
                                         "tests/test_behaviour_checks.py"]),
     "waymo_frame": ("rangekit/io/waymo/frame.py", ["tests/test_waymo_records.py", "tests/test_waymo_handbuilt.py"]),
     "waymo_images": ("rangekit/io/waymo/images.py", ["tests/test_waymo_records.py", "tests/test_waymo_handbuilt.py"]),

@@ -440,3 +440,25 @@ def test_drop_nonfinite_also_covers_the_scans_the_intrinsics_are_estimated_from(
     assert result.manifest.num_frames == 1
     stats = result.manifest.frames[0].stats
     assert stats["input"] == len(points) - 1  # the NaN point was dropped when read, before assembly
+
+
+def test_a_finished_conversion_reads_back_where_the_lock_cannot_be_created(tmp_path, monkeypatch):
+    """On a read-only file system (EROFS creating the lock) a re-run of a finished conversion goes on unlocked."""
+    import errno
+
+    root = _kitti_one_frame(tmp_path / "kitti")
+    config = ConvertConfig("kitti", [str(root)], intrinsics=str(KITTI_FIXTURE / "intrinsics_true.json"), width=512)
+    first = convert(config, tmp_path / "out", RunOptions(workers=1))
+    real_open = os.open
+
+    lock = tmp_path / "out" / ".rangekit" / "lock"
+    assert lock.exists()
+
+    def read_only_open(path, flags, *args):
+        if Path(path) == lock and flags & os.O_CREAT:
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, flags, *args)
+
+    monkeypatch.setattr(os, "open", read_only_open)
+    again = convert(config, tmp_path / "out", RunOptions(workers=1))
+    assert again.manifest.shards == first.manifest.shards
