@@ -462,3 +462,22 @@ def test_a_finished_conversion_reads_back_where_the_lock_cannot_be_created(tmp_p
     monkeypatch.setattr(os, "open", read_only_open)
     again = convert(config, tmp_path / "out", RunOptions(workers=1))
     assert again.manifest.shards == first.manifest.shards
+
+
+def test_an_off_centre_box_around_the_sensor_owns_its_points_on_every_side():
+    """A box holding the z axis covers every azimuth, also when its centre and heading are not zero."""
+    rng = np.random.default_rng(2)
+    around = np.array([[1.5, 1.2, 0.0, 5.0, 3.0, 2.0, 0.7]], dtype=np.float32)
+    params = np.vstack([around, _boxes_near_the_seam()]).astype(np.float32)
+    xyz = rng.uniform([-4, -4, -0.9], [4, 4, 0.9], size=(20000, 3)).astype(np.float32)
+    want = _inside_brute_force(xyz, params)
+    behind = (want == 0) & (np.abs(np.arctan2(xyz[:, 1], xyz[:, 0])) > 2.8)
+    assert behind.sum() > 50  # points of the box behind the sensor, opposite its centre's azimuth
+    assert np.array_equal(T.point_owners(xyz.T, params), want)
+
+
+def test_the_policy_applies_the_flip_it_draws(sim):
+    spec, scan = sim
+    sample = build_sample(assemble(scan.points, spec.intrinsics(), width=1024), scan.boxes, meta={"frame_id": "sim"})
+    flipped = A.AugmentPolicy(flip_probability=1.0, max_shift=0)(sample, index=3)
+    assert np.array_equal(flipped["mask"], A.flip(sample)["mask"]) and not np.array_equal(flipped["mask"], sample["mask"])
