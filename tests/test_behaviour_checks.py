@@ -285,7 +285,7 @@ def test_inspect_kitti_summarises_each_frame_from_its_files(monkeypatch):
     import cli.common
     from cli.main import app
 
-    monkeypatch.setattr(cli.common.console, "width", 300)  # one table row a line
+    monkeypatch.setattr(cli.common.console, "_width", 300)  # one table row a line (restored to auto after)
     result = CliRunner().invoke(app, ["inspect", "kitti", str(KITTI_FIXTURE)])
     assert result.exit_code == 0, result.output
     rows = {cells[0]: cells for cells in ([c.strip() for c in line.split("│")[1:-1]] for line in result.output.splitlines()
