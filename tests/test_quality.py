@@ -22,7 +22,7 @@ from rangekit.sensor import LaserIntrinsics
 from rangekit.shards import ShardDataset
 from rangekit.synth import Scene, SensorSpec, simulate, write_kitti
 
-from conftest import FIXTURES
+from conftest import FIXTURES, require_shared
 from test_convert import INTRINSICS, kitti_copy
 
 OTHER_SENSOR = SensorSpec.uniform(32, fov_up=math.radians(22.5), fov_down=math.radians(-22.5), azimuth_steps=1024)
@@ -225,3 +225,28 @@ def test_the_progress_display_names_the_estimation_step(tmp_path):
     assert result.exit_code == 0, result.output
     assert "estimating the laser intrinsics from the first 1 frames" in result.output
     assert re.search(r"\d+\.\d s sensor \(intrinsics\), \d+\.\d s frames \(\d+\.\d frames/s written\)", plain(result.output))
+
+
+def test_the_sensor_presets_match_the_real_sensors_laser_counts(kitti_root):
+    """The presets of the sensors the shared data comes from pass on their own real scans."""
+    from rangekit.io.kitti import read_velodyne
+    from rangekit.calibration.hough import estimate_intrinsics
+    from rangekit.quality import SENSOR_PRESETS
+
+    kitti = estimate_intrinsics(read_velodyne(kitti_root / "training" / "velodyne" / "000000.bin"))
+    assert check_estimate(kitti, QualityGates(num_lasers=SENSOR_PRESETS["hdl-64e"])) == []
+    ouster = require_shared("ouster/os0-128.bin")
+    scan = estimate_intrinsics(np.fromfile(ouster, dtype="<f4").reshape(-1, 4))
+    assert check_estimate(scan, QualityGates(num_lasers=SENSOR_PRESETS["os-128"])) == []
+
+
+def test_a_zero_threshold_is_a_strict_gate_and_failures_say_what_was_expected():
+    strict = QualityGates(max_outside_vertical_fov_fraction=0, max_invalid_fraction=0)
+    stats = {"input": 100, "layer0": 99, "outside_vertical_fov": 1}
+    (failure,) = check_frame(stats, strict)
+    assert failure.describe() == ("share of points outside the lasers' vertical field of view: measured 0.01, "
+                                  "expected at most 0 (max_outside_vertical_fov_fraction)")
+    count = check_estimate(LaserIntrinsics.from_json(INTRINSICS), QualityGates(num_lasers=32))[0]
+    assert count.describe() == "lasers found: measured 64, expected 32 (num_lasers)"
+    (collided,) = check_frame({"input": 100, "layer0": 80, "extra_layers": 20}, QualityGates(min_layer0_fraction=1))
+    assert collided.describe() == "share of the kept points in layer 0: measured 0.8, expected at least 1 (min_layer0_fraction)"
