@@ -364,3 +364,17 @@ def test_a_run_whose_every_frame_was_skipped_fails(tmp_path):
     with pytest.raises(InputError, match="all 2 frames were skipped"):
         convert(cfg(root, skip_bad=True), tmp_path / "out", RunOptions(workers=1))
     assert not (tmp_path / "out" / "manifest.json").exists()
+
+
+def test_a_fingerprint_is_the_sha256_of_exactly_the_bytes_read(tmp_path):
+    import hashlib
+
+    data = bytes(range(256)) * 40
+    path = tmp_path / "input.bin"
+    path.write_bytes(data)
+    assert fingerprint(InputSpan(str(path)))["sha256"] == hashlib.sha256(data).hexdigest()
+    assert fingerprint(InputSpan(str(path), 100, 50))["sha256"] == hashlib.sha256(data[100:150]).hexdigest()
+    whole = fingerprint(InputSpan(str(path)))
+    path.write_bytes(b"\xff" + data[1:])  # the first byte only
+    os.utime(path, ns=(whole["mtime_ns"] + 1, whole["mtime_ns"] + 1))
+    assert not unchanged(whole, InputSpan(str(path)))

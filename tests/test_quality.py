@@ -250,3 +250,22 @@ def test_a_zero_threshold_is_a_strict_gate_and_failures_say_what_was_expected():
     assert count.describe() == "lasers found: measured 64, expected 32 (num_lasers)"
     (collided,) = check_frame({"input": 100, "layer0": 80, "extra_layers": 20}, QualityGates(min_layer0_fraction=1))
     assert collided.describe() == "share of the kept points in layer 0: measured 0.8, expected at least 1 (min_layer0_fraction)"
+
+
+def test_gates_hold_at_their_thresholds_and_judge_a_frame_of_one_point():
+    at = {"input": 10, "layer0": 2, "extra_layers": 8}  # layer-0 share 0.2, extra share 0.8: both exactly at the limit
+    assert check_frame(at, QualityGates()) == []
+    assert [f.gate for f in check_frame({"input": 1, "outside_vertical_fov": 1}, QualityGates())] == [
+        "max_outside_vertical_fov_fraction"]
+    assert frame_fractions({"input": 5, "nonfinite": 5})["layer0"] == 0.0  # nothing kept: no share to speak of
+
+
+def test_a_continuum_of_beams_fails_the_inclination_confidence_gate():
+    """300 beams 0.13 degrees apart (a scan pattern with no distinct lasers, as a solid-state lidar's): the
+    estimator still finds lines, but it cannot tell neighbouring beams apart, and the gate says so."""
+    from rangekit.calibration.hough import estimate_intrinsics
+
+    spec = SensorSpec.uniform(300, fov_up=math.radians(15), fov_down=math.radians(-25), azimuth_steps=600)
+    estimate = estimate_intrinsics(simulate(spec, Scene.random(0), seed=0).points)
+    failures = {f.gate: f for f in check_estimate(estimate, QualityGates())}
+    assert failures["max_inclination_sigma_ratio"].measured > 1  # rows would swap
