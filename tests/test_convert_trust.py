@@ -378,3 +378,17 @@ def test_a_fingerprint_is_the_sha256_of_exactly_the_bytes_read(tmp_path):
     path.write_bytes(b"\xff" + data[1:])  # the first byte only
     os.utime(path, ns=(whole["mtime_ns"] + 1, whole["mtime_ns"] + 1))
     assert not unchanged(whole, InputSpan(str(path)))
+
+
+def test_fingerprints_only_match_their_own_span_and_count(tmp_path):
+    from rangekit.fingerprints import all_unchanged
+
+    path = tmp_path / "segment.bin"
+    path.write_bytes(b"a" * 100)
+    first = fingerprint(InputSpan(str(path), 0, 50))
+    assert unchanged(first, InputSpan(str(path), 0, 50))
+    assert not unchanged(first, InputSpan(str(path), 50, 50))  # same bytes, another record
+    assert not all_unchanged([first], [InputSpan(str(path), 0, 50), InputSpan(str(path), 50, 50)])
+    assert not all_unchanged(None, [InputSpan(str(path), 0, 50)])
+    path.unlink()
+    assert verify(first) == "missing"
