@@ -66,6 +66,7 @@ TEST_MAP: dict[str, tuple[str, list[str]]] = {
     "kitti": ("rangekit/io/kitti.py", ["tests/test_kitti.py", "tests/test_kitti_hardening.py",
                                        "tests/test_behaviour_checks.py"]),
     "kitti_adapter": ("rangekit/datasets/kitti.py", ["tests/test_convert.py", "tests/test_adapters.py",
+                                                     "tests/test_quality.py", "tests/test_convert_trust.py",
                                                      "tests/test_viz.py", "tests/test_behaviour_checks.py"]),
     "convert": ("rangekit/convert/pipeline.py", ["tests/test_convert.py", "tests/test_convert_trust.py",
                                                  "tests/test_quality.py", "tests/test_behaviour_checks.py"]),
