@@ -269,3 +269,11 @@ def test_a_continuum_of_beams_fails_the_inclination_confidence_gate():
     estimate = estimate_intrinsics(simulate(spec, Scene.random(0), seed=0).points)
     failures = {f.gate: f for f in check_estimate(estimate, QualityGates())}
     assert failures["max_inclination_sigma_ratio"].measured > 1  # rows would swap
+
+
+def test_two_beams_closer_than_their_uncertainty_fail_the_confidence_gate():
+    two = LaserIntrinsics(inclination=[0.0, -0.001], height=[0.1, 0.1], azimuth_offset=[0.0, 0.0], azimuth_steps=2000,
+                          diagnostics={"method": "hough", "inlier_fraction": 1.0, "per_laser": {
+                              "residual_rms_mm": [1.0, 1.0], "inclination_sigma_mrad": [0.5, 0.1], "flags": [[], []]}})
+    ratio = {f.gate: f.measured for f in check_estimate(two, QualityGates(min_lasers=2))}
+    assert ratio == {"max_inclination_sigma_ratio": pytest.approx(0.5)}  # 0.5 mrad against a 1 mrad gap
