@@ -89,12 +89,22 @@ def all_unchanged(stored: list[dict[str, Any]] | None, spans: list[InputSpan]) -
     return all(unchanged(s, span) for s, span in zip(stored, spans))
 
 
-def verify(stored: dict[str, Any]) -> str | None:
-    """Hash a recorded input again, whatever its mtime: None when it matches, else what differs."""
+def recorded_span(stored: Any) -> InputSpan | None:
+    """The span a stored fingerprint describes; None when the record is malformed (it is read from files)."""
+    if not isinstance(stored, dict):
+        return None
     offset, length = stored.get("offset") or 0, stored.get("length")
     if not isinstance(offset, int) or not (length is None or isinstance(length, int)):
-        return f"malformed fingerprint (offset {offset!r}, length {length!r})"
-    now = fingerprint(InputSpan(str(stored.get("path")), offset, length))
+        return None
+    return InputSpan(str(stored.get("path")), offset, length)
+
+
+def verify(stored: dict[str, Any]) -> str | None:
+    """Hash a recorded input again, whatever its mtime: None when it matches, else what differs."""
+    span = recorded_span(stored)
+    if span is None:
+        return f"malformed fingerprint (offset {stored.get('offset')!r}, length {stored.get('length')!r})"
+    now = fingerprint(span)
     if now.get("irregular"):
         return "not a regular file (never read)"
     if stored.get("missing"):

@@ -392,3 +392,14 @@ def test_fingerprints_only_match_their_own_span_and_count(tmp_path):
     assert not all_unchanged(None, [InputSpan(str(path), 0, 50)])
     path.unlink()
     assert verify(first) == "missing"
+
+
+def test_a_damaged_sensor_state_is_computed_again(converted):
+    root, out = converted
+    state = out / ".rangekit" / "sensor.json"
+    stored = json.loads(state.read_text())
+    stored["inputs"][0]["offset"] = "x"  # not a byte offset
+    state.write_text(json.dumps(stored))
+    again = convert(cfg(root), out, RunOptions(workers=1))
+    assert (again.reused, again.written) == (4, 0)  # the same sensor, so every shard stays
+    assert json.loads(state.read_text())["inputs"][0]["offset"] == 0

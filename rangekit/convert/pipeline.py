@@ -32,7 +32,7 @@ from .._version import __version__
 from ..atomic import PARTIAL_SUFFIX, write_atomic
 from ..conventions import CHANNELS
 from ..errors import ConfigError, InputError, OutputError
-from ..fingerprints import InputSpan, all_unchanged, fingerprint
+from ..fingerprints import all_unchanged, fingerprint, recorded_span
 from ..quality import GateFailure, QualityError, QualityGates, check_estimate, check_frame
 from ..sensor import LaserIntrinsics
 from ..shards.files import plain_file_inside
@@ -317,8 +317,8 @@ def _sensor(source, out: Path, config: ConvertConfig,
     path = out / STATE_DIR / "sensor.json"
     stored = _load_json(path)
     if isinstance(stored, dict) and {"sensor", "inputs", "layout", "gate_failures"} <= set(stored):
-        spans = [_span_of(fp) for fp in stored["inputs"]]
-        if stored["layout"] == source.sensor_layout(len(spans)) and all_unchanged(stored["inputs"], spans):
+        spans = [recorded_span(fp) for fp in stored["inputs"]] if isinstance(stored["inputs"], list) else [None]
+        if None not in spans and stored["layout"] == source.sensor_layout(len(spans)) and all_unchanged(stored["inputs"], spans):
             if on_sensor:
                 on_sensor(stored["sensor"], stored["gate_failures"])
             return stored["sensor"], stored["inputs"], stored["gate_failures"]
@@ -339,10 +339,6 @@ def _sensor(source, out: Path, config: ConvertConfig,
     _write_json(path, stored)
     stored = json.loads(path.read_text())  # exactly what a resumed run reads back
     return stored["sensor"], stored["inputs"], stored["gate_failures"]
-
-
-def _span_of(stored: dict) -> InputSpan:
-    return InputSpan(str(stored.get("path")), int(stored.get("offset") or 0), stored.get("length"))
 
 
 def plan(config: ConvertConfig, sensor: dict[str, Any], out: Path, count: int) -> list[ShardTask]:
