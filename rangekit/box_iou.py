@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import ConfigError
+from .errors import InputError
 
 _CHUNK_PAIRS = 1 << 16
 """Pairs clipped at once: bounds the temporary arrays to a few tens of MB."""
@@ -28,7 +28,8 @@ def bev_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) IoU of the boxes' rotated footprints seen from above (z and height ignored).
 
     ``a`` (N, 7) and ``b`` (M, 7) boxes in the same frame. Boxes of zero
-    area overlap nothing (IoU 0).
+    area overlap nothing (IoU 0). A wrong shape or a non-finite value raises
+    an :class:`~rangekit.errors.InputError` naming the argument and the box.
     """
     a, b = _as_boxes(a, "a"), _as_boxes(b, "b")
     inter = bev_intersection(a, b)
@@ -131,5 +132,9 @@ def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
     if array.ndim == 1 and array.size == 7:
         array = array[None]
     if array.ndim != 2 or array.shape[1] != 7:
-        raise ConfigError(f"{name}: boxes must be (K, 7) x, y, z, length, width, height, heading; got shape {np.shape(boxes)}")
+        raise InputError(f"{name}: boxes must be (K, 7) x, y, z, length, width, height, heading; got shape {np.shape(boxes)}")
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        first = int(np.argmax(bad))
+        raise InputError(f"{name}: {int(bad.sum())} boxes have a non-finite value (first: box {first}: {array[first].tolist()})")
     return array

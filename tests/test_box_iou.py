@@ -8,7 +8,7 @@ import pytest
 
 from rangekit import box_iou
 from rangekit.box_iou import bev_intersection, bev_iou, iou_3d
-from rangekit.errors import ConfigError
+from rangekit.errors import InputError
 
 
 def box(x=0.0, y=0.0, z=0.0, length=1.0, width=1.0, height=1.0, heading=0.0) -> np.ndarray:
@@ -107,8 +107,12 @@ def test_matrix_is_symmetric_and_independent_of_chunking(monkeypatch):
     assert whole.shape == (30, 20) and (whole > 0).sum() > 50
 
 
-def test_empty_inputs_and_bad_shapes():
+def test_empty_inputs_bad_shapes_and_non_finite_boxes():
     assert bev_iou(np.zeros((0, 7)), np.zeros((3, 7))).shape == (0, 3)
     assert iou_3d(np.zeros((2, 7)), np.zeros((0, 7))).shape == (2, 0)
-    with pytest.raises(ConfigError, match=r"\(K, 7\)"):
+    with pytest.raises(InputError, match=r"\(K, 7\)"):
         bev_iou(np.zeros((2, 5)), np.zeros((2, 7)))
+    broken = np.ones((3, 7))
+    broken[1, 6] = np.nan
+    with pytest.raises(InputError, match=r"b: 1 boxes have a non-finite value \(first: box 1"):
+        iou_3d(np.ones((2, 7)), broken)
