@@ -82,44 +82,50 @@ def footprints(boxes: np.ndarray) -> np.ndarray:
 
 
 def _pair_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P,) intersection areas of the footprints of box pairs a[p], b[p] (Sutherland-Hodgman)."""
+    """(P,) intersection areas of the footprints of box pairs a[p], b[p] (Sutherland-Hodgman).
+
+    The clipped polygon of each pair is ``count`` vertices in fixed slots
+    (x and y kept apart, so that gathers stay one-dimensional).
+    """
     origin = a[:, None, 0:2]  # clip around a's centre: small coordinates, little rounding
     subject = footprints(a) - origin
     clip = footprints(b) - origin
     pairs = len(a)
-    polygon = np.zeros((pairs, _MAX_VERTICES, 2))
-    polygon[:, :4] = subject
+    rows = np.arange(pairs)
+    x = np.zeros((pairs, _MAX_VERTICES))
+    y = np.zeros((pairs, _MAX_VERTICES))
+    x[:, :4], y[:, :4] = subject[..., 0], subject[..., 1]
     count = np.full(pairs, 4)
     slot = np.arange(_MAX_VERTICES)
+    emitted_x = np.empty((pairs, 2 * _MAX_VERTICES))
+    emitted_y = np.empty((pairs, 2 * _MAX_VERTICES))
+    keep = np.empty((pairs, 2 * _MAX_VERTICES), dtype=bool)
+    flat_start = (rows * 2 * _MAX_VERTICES)[:, None]
     for edge in range(4):
         start, end = clip[:, edge], clip[:, (edge + 1) % 4]
-        direction = end - start
+        dx, dy = (end[:, 0] - start[:, 0])[:, None], (end[:, 1] - start[:, 1])[:, None]
         in_use = slot[None] < count[:, None]
-        previous_slot = np.where(slot[None] == 0, count[:, None] - 1, slot[None] - 1)
-        current = polygon
-        previous = np.take_along_axis(polygon, previous_slot[..., None], axis=1)
-        side_current = _cross(direction[:, None], current - start[:, None])
-        side_previous = _cross(direction[:, None], previous - start[:, None])
-        inside_current = side_current >= 0
-        inside_previous = side_previous >= 0
-        crosses = in_use & (inside_current != inside_previous)
+        last = np.maximum(count - 1, 0)
+        side = dx * (y - start[:, 1:2]) - dy * (x - start[:, 0:1])  # > 0: left of the edge, inside
+        previous_side, previous_x, previous_y = (np.roll(v, 1, axis=1) for v in (side, x, y))
+        previous_side[:, 0], previous_x[:, 0], previous_y[:, 0] = side[rows, last], x[rows, last], y[rows, last]
+        inside = side >= 0
+        crosses = in_use & (inside != (previous_side >= 0))
         with np.errstate(invalid="ignore", divide="ignore"):
-            t = np.where(crosses, side_previous / (side_previous - side_current), 0.0)
-        crossing = previous + t[..., None] * (current - previous)
+            t = np.where(crosses, previous_side / (previous_side - side), 0.0)
         # Each input vertex emits (crossing of the edge ending at it, the vertex itself), either optional.
-        emitted = np.stack([crossing, current], axis=2).reshape(pairs, 2 * _MAX_VERTICES, 2)
-        keep = np.stack([crosses, in_use & inside_current], axis=2).reshape(pairs, 2 * _MAX_VERTICES)
-        order = np.argsort(~keep, axis=1, kind="stable")[:, :_MAX_VERTICES]
-        polygon = np.take_along_axis(emitted, order[..., None], axis=1)
+        emitted_x[:, 0::2] = previous_x + t * (x - previous_x)
+        emitted_y[:, 0::2] = previous_y + t * (y - previous_y)
+        emitted_x[:, 1::2], emitted_y[:, 1::2] = x, y
+        keep[:, 0::2], keep[:, 1::2] = crosses, in_use & inside
+        order = np.argsort(~keep, axis=1, kind="stable")[:, :_MAX_VERTICES] + flat_start
+        x, y = emitted_x.reshape(-1)[order], emitted_y.reshape(-1)[order]
         count = np.minimum(keep.sum(axis=1), _MAX_VERTICES)
-    following = np.where(slot[None] + 1 < count[:, None], slot[None] + 1, 0)
-    nxt = np.take_along_axis(polygon, following[..., None], axis=1)
-    twice_area = np.where(slot[None] < count[:, None], _cross(polygon, nxt), 0.0).sum(axis=1)
+    in_use = slot[None] < count[:, None]
+    following = np.where(slot[None] + 1 < count[:, None], slot[None] + 1, 0) + (rows * _MAX_VERTICES)[:, None]
+    next_x, next_y = x.reshape(-1)[following], y.reshape(-1)[following]
+    twice_area = np.where(in_use, x * next_y - y * next_x, 0.0).sum(axis=1)
     return np.where(count >= 3, np.abs(twice_area) / 2, 0.0)
-
-
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
 def _ratio(inter: np.ndarray, union: np.ndarray) -> np.ndarray:
