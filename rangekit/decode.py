@@ -361,6 +361,8 @@ def _output(outputs: Mapping[str, np.ndarray], name: str, channels: int | None, 
         fits = value.shape == (shape if channels == 0 else (channels, *shape))
     if not fits:
         raise InputError(f"detector output {name!r} must have shape {expected}; got {value.shape}")
+    if np.isfinite(value).all():
+        return value
     valid = value[mask] if channels == 0 else value[:, mask]
     bad = ~np.isfinite(valid)
     if bad.any():
