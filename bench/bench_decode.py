@@ -6,7 +6,8 @@ pair), on the same random overlapping pairs, with the largest disagreement
 of each against a Monte Carlo estimate of that pair; then the
 metrics-shaped case, 1,000 frames of 50 x 30 boxes. Decoding: ``detect`` on
 a simulated street (KITTI's HDL-64E geometry) with perfect outputs (the
-frame's targets) and with noisy ones, by grouping and by NMS, beside
+frame's targets), noisy ones and an untrained network's (the default caps
+bound those), by grouping and by NMS, beside
 ``pixel_boxes`` alone (the floor every method pays). Prints figures and
 ratios; asserts nothing.
 
@@ -109,6 +110,16 @@ def noisy_outputs(sample, rng: np.random.Generator) -> dict[str, np.ndarray]:
     return outputs
 
 
+def garbage_outputs(sample, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """An untrained network's: every class near 0.5, same-object scores and boxes at random."""
+    shape = sample["mask"].shape
+    relative = rng.normal(0.0, 1.0, (7, *shape)).astype(np.float32)
+    relative[3:6] = np.abs(relative[3:6]) + 1.0
+    return {"class_scores": rng.uniform(0.3, 0.7, (3, *shape)).astype(np.float32),
+            "top_same": rng.uniform(0, 1, shape).astype(np.float32), "left_same": rng.uniform(0, 1, shape).astype(np.float32),
+            "box_relative": relative}
+
+
 def bench_detect(repeat: int) -> None:
     spec = SensorSpec.hdl64e(azimuth_steps=2048)
     scan = simulate(spec, Scene.random(3), seed=3)
@@ -120,10 +131,12 @@ def bench_detect(repeat: int) -> None:
     floor = best_of(repeat, lambda: pixel_boxes(image, sample["target/box_relative"]))
     print(f"  pixel_boxes (every pixel): {floor * 1e3:.1f} ms")
     rng = np.random.default_rng(1)
-    for label, outputs in (("perfect outputs", target_outputs(sample.tensors, 3)), ("noisy outputs", noisy_outputs(sample, rng))):
+    cases = (("perfect outputs", target_outputs(sample.tensors, 3), repeat), ("noisy outputs", noisy_outputs(sample, rng), repeat),
+             ("garbage outputs", garbage_outputs(sample, rng), 1))
+    for label, outputs, times in cases:
         for method in ("group", "nms"):
             found = detect(outputs, image, mask, method=method, full_sweep=True)
-            seconds = best_of(repeat, lambda: detect(outputs, image, mask, method=method, full_sweep=True))
+            seconds = best_of(times, lambda: detect(outputs, image, mask, method=method, full_sweep=True))
             print(f"  {label}, {method}: {seconds * 1e3:.1f} ms/frame ({seconds / floor:.1f}x pixel_boxes), {len(found['boxes'])} boxes")
 
 

@@ -139,8 +139,9 @@ def _as_boxes(boxes: np.ndarray, name: str) -> np.ndarray:
         array = array[None]
     if array.ndim != 2 or array.shape[1] != 7:
         raise InputError(f"{name}: boxes must be (K, 7) x, y, z, length, width, height, heading; got shape {np.shape(boxes)}")
-    bad = ~np.isfinite(array).all(axis=1)
-    if bad.any():
-        first = int(np.argmax(bad))
-        raise InputError(f"{name}: {int(bad.sum())} boxes have a non-finite value (first: box {first}: {array[first].tolist()})")
+    for problem, bad in (("a non-finite value", ~np.isfinite(array).all(axis=1)),
+                         ("a negative length, width or height", (array[:, 3:6] < 0).any(axis=1))):
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise InputError(f"{name}: {int(bad.sum())} boxes have {problem} (first: box {first}: {array[first].tolist()})")
     return array

@@ -120,6 +120,8 @@ def detect(
     merge_iou: float | None = 0.5,
     min_pixels: int = 1,
     nms_iou: float = 0.5,
+    max_boxes: int = 500,
+    max_candidates: int | None = 4096,
     full_sweep: bool | None = None,
 ) -> dict[str, np.ndarray]:
     """Boxes from a detector's per-pixel outputs: ``{"boxes": (K, 7) float32, "scores": (K,) float32, "classes": (K,) int8}``.
@@ -145,9 +147,14 @@ def detect(
     ``method="nms"``: every foreground pixel's box, scored by its class
     probability, then greedy rotated-BEV NMS per class dropping boxes of
     IoU > ``nms_iou`` with a better one.
-    Boxes come sorted by score, best first (ties: in pixel order).
+    Only the ``max_candidates`` heaviest groups (summed weight) or
+    best-scored pixels (NMS; ties in pixel order) are considered (None: all),
+    and at most ``max_boxes`` boxes come out: the heaviest groups or the first
+    that NMS keeps. Both bound the time on garbage outputs; to decode every
+    pixel of a large frame by NMS exactly, pass ``max_candidates=None``. A negative regressed size counts as 0 (such a box overlaps
+    nothing). Boxes come sorted by score, best first (ties: in pixel order).
     """
-    _check_options(method, score_threshold, same_threshold, merge_iou, min_pixels, nms_iou)
+    _check_options(method, score_threshold, same_threshold, merge_iou, min_pixels, nms_iou, max_boxes, max_candidates)
     range_image = _image(range_image)
     shape = range_image.shape[1:]
     mask = _mask(mask, shape)
@@ -159,10 +166,11 @@ def detect(
     rows, cols = np.nonzero(foreground)
     probabilities = class_scores[:, rows, cols].astype(np.float64).T  # (n, C)
     boxes = _pixel_boxes(range_image[:, rows, cols], regression[:, rows, cols]).T  # (n, 7)
+    np.maximum(boxes[:, 3:6], 0.0, out=boxes[:, 3:6])
     if method == "nms":
         pixel_class = best[rows, cols]
         scores = probabilities[np.arange(len(rows)), pixel_class]
-        keep = _nms(boxes, scores, pixel_class, nms_iou)
+        keep = _nms(boxes, scores, pixel_class, nms_iou, max_boxes, max_candidates)
         return _result(boxes[keep], scores[keep], pixel_class[keep] + 1)
     top_same = _output(outputs, TOP_SAME, 0, shape, mask)
     left_same = _output(outputs, LEFT_SAME, 0, shape, mask)
@@ -170,8 +178,7 @@ def detect(
     first, second = _neighbour_pairs(foreground, top_same >= same_threshold, left_same >= same_threshold, wraps)
     labels = _components(len(rows), first, second)
     sums = _GroupSums.of(labels, probabilities, boxes)
-    if merge_iou is not None:
-        sums = sums.merged(merge_iou)
+    sums = sums.merged(1.0 if merge_iou is None else merge_iou, max_boxes, max_candidates, merge=merge_iou is not None)
     kept = sums.pixels >= min_pixels
     return _result(*sums.boxes_scores_classes(kept))
 
@@ -257,31 +264,41 @@ class _GroupSums:
         boxes[:, 6] = np.arctan2(sums[:, 7], sums[:, 6])
         return boxes
 
-    def merged(self, merge_iou: float) -> "_GroupSums":
-        """Groups of one class with BEV IoU >= ``merge_iou`` absorbed by the heavier one (greedy, heaviest first)."""
-        if len(self.pixels) < 2:
-            return self
-        boxes = self.mean_boxes()
+    def merged(self, merge_iou: float, max_groups: int, max_candidates: int | None, merge: bool = True) -> "_GroupSums":
+        """At most ``max_groups`` groups of the ``max_candidates`` heaviest, heaviest first, each absorbing
+        (``merge``) the unabsorbed groups of its class with BEV IoU >= ``merge_iou``; the rest are dropped."""
         classes = self.classes()
-        heavy_first = np.lexsort((self.first, -self.class_weight[np.arange(len(classes)), classes]))
+        heavy_first = np.lexsort((self.first, -self.class_weight[np.arange(len(classes)), classes]))[:max_candidates]
+        if not merge:
+            return self.subset(heavy_first[:max_groups], np.arange(min(max_groups, len(classes))))
+        boxes = self.mean_boxes()
         owner = np.full(len(classes), -1)
+        leaders = 0
         for leader in heavy_first:
+            if leaders == max_groups:
+                break
             if owner[leader] >= 0:
                 continue
             owner[leader] = leader
+            leaders += 1
             candidates = np.flatnonzero((owner < 0) & (classes == classes[leader]))
             if candidates.size:
                 joins = bev_iou(boxes[leader : leader + 1], boxes[candidates])[0] >= merge_iou
                 owner[candidates[joins]] = leader
-        labels = np.unique(owner, return_inverse=True)[1].reshape(-1)
-        count = int(labels.max()) + 1
+        members = np.flatnonzero(owner >= 0)
+        return self.subset(members, np.unique(owner[members], return_inverse=True)[1].reshape(-1))
+
+    def subset(self, members: np.ndarray, labels: np.ndarray) -> "_GroupSums":
+        """Groups ``members`` summed into new groups ``labels`` (0..)."""
+        count = int(labels.max()) + 1 if len(labels) else 0
         class_weight = np.zeros((count, self.class_weight.shape[1]))
-        np.add.at(class_weight, labels, self.class_weight)
+        np.add.at(class_weight, labels, self.class_weight[members])
         weighted = np.zeros((count, *self.weighted.shape[1:]))
-        np.add.at(weighted, labels, self.weighted)
+        np.add.at(weighted, labels, self.weighted[members])
         first = np.full(count, np.iinfo(np.int64).max)
-        np.minimum.at(first, labels, self.first)
-        return _GroupSums(class_weight, weighted, np.bincount(labels, weights=self.pixels).astype(np.int64), first)
+        np.minimum.at(first, labels, self.first[members])
+        pixels = np.bincount(labels, weights=self.pixels[members], minlength=count).astype(np.int64)
+        return _GroupSums(class_weight, weighted, pixels, first)
 
     def boxes_scores_classes(self, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The kept groups' mean boxes, mean class probabilities and class ids (1..C), in first-pixel order."""
@@ -291,11 +308,13 @@ class _GroupSums:
         return self.mean_boxes()[order], scores, classes + 1
 
 
-def _nms(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou_threshold: float) -> np.ndarray:
-    """Indices of the boxes kept by greedy per-class rotated-BEV NMS, best score first (ties: lower index)."""
-    remaining = np.argsort(-scores, kind="stable")
+def _nms(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, iou_threshold: float, max_boxes: int,
+         max_candidates: int | None) -> np.ndarray:
+    """Indices of the first ``max_boxes`` boxes greedy per-class rotated-BEV NMS keeps of the ``max_candidates``
+    best-scored, best score first (ties: lower index)."""
+    remaining = np.argsort(-scores, kind="stable")[:max_candidates]
     keep = []
-    while remaining.size:
+    while remaining.size and len(keep) < max_boxes:
         best, rest = remaining[0], remaining[1:]
         keep.append(best)
         overlap = bev_iou(boxes[best : best + 1], boxes[rest])[0]
@@ -315,15 +334,17 @@ def _result(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray) -> dict[
     }
 
 
-def _check_options(method, score_threshold, same_threshold, merge_iou, min_pixels, nms_iou) -> None:
+def _check_options(method, score_threshold, same_threshold, merge_iou, min_pixels, nms_iou, max_boxes, max_candidates) -> None:
     if method not in METHODS:
         raise ConfigError(f"detect: method must be one of {', '.join(METHODS)}; got {method!r}")
     for name, value in (("score_threshold", score_threshold), ("same_threshold", same_threshold),
                         ("nms_iou", nms_iou), ("merge_iou", 0.5 if merge_iou is None else merge_iou)):
         if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
             raise ConfigError(f"detect: {name} must be a number from 0 to 1; got {value!r}")
-    if not (isinstance(min_pixels, (int, np.integer)) and min_pixels >= 1):
-        raise ConfigError(f"detect: min_pixels must be a whole number >= 1; got {min_pixels!r}")
+    for name, value in (("min_pixels", min_pixels), ("max_boxes", max_boxes),
+                        ("max_candidates", 1 if max_candidates is None else max_candidates)):
+        if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
+            raise ConfigError(f"detect: {name} must be a whole number >= 1; got {value!r}")
 
 
 def _image(range_image: np.ndarray) -> np.ndarray:

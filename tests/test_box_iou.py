@@ -107,7 +107,7 @@ def test_matrix_is_symmetric_and_independent_of_chunking(monkeypatch):
     assert whole.shape == (30, 20) and (whole > 0).sum() > 50
 
 
-def test_empty_inputs_bad_shapes_and_non_finite_boxes():
+def test_empty_inputs_bad_shapes_non_finite_and_negative_boxes():
     assert bev_iou(np.zeros((0, 7)), np.zeros((3, 7))).shape == (0, 3)
     assert iou_3d(np.zeros((2, 7)), np.zeros((0, 7))).shape == (2, 0)
     with pytest.raises(InputError, match=r"\(K, 7\)"):
@@ -116,3 +116,7 @@ def test_empty_inputs_bad_shapes_and_non_finite_boxes():
     broken[1, 6] = np.nan
     with pytest.raises(InputError, match=r"b: 1 boxes have a non-finite value \(first: box 1"):
         iou_3d(np.ones((2, 7)), broken)
+    inverted = np.ones((2, 7))
+    inverted[1, 4] = -1.0
+    with pytest.raises(InputError, match=r"a: 1 boxes have a negative length, width or height \(first: box 1"):
+        bev_iou(inverted, np.ones((2, 7)))

@@ -80,8 +80,9 @@ def decodable(sample) -> np.ndarray:
 
 def assert_gives_back_the_boxes(name, sample, num_classes, method):
     wanted = decodable(sample)
+    every_pixel = {"max_candidates": None} if method == "nms" else {}  # a Waymo frame has ~15,000 box pixels
     found = detect(target_outputs(sample.tensors, num_classes), sample["range_image"], sample["mask"], method=method,
-                   full_sweep=is_full_sweep(sample.meta))
+                   full_sweep=is_full_sweep(sample.meta), **every_pixel)
     truth = sample["boxes"][wanted]
     assert found["boxes"].dtype == np.float32 and found["boxes"].shape == (len(wanted), 7), name
     bev, volume = bev_iou(truth, found["boxes"]), iou_3d(truth, found["boxes"])
@@ -236,11 +237,24 @@ def test_nms_leaves_one_box_per_object_of_noisy_pixel_boxes(simulated):
     noise[3:6] = 0.0
     outputs["box_relative"][:, owned] += noise
     outputs["class_scores"] *= rng.uniform(0.6, 1.0, size=outputs["class_scores"].shape[1:]).astype(np.float32)
-    found = detect(outputs, sample["range_image"], sample["mask"], method="nms", nms_iou=0.3)
+    found = detect(outputs, sample["range_image"], sample["mask"], method="nms", nms_iou=0.3, max_candidates=None)
     wanted = decodable(sample)
     assert len(found["boxes"]) == len(wanted) > 10
     assert bev_iou(sample["boxes"][wanted], found["boxes"]).max(axis=1).min() >= 0.5  # 3 cm noise on 0.6 m pedestrians
     assert np.all(np.diff(found["scores"]) <= 0)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_max_boxes_and_max_candidates_keep_the_best(method):
+    boxes = [[10.0 * k, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0] for k in range(4)]
+    outputs, image, mask = one_pixel_outputs(boxes, [0.7, 0.9, 0.6, 0.8])
+    every = detect(outputs, image, mask, method=method)
+    np.testing.assert_allclose(every["scores"], [0.9, 0.8, 0.7, 0.6])
+    np.testing.assert_allclose(every["boxes"][:, 0], [10.0, 30.0, 0.0, 20.0], atol=1e-6)
+    two = detect(outputs, image, mask, method=method, max_boxes=2)
+    np.testing.assert_allclose(two["boxes"][:, 0], [10.0, 30.0], atol=1e-6)
+    three = detect(outputs, image, mask, method=method, max_candidates=3)
+    np.testing.assert_allclose(three["boxes"][:, 0], [10.0, 30.0, 0.0], atol=1e-6)
 
 
 def test_a_group_is_the_score_weighted_mean_with_headings_on_the_circle():
@@ -336,7 +350,8 @@ def test_bad_outputs_are_named():
 
 
 @pytest.mark.parametrize("option, value", [("method", "mean-shift"), ("score_threshold", 1.5), ("same_threshold", -0.1),
-                                           ("merge_iou", "high"), ("nms_iou", float("nan")), ("min_pixels", 0)])
+                                           ("merge_iou", "high"), ("nms_iou", float("nan")), ("min_pixels", 0),
+                                           ("max_boxes", 2.5), ("max_candidates", 0)])
 def test_bad_detect_options_are_config_errors(option, value):
     outputs, image, mask = one_pixel_outputs([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]], [0.9])
     with pytest.raises(ConfigError, match=f"detect: {option}"):
