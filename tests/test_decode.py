@@ -7,6 +7,8 @@ from collections import deque
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from skimage.measure import label
 
 from rangekit import Boxes, LaserIntrinsics, datasets
@@ -303,6 +305,40 @@ def test_union_find_equals_breadth_first_search(seed):
     edges = int(rng.integers(0, 2 * count))
     first, second = rng.integers(0, count, edges), rng.integers(0, count, edges)
     assert np.array_equal(_components(count, first, second), components_by_search(count, first, second))
+
+
+@settings(derandomize=True, max_examples=80, deadline=None)
+@given(st.integers(1, 5), st.integers(2, 9), st.booleans(), st.integers(0, 2**32 - 1))
+def test_groups_are_the_components_of_joined_neighbours(height, width, wraps, seed):
+    """Fuzz: random masks, class and same-object probabilities; each group's score is its class's mean probability."""
+    rng = np.random.default_rng(seed)
+    mask = rng.random((height, width)) < 0.7
+    class_scores = rng.random((2, height, width)).astype(np.float32)
+    top_same, left_same = rng.random((2, height, width)).astype(np.float32)
+    image = np.zeros((8, height, width), np.float32)
+    image[5], image[6] = np.meshgrid(np.arange(width) * 100.0, np.arange(height) * 100.0)
+    relative = np.zeros((7, height, width), np.float32)
+    relative[3:6] = 1.0
+    outputs = {"class_scores": class_scores, "top_same": top_same, "left_same": left_same, "box_relative": relative}
+    found = detect(outputs, image, mask, full_sweep=wraps, merge_iou=None)
+    foreground = mask & (class_scores.max(axis=0) >= 0.5)
+    pixels = [tuple(p) for p in np.argwhere(foreground)]
+    index = {p: k for k, p in enumerate(pixels)}
+    first, second = [], []
+    for (r, c), k in index.items():
+        if (r - 1, c) in index and top_same[r, c] >= 0.5:
+            first.append(k), second.append(index[(r - 1, c)])
+        left = (r, c - 1) if c > 0 else ((r, width - 1) if wraps else None)
+        if left in index and left_same[r, c] >= 0.5:
+            first.append(k), second.append(index[left])
+    labels = components_by_search(len(pixels), np.array(first, int), np.array(second, int))
+    expected = []
+    for group in range(labels.max() + 1 if len(pixels) else 0):
+        members = np.array([pixels[k] for k in np.flatnonzero(labels == group)])
+        probabilities = class_scores[:, members[:, 0], members[:, 1]].astype(np.float64)
+        expected.append(probabilities.sum(axis=1).max() / len(members))
+    assert len(found["scores"]) == len(expected)
+    np.testing.assert_allclose(np.sort(found["scores"]), np.sort(expected), rtol=1e-6)
 
 
 def test_grouping_a_random_mask_equals_skimage_labels_without_wrapping():
