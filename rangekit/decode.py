@@ -151,8 +151,9 @@ def detect(
     best-scored pixels (NMS; ties in pixel order) are considered (None: all),
     and at most ``max_boxes`` boxes come out: the heaviest groups or the first
     that NMS keeps. Both bound the time on garbage outputs; to decode every
-    pixel of a large frame by NMS exactly, pass ``max_candidates=None``. A negative regressed size counts as 0 (such a box overlaps
-    nothing). Boxes come sorted by score, best first (ties: in pixel order).
+    pixel of a large frame by NMS exactly, pass ``max_candidates=None``. A
+    negative regressed size counts as 0 (such a box overlaps nothing).
+    Boxes come sorted by score, best first (ties: in pixel order).
     """
     _check_options(method, score_threshold, same_threshold, merge_iou, min_pixels, nms_iou, max_boxes, max_candidates)
     range_image = _image(range_image)
@@ -178,7 +179,7 @@ def detect(
     first, second = _neighbour_pairs(foreground, top_same >= same_threshold, left_same >= same_threshold, wraps)
     labels = _components(len(rows), first, second)
     sums = _GroupSums.of(labels, probabilities, boxes)
-    sums = sums.merged(1.0 if merge_iou is None else merge_iou, max_boxes, max_candidates, merge=merge_iou is not None)
+    sums = sums.merged(merge_iou, max_boxes, max_candidates)
     kept = sums.pixels >= min_pixels
     return _result(*sums.boxes_scores_classes(kept))
 
@@ -226,10 +227,10 @@ def _components(count: int, first: np.ndarray, second: np.ndarray) -> np.ndarray
 class _GroupSums:
     """Per-group sums that a weighted mean box needs, so that groups merge by adding them.
 
-    ``class_weight`` (G, C) summed class probabilities; ``weighted`` (G, C, 8)
-    per class c the sums of p_c * (x, y, z, l, w, h, cos heading, sin heading)
-    and ``weight`` (G, C) of p_c; ``pixels`` (G,); ``first`` (G,) the group's
-    first pixel (for a stable order).
+    ``class_weight`` (G, C) the sums of each class's probability p_c over the
+    group's pixels; ``weighted`` (G, C, 8) per class c the sums of p_c * (x,
+    y, z, l, w, h, cos heading, sin heading); ``pixels`` (G,) pixel counts;
+    ``first`` (G,) the group's first pixel in row-major order (a stable order).
     """
 
     def __init__(self, class_weight, weighted, pixels, first):
@@ -264,15 +265,16 @@ class _GroupSums:
         boxes[:, 6] = np.arctan2(sums[:, 7], sums[:, 6])
         return boxes
 
-    def merged(self, merge_iou: float, max_groups: int, max_candidates: int | None, merge: bool = True) -> "_GroupSums":
+    def merged(self, merge_iou: float | None, max_groups: int, max_candidates: int | None) -> "_GroupSums":
         """At most ``max_groups`` groups of the ``max_candidates`` heaviest, heaviest first, each absorbing
-        (``merge``) the unabsorbed groups of its class with BEV IoU >= ``merge_iou``; the rest are dropped."""
+        the unabsorbed groups of its class with BEV IoU >= ``merge_iou`` (None: none); the rest are dropped."""
         classes = self.classes()
         heavy_first = np.lexsort((self.first, -self.class_weight[np.arange(len(classes)), classes]))[:max_candidates]
-        if not merge:
+        if merge_iou is None:
             return self.subset(heavy_first[:max_groups], np.arange(min(max_groups, len(classes))))
         boxes = self.mean_boxes()
-        owner = np.full(len(classes), -1)
+        owner = np.full(len(classes), -2)  # -2: not a candidate, -1: not absorbed yet
+        owner[heavy_first] = -1
         leaders = 0
         for leader in heavy_first:
             if leaders == max_groups:
@@ -281,7 +283,7 @@ class _GroupSums:
                 continue
             owner[leader] = leader
             leaders += 1
-            candidates = np.flatnonzero((owner < 0) & (classes == classes[leader]))
+            candidates = np.flatnonzero((owner == -1) & (classes == classes[leader]))
             if candidates.size:
                 joins = bev_iou(boxes[leader : leader + 1], boxes[candidates])[0] >= merge_iou
                 owner[candidates[joins]] = leader
