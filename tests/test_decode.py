@@ -113,8 +113,12 @@ def test_ground_truth_of_simulated_frames_decodes_to_their_boxes(simulated, meth
     assert sum(assert_gives_back_the_boxes(*entry, method) for entry in simulated) > 40
 
 
-def test_pixel_boxes_give_target_box_on_real_and_simulated_frames(shared_kitti, shared_waymo, simulated):
-    for name, sample, _ in [*shared_kitti, *shared_waymo, *simulated]:
+FRAME_SETS = ("shared_kitti", "shared_waymo", "simulated")
+
+
+@pytest.mark.parametrize("frames", FRAME_SETS)
+def test_pixel_boxes_give_target_box_on_real_and_simulated_frames(frames, request):
+    for name, sample, _ in request.getfixturevalue(frames):
         relative, truth = sample["target/box_relative"], sample["target/box"]
         boxes = pixel_boxes(sample["range_image"], relative)
         assert boxes.dtype == np.float32 and boxes.shape == truth.shape, name
@@ -190,8 +194,9 @@ def test_the_edges_of_a_crop_never_join():
     assert len(wrongly["boxes"]) == 1  # what wrapping a crop would do
 
 
-def test_looks_like_full_sweep_agrees_with_the_metadata(shared_kitti, shared_waymo, simulated):
-    for name, sample, _ in [*shared_kitti, *shared_waymo, *simulated]:
+@pytest.mark.parametrize("frames", FRAME_SETS)
+def test_looks_like_full_sweep_agrees_with_the_metadata(frames, request):
+    for name, sample, _ in request.getfixturevalue(frames):
         assert looks_like_full_sweep(sample["range_image"], sample["mask"]) == is_full_sweep(sample.meta), name
 
 
