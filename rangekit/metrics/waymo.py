@@ -15,10 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..box_iou import iou_3d
 from ..errors import InputError
-from .matching import components, max_weight_matching, quantised_weight
 from .waymo_ap import average_precision, precision_recall
+from .waymo_match import match_events
 
 TYPE_NAMES: dict[int, str] = {1: "TYPE_VEHICLE", 2: "TYPE_PEDESTRIAN", 3: "TYPE_SIGN", 4: "TYPE_CYCLIST"}
 """Waymo label types (label.proto); 0 (TYPE_UNKNOWN) is in no breakdown."""
@@ -35,12 +34,8 @@ RANGE_EDGES = (np.float32(30.0), np.float32(50.0))
 
 LEVELS: tuple[int, ...] = (1, 2)
 
-_MIN_BOX_DIM = 1e-2
-"""The official 3D IoU is 0 when any extent of either box is at most 1 cm."""
-
-
 @dataclass
-class _Boxes:
+class Side:
     """One side (predictions or ground truth) as validated flat arrays."""
 
     box: np.ndarray  # (K, 7) float32 as the official op reads it
@@ -77,13 +72,15 @@ def waymo_detection(pred_box, pred_type, pred_score, pred_frame, gt_box, gt_type
         for level in LEVELS:
             counts.ground_truth[shard, level - 1] += int((gt_level <= level).sum())
     for shard, pred_rows in _shard_rows(pred).items():
-        passed = _cutoffs_passed(pred.extra[pred_rows])
+        passed = cutoffs_passed(pred.extra[pred_rows])
         np.add.at(counts.predicted[shard], passed[passed > 0] - 1, 1)
-    _match_all(pred, gt, counts)
+    shard, p, g, start, stop = match_events(pred, gt)
+    if len(p):
+        counts.add(shard, start, stop, heading_accuracy(pred.box[p, 6], gt.box[g, 6]), np.maximum(gt.extra[g], 1))
     return counts.metrics()
 
 
-def _read_side(side: str, box, kind, frame, extra) -> _Boxes:
+def _read_side(side: str, box, kind, frame, extra) -> Side:
     """Validate one side's arrays; ``extra`` is the score (pred) or the difficulty (gt)."""
     box = np.asarray(box, dtype=np.float64)
     if box.size == 0:
@@ -112,7 +109,7 @@ def _read_side(side: str, box, kind, frame, extra) -> _Boxes:
     else:
         value = arrays["extra"].astype(np.int64)
         _first_bad("gt_difficulty", (value < 0) | (value > 2), "difficulty outside 1 (LEVEL_1), 2 (LEVEL_2), 0 (unset)")
-    return _Boxes(box.astype(np.float32), kinds, frames.astype(np.int64), value)
+    return Side(box.astype(np.float32), kinds, frames.astype(np.int64), value)
 
 
 def _first_bad(name: str, bad: np.ndarray, problem: str) -> None:
@@ -121,12 +118,12 @@ def _first_bad(name: str, bad: np.ndarray, problem: str) -> None:
         raise InputError(f"{int(bad.sum())} rows with a {problem} (first: row {first})", record=name)
 
 
-def _cutoffs_passed(scores: np.ndarray) -> np.ndarray:
+def cutoffs_passed(scores: np.ndarray) -> np.ndarray:
     """Number of cut-offs each score passes (score >= cut-off, float32), i.e. the cut-off indices 0 .. n - 1 it is in."""
     return np.searchsorted(SCORE_CUTOFFS, np.asarray(scores, dtype=np.float32), side="right")
 
 
-def _shard_rows(side: _Boxes) -> dict[int, np.ndarray]:
+def _shard_rows(side: Side) -> dict[int, np.ndarray]:
     """Rows of each breakdown shard: 0..3 object type (type - 1), 4..15 range (4 + 3 (type - 1) + bucket)."""
     out: dict[int, np.ndarray] = {}
     known = side.kind > 0
@@ -192,97 +189,3 @@ def heading_accuracy(pred_heading: np.ndarray, gt_heading: np.ndarray) -> np.nda
     diff = np.abs(pd - gt)
     diff = np.where(diff > np.pi, two_pi - diff, diff)
     return np.clip(1.0 - diff / np.pi, 0.0, 1.0).astype(np.float32)
-
-
-def _match_all(pred: _Boxes, gt: _Boxes, counts: _Counts) -> None:
-    """Match every frame and type; record each match with the cut-off indices it holds for."""
-    edges = _candidate_pairs(pred, gt)
-    if edges is None:
-        return
-    p, g, weight = edges
-    passed = _cutoffs_passed(pred.extra[p])
-    type_shard = pred.kind[p] - 1
-    range_shard = 4 + 3 * type_shard + pred.range_bucket[p]
-    same_bucket = pred.range_bucket[p] == gt.range_bucket[g]
-    shared = _shares_an_end(p, g)
-    # Pairs that share neither end with another pair match alone, in every shard holding both ends.
-    alone = ~shared
-    for shard, keep in ((type_shard, alone), (range_shard, alone & same_bucket)):
-        rows = np.flatnonzero(keep)
-        _record(counts, shard[rows], p[rows], g[rows], pred, gt, np.zeros(len(rows), np.int64), passed[rows])
-    for shard_of, keep in ((type_shard, shared), (range_shard, shared & same_bucket)):
-        rows = np.flatnonzero(keep)
-        if len(rows):
-            _match_groups(counts, pred, gt, shard_of[rows], p[rows], g[rows], weight[rows], passed[rows])
-
-
-def _candidate_pairs(pred: _Boxes, gt: _Boxes):
-    """(pred row, gt row, quantised weight) of every same-frame, same-type pair whose 3D IoU reaches the threshold."""
-    pred_key = pred.frame * 8 + pred.kind
-    gt_key = gt.frame * 8 + gt.kind
-    common = np.intersect1d(pred_key[pred.kind > 0], gt_key[gt.kind > 0])
-    if not len(common):
-        return None
-    pred_order = np.argsort(pred_key, kind="stable")
-    gt_order = np.argsort(gt_key, kind="stable")
-    pred_lo, pred_hi = np.searchsorted(pred_key[pred_order], common), np.searchsorted(pred_key[pred_order], common, "right")
-    gt_lo, gt_hi = np.searchsorted(gt_key[gt_order], common), np.searchsorted(gt_key[gt_order], common, "right")
-    tiny_pred = (pred.box[:, 3:6] <= _MIN_BOX_DIM).any(axis=1)
-    tiny_gt = (gt.box[:, 3:6] <= _MIN_BOX_DIM).any(axis=1)
-    ps, gs, ws = [], [], []
-    for key, a, b, c, d in zip(common, pred_lo, pred_hi, gt_lo, gt_hi):
-        rows_p, rows_g = pred_order[a:b], gt_order[c:d]
-        iou = iou_3d(pred.box[rows_p].astype(np.float64), gt.box[rows_g].astype(np.float64)).astype(np.float32)
-        iou[tiny_pred[rows_p]] = 0
-        iou[:, tiny_gt[rows_g]] = 0
-        i, j = np.nonzero(iou >= np.float32(IOU_THRESHOLDS[int(key % 8)]))
-        ps.append(rows_p[i])
-        gs.append(rows_g[j])
-        ws.append(quantised_weight(iou[i, j]))
-    return np.concatenate(ps), np.concatenate(gs), np.concatenate(ws)
-
-
-def _shares_an_end(p: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """True for pairs whose prediction or box is in another pair too."""
-    _, p_inverse, p_count = np.unique(p, return_inverse=True, return_counts=True)
-    _, g_inverse, g_count = np.unique(g, return_inverse=True, return_counts=True)
-    return (p_count[p_inverse] > 1) | (g_count[g_inverse] > 1)
-
-
-def _record(counts: _Counts, shard, p, g, pred: _Boxes, gt: _Boxes, start, stop) -> None:
-    if len(p):
-        counts.add(shard, start, stop, heading_accuracy(pred.box[p, 6], gt.box[g, 6]), np.maximum(gt.extra[g], 1))
-
-
-def _match_groups(counts: _Counts, pred: _Boxes, gt: _Boxes, shard, p, g, weight, passed) -> None:
-    """Solve the assignment for pairs that compete, per shard and group, at each distinct set of surviving predictions."""
-    order = np.lexsort((g, p, shard))
-    shard, p, g, weight, passed = shard[order], p[order], g[order], weight[order], passed[order]
-    for s in np.unique(shard):
-        in_shard = shard == s
-        labels = components(p[in_shard], g[in_shard])
-        sp, sg, sw, sn = p[in_shard], g[in_shard], weight[in_shard], passed[in_shard]
-        for label in range(labels.max() + 1 if len(labels) else 0):
-            part = labels == label
-            _match_group(counts, int(s), sp[part], sg[part], sw[part], sn[part], pred, gt)
-
-
-def _match_group(counts: _Counts, shard: int, p, g, weight, passed, pred: _Boxes, gt: _Boxes) -> None:
-    """One group of competing pairs: a maximum-weight matching for each band of cut-offs with the same predictions."""
-    preds, p_index = np.unique(p, return_inverse=True)
-    gts, g_index = np.unique(g, return_inverse=True)
-    matrix = np.zeros((len(preds), len(gts)), dtype=np.int64)
-    matrix[p_index, g_index] = weight
-    pred_passed = np.zeros(len(preds), dtype=np.int64)
-    pred_passed[p_index] = passed
-    levels = np.unique(pred_passed)[::-1]  # cut-off counts, high to low
-    for i, top in enumerate(levels):
-        if top == 0:
-            continue
-        bottom = levels[i + 1] if i + 1 < len(levels) else 0
-        alive = np.flatnonzero(pred_passed >= top)
-        match = max_weight_matching(matrix[alive])
-        hit = match >= 0
-        rows, cols = preds[alive[hit]], gts[match[hit]]
-        n = len(rows)
-        _record(counts, np.full(n, shard), rows, cols, pred, gt, np.full(n, bottom), np.full(n, top))

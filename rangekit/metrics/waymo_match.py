@@ -1,0 +1,112 @@
+"""Matching for the Waymo metrics: which prediction matches which box, for which band of score cut-offs.
+
+Per frame, type and breakdown shard, the official matcher assigns the
+predictions at or above each cut-off to the shard's boxes by maximum total
+quantised IoU (:mod:`rangekit.metrics.matching`). Raising the cut-off only
+removes predictions, so the assignment changes only where a prediction drops
+out; :func:`match_events` solves it once per band of cut-offs with the same
+surviving predictions, and only for groups of pairs that compete.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..box_iou import iou_3d
+from .matching import components, max_weight_matching, quantised_weight
+from .pairs import same_group_overlaps
+
+if TYPE_CHECKING:
+    from .waymo import Side
+
+MIN_BOX_DIM = 1e-2
+"""The official 3D IoU is 0 when any extent of either box is at most 1 cm."""
+
+
+def match_events(pred: "Side", gt: "Side"):
+    """(shard, pred row, gt row, start, stop): each match holds for cut-off indices start <= i < stop.
+
+    Shards: 0..3 object type (type - 1); 4..15 range (4 + 3 (type - 1) + bucket),
+    where a pair counts only if prediction and box fall in the same bucket.
+    """
+    from .waymo import IOU_THRESHOLDS, cutoffs_passed
+
+    p, g, iou = same_group_overlaps(pred.box, gt.box, pred.frame * 8 + pred.kind, gt.frame * 8 + gt.kind, iou_3d)
+    iou = iou.astype(np.float32)
+    tiny = (pred.box[p, 3:6] <= MIN_BOX_DIM).any(axis=1) | (gt.box[g, 3:6] <= MIN_BOX_DIM).any(axis=1)
+    threshold = np.array([0.0, *(IOU_THRESHOLDS[t] for t in (1, 2, 3, 4))], dtype=np.float32)[pred.kind[p]]
+    keep = (iou >= threshold) & ~tiny & (pred.kind[p] > 0)
+    p, g, weight = p[keep], g[keep], quantised_weight(iou[keep])
+    passed = cutoffs_passed(pred.extra[p])
+    type_shard = pred.kind[p] - 1
+    range_shard = 4 + 3 * type_shard + pred.range_bucket[p]
+    same_bucket = pred.range_bucket[p] == gt.range_bucket[g]
+    shared = _shares_an_end(p, g)
+    events = []
+    # A pair that shares neither end with another pair is matched whenever its prediction survives.
+    for shard, keep in ((type_shard, ~shared), (range_shard, ~shared & same_bucket)):
+        rows = np.flatnonzero(keep)
+        events.append((shard[rows], p[rows], g[rows], np.zeros(len(rows), np.int64), passed[rows]))
+    for shard, keep in ((type_shard, shared), (range_shard, shared & same_bucket)):
+        rows = np.flatnonzero(keep)
+        events.extend(_competing(shard[rows], p[rows], g[rows], weight[rows], passed[rows]))
+    if not events:
+        return tuple(np.zeros(0, np.int64) for _ in range(5))
+    return tuple(np.concatenate([np.asarray(e[k], dtype=np.int64) for e in events]) for k in range(5))
+
+
+def _shares_an_end(p: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """True for pairs whose prediction or box is in another pair too."""
+    _, p_inverse, p_count = np.unique(p, return_inverse=True, return_counts=True)
+    _, g_inverse, g_count = np.unique(g, return_inverse=True, return_counts=True)
+    return (p_count[p_inverse] > 1) | (g_count[g_inverse] > 1)
+
+
+def _competing(shard, p, g, weight, passed) -> list[tuple]:
+    """Events of pairs that compete, solved per shard and connected group."""
+    out: list[tuple] = []
+    for s in np.unique(shard):
+        in_shard = shard == s
+        sp, sg, sw, sn = p[in_shard], g[in_shard], weight[in_shard], passed[in_shard]
+        labels = components(sp, sg)
+        order = np.argsort(labels, kind="stable")
+        bounds = np.searchsorted(labels[order], np.arange(labels.max() + 2))
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            part = order[lo:hi]
+            rows, cols, start, stop = _match_group(sp[part], sg[part], sw[part], sn[part])
+            out.append((np.full(len(rows), s), rows, cols, start, stop))
+    return out
+
+
+def _match_group(p, g, weight, passed):
+    """(pred rows, gt rows, start, stop) of one group: the assignment for each band of cut-offs with the same predictions."""
+    preds, p_index = np.unique(p, return_inverse=True)
+    gts, g_index = np.unique(g, return_inverse=True)
+    matrix = np.zeros((len(preds), len(gts)), dtype=np.int64)
+    matrix[p_index, g_index] = weight
+    pred_passed = np.zeros(len(preds), dtype=np.int64)
+    pred_passed[p_index] = passed
+    if len(preds) == 1:  # one prediction: its best box, for as long as it survives
+        return preds, gts[[int(np.argmax(matrix[0]))]], [0], pred_passed
+    levels = np.unique(pred_passed)[::-1]  # numbers of cut-offs passed, high to low
+    rows, cols, start, stop = [], [], [], []
+    for i, top in enumerate(levels):
+        if top == 0:
+            break
+        bottom = levels[i + 1] if i + 1 < len(levels) else 0
+        alive = np.flatnonzero(pred_passed >= top)
+        if len(gts) == 1:  # one box: the best surviving prediction
+            best = alive[int(np.argmax(matrix[alive, 0]))]
+            match = np.full(len(alive), -1)
+            match[np.flatnonzero(alive == best)] = 0
+        else:
+            match = max_weight_matching(matrix[alive])
+        hit = match >= 0
+        rows.append(preds[alive[hit]])
+        cols.append(gts[match[hit]])
+        start.append(np.full(int(hit.sum()), bottom))
+        stop.append(np.full(int(hit.sum()), top))
+    if not rows:
+        return (np.zeros(0, np.int64),) * 4
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(start), np.concatenate(stop)
