@@ -4,6 +4,7 @@
 :mod:`rangekit.metrics.predictions` reads them from a shard folder and a
 predictions file. docs/metrics.md states every rule and its source.
 """
+from .kitti import kitti_detection
 from .waymo import waymo_detection
 
-__all__ = ["waymo_detection"]
+__all__ = ["kitti_detection", "waymo_detection"]
