@@ -147,11 +147,14 @@ def _class_pairs(name: str, metric: str, pred: dict, gt: dict) -> dict:
     key = name.lower()
     gt_code = np.where(gt["name"] == key, 1, np.where(gt["name"] == NEIGHBOURS.get(name, "\0"), 0, -1))
     considered_gt = np.flatnonzero(gt_code >= 0)
-    considered_det = np.arange(len(pred["box"]))  # other classes may still take part when too small (the devkit's rule)
+    considered = pred["name"] == key
+    if pred["bbox"] is not None:  # the devkit lets a detection of another class lower than a minimum height take part
+        considered |= np.abs(pred["bbox"][:, 1] - pred["bbox"][:, 3]).astype(np.int32) < max(MIN_HEIGHT)
+    considered_det = np.flatnonzero(considered)
     if metric == "image":
-        a, b, overlap = _as_boxes(gt["bbox"][considered_gt]), _as_boxes(pred["bbox"]), bev_iou
+        a, b, overlap = _as_boxes(gt["bbox"][considered_gt]), _as_boxes(pred["bbox"][considered_det]), bev_iou
     else:
-        a, b, overlap = gt["box"][considered_gt], pred["box"], (bev_iou if metric == "bev" else iou_3d)
+        a, b, overlap = gt["box"][considered_gt], pred["box"][considered_det], (bev_iou if metric == "bev" else iou_3d)
     i, j, value = same_group_overlaps(a, b, gt["frame"][considered_gt], pred["frame"][considered_det], overlap)
     keep = value > MIN_OVERLAP[name]
     gt_rows, det_rows = considered_gt[i[keep]], considered_det[j[keep]]
