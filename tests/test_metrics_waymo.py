@@ -242,3 +242,62 @@ def test_bad_arrays_raise_input_errors(change, message):
     args.update(change)
     with pytest.raises(InputError, match=message.replace("(", r"\(").replace(")", r"\)")):
         waymo_detection(**args)
+
+
+def _reference(pred, kinds, scores, frames, gt, gt_types, gt_frames, difficulty) -> dict[str, float]:
+    """The official loop written plainly: every frame, shard and cut-off matched on its own (vehicle shards only)."""
+    from rangekit.box_iou import iou_3d
+    from rangekit.metrics.matching import quantised_weight
+    from rangekit.metrics.waymo import SCORE_CUTOFFS, heading_accuracy
+    from rangekit.metrics.waymo_ap import precision_recall
+
+    def bucket(boxes):
+        return np.digitize(np.linalg.norm(boxes[:, :3].astype(np.float32).astype(np.float64), axis=1), [30.0, 50.0])
+
+    shards = {"OBJECT_TYPE_TYPE_VEHICLE": (lambda b: np.ones(len(b), bool))}
+    for k, name in enumerate(("[0, 30)", "[30, 50)", "[50, +inf)")):
+        shards[f"RANGE_TYPE_VEHICLE_{name}"] = (lambda b, k=k: bucket(b) == k)
+    out = {}
+    for shard, member in shards.items():
+        tp = np.zeros((2, len(SCORE_CUTOFFS)))
+        fp, fn, ha = np.zeros_like(tp), np.zeros_like(tp), np.zeros_like(tp)
+        for frame in np.union1d(frames, gt_frames):
+            pi = np.flatnonzero((frames == frame) & (kinds == VEHICLE))
+            pi = pi[member(pred[pi])]
+            gi = np.flatnonzero((gt_frames == frame) & (gt_types == VEHICLE))
+            gi = gi[member(gt[gi])]
+            iou = iou_3d(pred[pi].astype(np.float32).astype(np.float64), gt[gi].astype(np.float32).astype(np.float64)).astype(np.float32)
+            weight = np.where(iou >= np.float32(0.7), quantised_weight(iou), 0)
+            for c, cutoff in enumerate(SCORE_CUTOFFS):
+                alive = np.flatnonzero(scores[pi] >= cutoff)
+                match = max_weight_matching(weight[alive]) if len(gi) else np.full(len(alive), -1)
+                hit = match >= 0
+                matched_gt = gi[match[hit]]
+                for lv in (1, 2):
+                    tp[lv - 1, c] += hit.sum()
+                    fp[lv - 1, c] += (~hit).sum()
+                    ha[lv - 1, c] += heading_accuracy(pred[pi[alive[hit]], 6], gt[matched_gt, 6]).sum()
+                    level = np.maximum(difficulty[gi], 1)
+                    fn[lv - 1, c] += (level <= lv).sum() - (np.maximum(difficulty[matched_gt], 1) <= lv).sum()
+        for lv in (1, 2):
+            p, r = precision_recall(tp[lv - 1], fp[lv - 1], fn[lv - 1])
+            ph, rh = precision_recall(tp[lv - 1], fp[lv - 1], fn[lv - 1], weighted_tp=ha[lv - 1])
+            out[f"{shard}_LEVEL_{lv}"] = (average_precision(p, r), average_precision(ph, rh))
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_banded_matching_equals_matching_every_cut_off(seed):
+    # Crowded scenes: boxes 1 m apart, several predictions per box, so groups of every shape compete.
+    rng = np.random.default_rng(seed)
+    n_gt = 24
+    gt = np.column_stack([np.r_[rng.uniform(26, 34, 12), rng.uniform(45, 55, 12)], rng.uniform(-2, 2, n_gt), np.zeros(n_gt),
+                          np.tile(CAR, (n_gt, 1)), rng.uniform(-0.3, 0.3, n_gt)])
+    pred = gt[rng.integers(0, n_gt, 60)] + rng.normal(0, [0.5, 0.3, 0.05, 0.2, 0.1, 0.1, 0.5], (60, 7))
+    scores = np.round(rng.uniform(0, 1, 60), 2).astype(np.float32)  # repeated scores: bands with several predictions
+    frames, gt_frames = rng.integers(0, 2, 60), rng.integers(0, 2, n_gt)
+    kinds, gt_types, difficulty = np.full(60, VEHICLE), np.full(n_gt, VEHICLE), rng.integers(1, 3, n_gt)
+    result = waymo_detection(pred, kinds, scores, frames, gt, gt_types, gt_frames, difficulty)
+    for key, (ap, aph) in _reference(pred, kinds, scores, frames, gt, gt_types, gt_frames, difficulty).items():
+        assert result[key]["AP"] == pytest.approx(ap, abs=1e-6), key
+        assert result[key]["APH"] == pytest.approx(aph, abs=1e-6), key

@@ -64,19 +64,76 @@ def _shares_an_end(p: np.ndarray, g: np.ndarray) -> np.ndarray:
 
 
 def _competing(shard, p, g, weight, passed) -> list[tuple]:
-    """Events of pairs that compete, solved per shard and connected group."""
-    out: list[tuple] = []
-    for s in np.unique(shard):
-        in_shard = shard == s
-        sp, sg, sw, sn = p[in_shard], g[in_shard], weight[in_shard], passed[in_shard]
-        labels = components(sp, sg)
+    """Events of pairs that compete (one shard family: each prediction and box is in one shard of it).
+
+    A box whose predictions reach no other box is a star: at each cut-off its best surviving
+    prediction matches. A prediction whose boxes are reached by no other prediction matches its
+    best box. Other groups are solved by the assignment, per band of cut-offs.
+    """
+    if not len(p):
+        return []
+    pred_degree = _degree(p)
+    gt_degree = _degree(g)
+    gt_star = _group_max(g, pred_degree) == 1
+    pred_star = ~gt_star & (_group_max(p, gt_degree) == 1)
+    out = [_box_stars(shard[gt_star], p[gt_star], g[gt_star], weight[gt_star], passed[gt_star]),
+           _prediction_stars(shard[pred_star], p[pred_star], g[pred_star], weight[pred_star], passed[pred_star])]
+    rest = ~gt_star & ~pred_star
+    if rest.any():
+        rp, rg, rw, rn, rs = p[rest], g[rest], weight[rest], passed[rest], shard[rest]
+        labels = components(rp, rg)
         order = np.argsort(labels, kind="stable")
         bounds = np.searchsorted(labels[order], np.arange(labels.max() + 2))
         for lo, hi in zip(bounds[:-1], bounds[1:]):
             part = order[lo:hi]
-            rows, cols, start, stop = _match_group(sp[part], sg[part], sw[part], sn[part])
-            out.append((np.full(len(rows), s), rows, cols, start, stop))
+            rows, cols, start, stop = _match_group(rp[part], rg[part], rw[part], rn[part])
+            out.append((np.full(len(rows), rs[part[0]]), rows, cols, start, stop))
     return out
+
+
+def _degree(ids: np.ndarray) -> np.ndarray:
+    """Per pair, how many pairs share its id."""
+    _, inverse, count = np.unique(ids, return_inverse=True, return_counts=True)
+    return count[inverse]
+
+
+def _group_max(ids: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Per pair, the largest value over the pairs sharing its id."""
+    _, inverse = np.unique(ids, return_inverse=True)
+    best = np.zeros(inverse.max() + 1, dtype=values.dtype)
+    np.maximum.at(best, inverse, values)
+    return best[inverse]
+
+
+def _box_stars(shard, p, g, weight, passed) -> tuple:
+    """One box, several predictions: the best prediction surviving each cut-off matches it.
+
+    In the order of cut-offs passed (most first), a prediction takes over from the previous best
+    only with a strictly larger weight, and holds until the next one that does survives.
+    """
+    if not len(p):
+        return shard, p, g, passed, passed
+    order = np.lexsort((p, -weight, -passed, g))
+    p, g, weight, passed, shard = p[order], g[order], weight[order], passed[order], shard[order]
+    new_box = np.r_[True, g[1:] != g[:-1]]
+    _, box_index = np.unique(g, return_inverse=True)
+    key = box_index * (int(weight.max()) + 1) + weight
+    running = np.maximum.accumulate(key)
+    record = new_box | (key > np.r_[-1, running[:-1]])
+    rows = np.flatnonzero(record)
+    following = np.r_[rows[1:], len(p)]
+    same_box = following < len(p)
+    same_box[same_box] = g[following[same_box]] == g[rows[same_box]]
+    start = np.where(same_box, passed[np.minimum(following, len(p) - 1)], 0)
+    return shard[rows], p[rows], g[rows], start, passed[rows]
+
+
+def _prediction_stars(shard, p, g, weight, passed) -> tuple:
+    """One prediction, several boxes it alone reaches: its best box, for as long as it survives."""
+    order = np.lexsort((g, -weight, p))
+    p, g, shard, passed = p[order], g[order], shard[order], passed[order]
+    first = np.r_[True, p[1:] != p[:-1]][: len(p)]
+    return shard[first], p[first], g[first], np.zeros(int(first.sum()), np.int64), passed[first]
 
 
 def _match_group(p, g, weight, passed):
