@@ -288,12 +288,12 @@ def _reference(pred, kinds, scores, frames, gt, gt_types, gt_frames, difficulty)
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_banded_matching_equals_matching_every_cut_off(seed):
-    # Crowded scenes: boxes 1 m apart, several predictions per box, so groups of every shape compete.
+    # Crowded scenes: overlapping boxes, several predictions per box, so groups of every shape compete.
     rng = np.random.default_rng(seed)
     n_gt = 24
-    gt = np.column_stack([np.r_[rng.uniform(26, 34, 12), rng.uniform(45, 55, 12)], rng.uniform(-2, 2, n_gt), np.zeros(n_gt),
+    gt = np.column_stack([np.r_[rng.uniform(28, 32, 12), rng.uniform(48, 52, 12)], rng.uniform(-0.3, 0.3, n_gt), np.zeros(n_gt),
                           np.tile(CAR, (n_gt, 1)), rng.uniform(-0.3, 0.3, n_gt)])
-    pred = gt[rng.integers(0, n_gt, 60)] + rng.normal(0, [0.5, 0.3, 0.05, 0.2, 0.1, 0.1, 0.5], (60, 7))
+    pred = gt[rng.integers(0, n_gt, 60)] + rng.normal(0, [0.3, 0.1, 0.05, 0.1, 0.05, 0.05, 0.3], (60, 7))
     scores = np.round(rng.uniform(0, 1, 60), 2).astype(np.float32)  # repeated scores: bands with several predictions
     frames, gt_frames = rng.integers(0, 2, 60), rng.integers(0, 2, n_gt)
     kinds, gt_types, difficulty = np.full(60, VEHICLE), np.full(n_gt, VEHICLE), rng.integers(1, 3, n_gt)
