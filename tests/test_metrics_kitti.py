@@ -71,6 +71,10 @@ def _with_extra_box(name: str, detected_as: str) -> dict[str, float]:
 def test_van_is_ignored_for_car():
     assert _with_extra_box("Van", "Car")["Car/bev/moderate/R40"] == pytest.approx(1.0)  # neither TP nor FP
     assert _with_extra_box("Truck", "Car")["Car/bev/moderate/R40"] == pytest.approx(80 / 81)  # not a neighbour: FP
+    # An undetected Van is no FN either: 40 cars found, 40 Vans missed still give the 40-box figure.
+    gt = cars(80)
+    result = run(gt[:40], ["Car"] * 40, np.linspace(0.9, 0.5, 40), gt, ["Car"] * 40 + ["Van"] * 40)
+    assert result["Car/bev/moderate/R40"] == pytest.approx(39 / 40)
 
 
 def test_person_sitting_is_ignored_for_pedestrian():
@@ -218,3 +222,110 @@ def test_bad_arrays_raise_clear_errors(change, error, message):
     args.update(change)
     with pytest.raises(error, match=message):
         kitti_detection(**args)
+
+
+def _devkit_reference(pred, names, scores, frames, bbox, gt, gt_names, gt_frames, gt_bbox, occlusion, truncation,
+                      cls: str, metric: str, difficulty: int) -> tuple[float, float]:
+    """evaluate_object.cpp's eval_class written plainly: frame by frame, box by box, threshold by threshold."""
+    from rangekit.box_iou import bev_iou, iou_3d
+
+    min_height, max_occ, max_trunc = (40, 25, 25)[difficulty], (0, 1, 2)[difficulty], (0.15, 0.3, 0.5)[difficulty]
+    min_overlap = {"Car": 0.7, "Pedestrian": 0.5, "Cyclist": 0.5}[cls]
+    neighbour = {"Car": "Van", "Pedestrian": "Person_sitting"}.get(cls)
+    overlap_of = bev_iou if metric == "bev" else iou_3d
+    data = []
+    n_gt = 0
+    for f in np.union1d(frames, gt_frames):
+        g = np.flatnonzero(gt_frames == f)
+        d = np.flatnonzero(frames == f)
+        ignored_gt = []
+        for i in g:
+            valid = 1 if gt_names[i] == cls else (0 if gt_names[i] == neighbour else -1)
+            height = gt_bbox[i, 3] - gt_bbox[i, 1]
+            ignore = occlusion[i] > max_occ or truncation[i] > max_trunc or height <= min_height
+            code = 0 if (valid == 1 and not ignore) else (1 if (valid == 0 or (ignore and valid == 1)) else -1)
+            n_gt += code == 0
+            ignored_gt.append(code)
+        ignored_det = []
+        for j in d:
+            height = int(abs(bbox[j, 1] - bbox[j, 3]))
+            ignored_det.append(1 if height < min_height else (0 if names[j] == cls else -1))
+        overlap = overlap_of(pred[d], gt[g]) if len(d) and len(g) else np.zeros((len(d), len(g)))
+        data.append((g, d, ignored_gt, ignored_det, overlap))
+
+    def statistics(g, d, ignored_gt, ignored_det, overlap, compute_fp, thresh):
+        tp = fp = fn = 0
+        v = []
+        assigned = [False] * len(d)
+        below = [compute_fp and scores[j] < thresh for j in d]
+        for i in range(len(g)):
+            if ignored_gt[i] == -1:
+                continue
+            det_idx, valid_detection, max_overlap, assigned_ignored = -1, -1e7, 0.0, False
+            for j in range(len(d)):
+                if ignored_det[j] == -1 or assigned[j] or below[j]:
+                    continue
+                o = overlap[j, i]
+                if not compute_fp and o > min_overlap and scores[d[j]] > valid_detection:
+                    det_idx, valid_detection = j, scores[d[j]]
+                elif compute_fp and o > min_overlap and (o > max_overlap or assigned_ignored) and ignored_det[j] == 0:
+                    max_overlap, det_idx, valid_detection, assigned_ignored = o, j, 1, False
+                elif compute_fp and o > min_overlap and valid_detection == -1e7 and ignored_det[j] == 1:
+                    det_idx, valid_detection, assigned_ignored = j, 1, True
+            if valid_detection == -1e7 and ignored_gt[i] == 0:
+                fn += 1
+            elif valid_detection != -1e7 and (ignored_gt[i] == 1 or ignored_det[det_idx] == 1):
+                assigned[det_idx] = True
+            elif valid_detection != -1e7:
+                tp += 1
+                v.append(scores[d[det_idx]])
+                assigned[det_idx] = True
+        if compute_fp:
+            fp = sum(1 for j in range(len(d)) if not (assigned[j] or ignored_det[j] in (-1, 1) or below[j]))
+        return tp, fp, fn, v
+
+    v = [s for frame in data for s in statistics(*frame, False, 0)[3]]
+    v = sorted(v, reverse=True)
+    thresholds, current = [], 0.0
+    for i in range(len(v)):
+        left = (i + 1) / n_gt
+        right = (i + 2) / n_gt if i < len(v) - 1 else left
+        if (right - current) < (current - left) and i < len(v) - 1:
+            continue
+        thresholds.append(v[i])
+        current += 1 / 40
+    precision = np.zeros(41)
+    for t, thresh in enumerate(thresholds):
+        tp = fp = 0
+        for frame in data:
+            a, b, _, _ = statistics(*frame, True, thresh)
+            tp, fp = tp + a, fp + b
+        precision[t] = tp / (tp + fp)
+    precision = np.array([precision[i:].max() for i in range(41)])
+    return precision[1:].sum() / 40, precision[::4].sum() / 11
+
+
+@pytest.mark.parametrize("seed, cls, neighbour, other", [(0, "Car", "Van", "Truck"), (1, "Car", "Van", "Truck"),
+                                                         (2, "Pedestrian", "Person_sitting", "Cyclist")])
+def test_matches_a_plain_port_of_the_devkit_loop(seed, cls, neighbour, other):
+    # Crowded frames: overlapping boxes, duplicate detections, neighbour classes, small image boxes, all difficulties.
+    rng = np.random.default_rng(seed)
+    n_gt, n_det = 90, 120
+    gt = np.column_stack([rng.uniform(0, 30, n_gt), rng.uniform(-3, 3, n_gt), np.zeros(n_gt), np.tile(CAR, (n_gt, 1)),
+                          rng.uniform(-0.2, 0.2, n_gt)])
+    gt_names = rng.choice([cls, cls, cls, neighbour, other], n_gt)
+    pred = gt[rng.integers(0, n_gt, n_det)] + rng.normal(0, [0.3, 0.2, 0.1, 0.1, 0.05, 0.05, 0.1], (n_det, 7))
+    names = rng.choice([cls, cls, cls, other], n_det)
+    scores = rng.uniform(0, 1, n_det)
+    frames, gt_frames = rng.integers(0, 3, n_det), rng.integers(0, 3, n_gt)
+    bbox = np.column_stack([np.zeros(n_det), np.zeros(n_det), np.full(n_det, 50.0), rng.uniform(15, 90, n_det)])
+    gt_bbox = np.column_stack([np.zeros(n_gt), np.zeros(n_gt), np.full(n_gt, 50.0), rng.uniform(15, 90, n_gt)])
+    occlusion, truncation = rng.integers(0, 3, n_gt), rng.uniform(0, 0.6, n_gt)
+    result = kitti_detection(pred, names, scores, frames, gt, gt_names, gt_frames, pred_bbox=bbox, gt_bbox=gt_bbox,
+                             gt_occlusion=occlusion, gt_truncation=truncation)
+    for metric in ("bev", "3d"):
+        for d, difficulty in enumerate(("easy", "moderate", "hard")):
+            r40, r11 = _devkit_reference(pred, names, scores, frames, bbox, gt, gt_names, gt_frames, gt_bbox, occlusion,
+                                         truncation, cls, metric, d)
+            assert result[f"{cls}/{metric}/{difficulty}/R40"] == pytest.approx(r40), (metric, difficulty)
+            assert result[f"{cls}/{metric}/{difficulty}/R11"] == pytest.approx(r11), (metric, difficulty)

@@ -63,12 +63,13 @@ def kitti_detection(pred_box, pred_class, pred_score, pred_frame, gt_box, gt_cla
     dontcare = _read_dontcare(dontcare_bbox, dontcare_frame)
     metrics = {"bev": bev_iou, "3d": iou_3d}
     with_image = pred["bbox"] is not None and gt["bbox"] is not None
+    score_rank = np.searchsorted(np.unique(scores), scores) + 1.0  # a positive priority that orders like the score
     out: dict[str, float] = {}
     for name in CLASSES:
         for metric in (*metrics, *(("image",) if with_image else ())):
             pairs = _class_pairs(name, metric, pred, gt)
             for d, difficulty in enumerate(DIFFICULTIES):
-                precision = _precision_curve(name, metric, d, pairs, pred, gt, scores, levels, dontcare)
+                precision = _precision_curve(name, metric, d, pairs, pred, gt, scores, score_rank, levels, dontcare)
                 out[f"{name}/{metric}/{difficulty}/R40"] = float(precision[1:].sum() / 40)
                 out[f"{name}/{metric}/{difficulty}/R11"] = float(precision[::4].sum() / 11)
     return out
@@ -171,16 +172,16 @@ def _detection_codes(name: str, difficulty: int, pred: dict) -> np.ndarray:
     return code
 
 
-def _precision_curve(name, metric, difficulty, pairs, pred, gt, scores, levels, dontcare) -> np.ndarray:
+def _precision_curve(name, metric, difficulty, pairs, pred, gt, scores, score_rank, levels, dontcare) -> np.ndarray:
     """(41,) the devkit's monotone precision at its recall-spaced score thresholds (0 beyond the last one)."""
     det_code = _detection_codes(name, difficulty, pred)
-    gt_code = np.where(pairs["gt_code"] == 1, np.where(levels[:, difficulty], 0, 1), pairs["gt_code"])  # 0 valid, 1 ignored
+    of_class = pairs["gt_code"]  # 1 the class, 0 its neighbour, -1 not evaluated
+    gt_code = np.where(of_class == 1, np.where(levels[:, difficulty], 0, 1), np.where(of_class == 0, 1, -1))  # 0 valid, 1 ignored
     usable = det_code[pairs["det"]] != -1
     gt_rows, det_rows, overlap = pairs["gt"][usable], pairs["det"][usable], pairs["overlap"][usable]
     n_valid = int((gt_code == 0).sum())
     rank = _frame_rank(gt_rows, gt["frame"])
     # Threshold pass: each box takes the candidate with the highest score.
-    score_rank = np.searchsorted(np.unique(scores), scores) + 1.0
     chosen = greedy_assign(gt_rows, det_rows, rank, score_rank[det_rows][None, :], len(scores))[0]
     boxes = np.unique(gt_rows)
     true = (chosen >= 0) & (gt_code[boxes] == 0) & (det_code[np.maximum(chosen, 0)] == 0)
