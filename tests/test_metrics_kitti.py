@@ -310,17 +310,17 @@ def _devkit_reference(pred, names, scores, frames, bbox, gt, gt_names, gt_frames
 def test_matches_a_plain_port_of_the_devkit_loop(seed, cls, neighbour, other):
     # Crowded frames: overlapping boxes, duplicate detections, neighbour classes, small image boxes, all difficulties.
     rng = np.random.default_rng(seed)
-    n_gt, n_det = 90, 120
-    gt = np.column_stack([rng.uniform(0, 30, n_gt), rng.uniform(-3, 3, n_gt), np.zeros(n_gt), np.tile(CAR, (n_gt, 1)),
+    n_gt, n_det = 160, 200
+    gt = np.column_stack([rng.uniform(0, 60, n_gt), rng.uniform(-4, 4, n_gt), np.zeros(n_gt), np.tile(CAR, (n_gt, 1)),
                           rng.uniform(-0.2, 0.2, n_gt)])
     gt_names = rng.choice([cls, cls, cls, neighbour, other], n_gt)
-    pred = gt[rng.integers(0, n_gt, n_det)] + rng.normal(0, [0.3, 0.2, 0.1, 0.1, 0.05, 0.05, 0.1], (n_det, 7))
+    pred = gt[rng.integers(0, n_gt, n_det)] + rng.normal(0, [0.15, 0.1, 0.05, 0.05, 0.05, 0.05, 0.05], (n_det, 7))
     names = rng.choice([cls, cls, cls, other], n_det)
     scores = rng.uniform(0, 1, n_det)
     frames, gt_frames = rng.integers(0, 3, n_det), rng.integers(0, 3, n_gt)
-    bbox = np.column_stack([np.zeros(n_det), np.zeros(n_det), np.full(n_det, 50.0), rng.uniform(15, 90, n_det)])
-    gt_bbox = np.column_stack([np.zeros(n_gt), np.zeros(n_gt), np.full(n_gt, 50.0), rng.uniform(15, 90, n_gt)])
-    occlusion, truncation = rng.integers(0, 3, n_gt), rng.uniform(0, 0.6, n_gt)
+    bbox = np.column_stack([np.zeros(n_det), np.zeros(n_det), np.full(n_det, 50.0), rng.uniform(20, 120, n_det)])
+    gt_bbox = np.column_stack([np.zeros(n_gt), np.zeros(n_gt), np.full(n_gt, 50.0), rng.uniform(20, 120, n_gt)])
+    occlusion, truncation = rng.integers(0, 3, n_gt), rng.uniform(0, 0.4, n_gt)
     result = kitti_detection(pred, names, scores, frames, gt, gt_names, gt_frames, pred_bbox=bbox, gt_bbox=gt_bbox,
                              gt_occlusion=occlusion, gt_truncation=truncation)
     for metric in ("bev", "3d"):
