@@ -87,3 +87,44 @@ def test_bad_prediction_files_name_file_and_frame(tmp_path, damage, message):
     with pytest.raises(InputError, match=message) as info:
         evaluate_shards(shards, pred)
     assert str(pred) in str(info.value)
+
+
+FIXTURE_SPLIT = __import__("pathlib").Path(__file__).resolve().parents[1] / "fixtures" / "kitti" / "training"
+
+
+def _results_from_labels(folder, scored: bool = True) -> None:
+    """The fixture's own labels as devkit result rows (every object detected), scores falling row by row."""
+    folder.mkdir()
+    row = 0
+    for frame_id in ("000000", "000001"):
+        lines = []
+        for line in (FIXTURE_SPLIT / "label_2" / f"{frame_id}.txt").read_text().splitlines():
+            if line.split()[0] == "DontCare":
+                continue
+            lines.append(f"{line} {1 - 0.01 * row:.2f}" if scored else line)
+            row += 1
+        (folder / f"{frame_id}.txt").write_text("\n".join(lines) + "\n")
+
+
+def test_devkit_files_perfect_detections_of_the_fixture(tmp_path):
+    from rangekit.metrics import kitti_detection
+    from rangekit.metrics.kitti_labels import kitti_ground_truth, kitti_results
+
+    _results_from_labels(tmp_path / "results")
+    frames = ["000000", "000001"]
+    result = kitti_detection(**kitti_results(tmp_path / "results", FIXTURE_SPLIT, frames), **kitti_ground_truth(FIXTURE_SPLIT, frames))
+    # By hand from the two label files: 16 cars are valid at moderate (occlusion <= 1, truncation <= 0.3,
+    # height > 25 px); the others are ignored, and so are the detections under 25 px. 16 TPs, no FP:
+    # 16 thresholds with precision 1, so R40 = 15 / 40 and R11 = 4 / 11 (points 0, 4, 8, 12).
+    for metric in ("bev", "3d", "image"):
+        assert result[f"Car/{metric}/moderate/R40"] == pytest.approx(15 / 40)
+        assert result[f"Car/{metric}/moderate/R11"] == pytest.approx(4 / 11)
+
+
+def test_devkit_result_rows_need_a_score(tmp_path):
+    from rangekit.metrics.kitti_labels import kitti_results
+
+    _results_from_labels(tmp_path / "results", scored=False)
+    with pytest.raises(InputError, match="without a score") as info:
+        kitti_results(tmp_path / "results", FIXTURE_SPLIT, ["000000", "000001"])
+    assert "000000.txt" in str(info.value)
