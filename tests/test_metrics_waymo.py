@@ -248,7 +248,8 @@ def _reference(pred, kinds, scores, frames, gt, gt_types, gt_frames, difficulty)
     """The official loop written plainly: every frame, shard and cut-off matched on its own (vehicle shards only)."""
     from rangekit.box_iou import iou_3d
     from rangekit.metrics.matching import quantised_weight
-    from rangekit.metrics.waymo import SCORE_CUTOFFS, heading_accuracy
+    from rangekit.metrics.waymo import heading_accuracy
+    from rangekit.metrics.waymo_config import SCORE_CUTOFFS
     from rangekit.metrics.waymo_ap import precision_recall
 
     def bucket(boxes):

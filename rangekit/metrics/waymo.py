@@ -11,44 +11,12 @@ excluded; counts are summed over frames and turned into AP / APH by
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ..errors import InputError
 from .waymo_ap import average_precision, precision_recall
+from .waymo_config import LEVELS, RANGE_NAMES, SCORE_CUTOFFS, TYPE_NAMES, Side, cutoffs_passed
 from .waymo_match import match_events
-
-TYPE_NAMES: dict[int, str] = {1: "TYPE_VEHICLE", 2: "TYPE_PEDESTRIAN", 3: "TYPE_SIGN", 4: "TYPE_CYCLIST"}
-"""Waymo label types (label.proto); 0 (TYPE_UNKNOWN) is in no breakdown."""
-
-IOU_THRESHOLDS: dict[int, float] = {1: 0.7, 2: 0.5, 3: 0.5, 4: 0.5}
-"""The default 3D detection config's IoU thresholds per type (vehicle 0.7; pedestrian, sign, cyclist 0.5)."""
-
-SCORE_CUTOFFS = np.array([i * 0.01 for i in range(100)] + [1.0], dtype=np.float32)
-"""The default config's score cut-offs: 0.00, 0.01, ..., 0.99 and 1.0 (float32, as the config stores them)."""
-
-RANGE_NAMES: tuple[str, ...] = ("[0, 30)", "[30, 50)", "[50, +inf)")
-RANGE_EDGES = (np.float32(30.0), np.float32(50.0))
-"""Range buckets by the distance of the box centre from the origin, sqrt(x^2 + y^2 + z^2) (m)."""
-
-LEVELS: tuple[int, ...] = (1, 2)
-
-@dataclass
-class Side:
-    """One side (predictions or ground truth) as validated flat arrays."""
-
-    box: np.ndarray  # (K, 7) float32 as the official op reads it
-    kind: np.ndarray  # (K,) Waymo type
-    frame: np.ndarray  # (K,) int64 frame id
-    extra: np.ndarray  # (K,) score (float32) or difficulty level (int)
-
-    @property
-    def range_bucket(self) -> np.ndarray:
-        centre = self.box[:, :3].astype(np.float64)
-        distance = np.sqrt((centre**2).sum(axis=1))
-        return np.digitize(distance, np.asarray(RANGE_EDGES, dtype=np.float64))
-
 
 def waymo_detection(pred_box, pred_type, pred_score, pred_frame, gt_box, gt_type, gt_frame, gt_difficulty) -> dict[str, dict[str, float]]:
     """AP and APH of 3D detections, keyed by the official breakdown names.
@@ -118,11 +86,6 @@ def _first_bad(name: str, bad: np.ndarray, problem: str) -> None:
         raise InputError(f"{int(bad.sum())} rows with a {problem} (first: row {first})", record=name)
 
 
-def cutoffs_passed(scores: np.ndarray) -> np.ndarray:
-    """Number of cut-offs each score passes (score >= cut-off, float32), i.e. the cut-off indices 0 .. n - 1 it is in."""
-    return np.searchsorted(SCORE_CUTOFFS, np.asarray(scores, dtype=np.float32), side="right")
-
-
 def _shard_rows(side: Side) -> dict[int, np.ndarray]:
     """Rows of each breakdown shard: 0..3 object type (type - 1), 4..15 range (4 + 3 (type - 1) + bucket)."""
     out: dict[int, np.ndarray] = {}
@@ -140,7 +103,7 @@ class _Counts:
 
     def __init__(self, n_shards: int):
         k = len(SCORE_CUTOFFS)
-        self.predicted = np.zeros((n_shards, k), dtype=np.int64)  # difference form until metrics()
+        self.predicted = np.zeros((n_shards, k), dtype=np.int64)  # at index n - 1: predictions passing n cut-offs
         self.matched = np.zeros((n_shards, k + 1), dtype=np.int64)
         self.heading = np.zeros((n_shards, k + 1), dtype=np.float64)
         self.matched_at_level = np.zeros((n_shards, 2, k + 1), dtype=np.int64)

@@ -9,29 +9,23 @@ surviving predictions, and only for groups of pairs that compete.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 
 from ..box_iou import iou_3d
 from .matching import components, max_weight_matching, quantised_weight
 from .pairs import same_group_overlaps
-
-if TYPE_CHECKING:
-    from .waymo import Side
+from .waymo_config import IOU_THRESHOLDS, Side, cutoffs_passed
 
 MIN_BOX_DIM = 1e-2
 """The official 3D IoU is 0 when any extent of either box is at most 1 cm."""
 
 
-def match_events(pred: "Side", gt: "Side"):
+def match_events(pred: Side, gt: Side):
     """(shard, pred row, gt row, start, stop): each match holds for cut-off indices start <= i < stop.
 
     Shards: 0..3 object type (type - 1); 4..15 range (4 + 3 (type - 1) + bucket),
     where a pair counts only if prediction and box fall in the same bucket.
     """
-    from .waymo import IOU_THRESHOLDS, cutoffs_passed
-
     p, g, iou = same_group_overlaps(pred.box, gt.box, pred.frame * 8 + pred.kind, gt.frame * 8 + gt.kind, iou_3d)
     iou = iou.astype(np.float32)
     tiny = (pred.box[p, 3:6] <= MIN_BOX_DIM).any(axis=1) | (gt.box[g, 3:6] <= MIN_BOX_DIM).any(axis=1)
