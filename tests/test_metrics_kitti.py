@@ -51,6 +51,35 @@ def test_r40_and_r11_of_perfect_detections(n, r40, r11):
         assert result[f"Car/{metric}/moderate/R11"] == pytest.approx(r11)
 
 
+@pytest.mark.parametrize("n", [1, 16, 40, 80])
+def test_curve_sampling_gives_perfect_detections_ap_one_at_any_box_count(n):
+    gt = cars(n)
+    result = run(gt, ["Car"] * n, np.linspace(0.99, 0.5, n), gt, ["Car"] * n, recall_sampling="curve")
+    assert result["Car/bev/moderate/R40"] == 1.0
+    assert result["Car/3d/moderate/R11"] == 1.0
+
+
+def test_curve_sampling_reads_the_true_curve_at_each_recall_step():
+    # 20 boxes; the 10 highest-scored detections are TPs, then 10 FPs, then the other 10 TPs.
+    # Recall 0.5 is reached at precision 1, recall 1 at 20 / 30: R40 = (20 * 1 + 20 * 2 / 3) / 40.
+    gt = cars(20)
+    far = gt.copy()
+    far[:, 0] += 500.0
+    pred = np.concatenate([gt[:10], far[:10], gt[10:]])
+    scores = np.linspace(0.99, 0.01, 30)
+    result = run(pred, ["Car"] * 30, scores, gt, ["Car"] * 20, recall_sampling="curve")
+    assert result["Car/bev/moderate/R40"] == pytest.approx((20 + 20 * 2 / 3) / 40)
+    assert result["Car/bev/moderate/R11"] == pytest.approx((6 + 5 * 2 / 3) / 11)
+    devkit = run(pred, ["Car"] * 30, scores, gt, ["Car"] * 20)
+    assert devkit["Car/bev/moderate/R40"] < result["Car/bev/moderate/R40"]
+
+
+def test_unknown_recall_sampling_is_a_config_error():
+    gt = cars(2)
+    with pytest.raises(ConfigError, match="recall_sampling"):
+        run(gt, ["Car"] * 2, [0.9, 0.8], gt, ["Car"] * 2, recall_sampling="exact")
+
+
 def test_one_false_positive_above_all_true_positives():
     # 80 TPs below one FP: at the k-th threshold precision is (k + 1) / (k + 2), rising, so the
     # monotone envelope is the last point's 80 / 81 everywhere.

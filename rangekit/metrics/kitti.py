@@ -12,6 +12,13 @@ score thresholds are picked at 41 evenly spaced recall steps; precision is
 made monotone (best precision at any higher recall) and averaged over recall
 steps 1..40 (``R40``) or steps 0, 4, ..., 40 (``R11``, the 11-point AP of
 older tables). Values are fractions in [0, 1] (the devkit prints 100x).
+
+The devkit picks one threshold per true positive and steps its recall
+counter by 1/40 each time, whatever the true recall: with fewer than 40
+valid boxes its curve stops early, so perfect detections of 16 boxes score
+R40 = 15/40. ``recall_sampling="curve"`` samples the true precision-recall
+curve instead (best precision at recall >= k/40, the R40 definition); the
+two agree when a class has many boxes.
 """
 from __future__ import annotations
 
@@ -32,11 +39,12 @@ MIN_HEIGHT = (40, 25, 25)
 MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.3, 0.5)
 N_SAMPLE_PTS = 41
+RECALL_SAMPLINGS = ("devkit", "curve")
 
 
 def kitti_detection(pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame, *,
                     pred_bbox=None, gt_bbox=None, gt_occlusion=None, gt_truncation=None, gt_difficulty=None,
-                    dontcare_bbox=None, dontcare_frame=None) -> dict[str, float]:
+                    dontcare_bbox=None, dontcare_frame=None, recall_sampling: str = "devkit") -> dict[str, float]:
     """AP keyed ``"Car/bev/moderate/R40"``: class / ``bev`` | ``3d`` | ``image`` / difficulty / ``R40`` | ``R11``.
 
     Flat arrays over all frames. ``*_box`` (K, 7) x, y, z, length, width,
@@ -53,7 +61,11 @@ def kitti_detection(pred_box, pred_class, pred_score, pred_frame, gt_box, gt_cla
     and with ``gt_bbox`` it adds the ``image`` (2D box) metric, where
     ``dontcare_bbox`` (D, 4) regions with ``dontcare_frame`` (D,) swallow
     unmatched detections. A class with no ground truth has AP 0.
+    ``recall_sampling``: ``"devkit"`` (the official thresholds) or ``"curve"``
+    (the true curve at recall k/40; see the module docstring).
     """
+    if recall_sampling not in RECALL_SAMPLINGS:
+        raise ConfigError(f"recall_sampling must be one of {', '.join(RECALL_SAMPLINGS)}, got {recall_sampling!r}")
     pred = _read_side("pred", pred_box, pred_class, pred_frame, pred_bbox)
     gt = _read_side("gt", gt_box, gt_class, gt_frame, gt_bbox)
     scores = np.asarray(pred_score, dtype=np.float64).reshape(-1)
@@ -69,7 +81,8 @@ def kitti_detection(pred_box, pred_class, pred_score, pred_frame, gt_box, gt_cla
         for metric in (*metrics, *(("image",) if with_image else ())):
             pairs = _class_pairs(name, metric, pred, gt)
             for d, difficulty in enumerate(DIFFICULTIES):
-                precision = _precision_curve(name, metric, d, pairs, pred, gt, scores, score_rank, levels, dontcare)
+                precision = _precision_curve(name, metric, d, pairs, pred, gt, scores, score_rank, levels, dontcare,
+                                             recall_sampling)
                 out[f"{name}/{metric}/{difficulty}/R40"] = float(precision[1:].sum() / 40)
                 out[f"{name}/{metric}/{difficulty}/R11"] = float(precision[::4].sum() / 11)
     return out
@@ -172,8 +185,13 @@ def _detection_codes(name: str, difficulty: int, pred: dict) -> np.ndarray:
     return code
 
 
-def _precision_curve(name, metric, difficulty, pairs, pred, gt, scores, score_rank, levels, dontcare) -> np.ndarray:
-    """(41,) the devkit's monotone precision at its recall-spaced score thresholds (0 beyond the last one)."""
+def _precision_curve(name, metric, difficulty, pairs, pred, gt, scores, score_rank, levels, dontcare,
+                     recall_sampling: str) -> np.ndarray:
+    """(41,) monotone precision at recall steps 0, 1/40, ..., 1 (0 beyond the last reached).
+
+    ``"devkit"``: at the devkit's recall-spaced score thresholds;
+    ``"curve"``: at every true-positive score, then read at recall k/40.
+    """
     det_code = _detection_codes(name, difficulty, pred)
     of_class = pairs["gt_code"]  # 1 the class, 0 its neighbour, -1 not evaluated
     gt_code = np.where(of_class == 1, np.where(levels[:, difficulty], 0, 1), np.where(of_class == 0, 1, -1))  # 0 valid, 1 ignored
@@ -185,7 +203,10 @@ def _precision_curve(name, metric, difficulty, pairs, pred, gt, scores, score_ra
     chosen = greedy_assign(gt_rows, det_rows, rank, score_rank[det_rows][None, :], len(scores))[0]
     boxes = np.unique(gt_rows)
     true = (chosen >= 0) & (gt_code[boxes] == 0) & (det_code[np.maximum(chosen, 0)] == 0)
-    thresholds = _thresholds(scores[chosen[true]], n_valid)
+    if recall_sampling == "devkit":
+        thresholds = _thresholds(scores[chosen[true]], n_valid)
+    else:
+        thresholds = np.unique(scores[chosen[true]])[::-1]
     precision = np.zeros(N_SAMPLE_PTS)
     if not len(thresholds):
         return precision
@@ -203,8 +224,12 @@ def _precision_curve(name, metric, difficulty, pairs, pred, gt, scores, score_ra
     if metric == "image" and dontcare is not None:
         counted &= ~_in_dontcare(name, pred, dontcare)[None, :]
     fp = counted.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision[: len(thresholds)] = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 0.0)[:N_SAMPLE_PTS]
+    at_threshold = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 0.0)
+    if recall_sampling == "curve":
+        best_beyond = np.maximum.accumulate(at_threshold[::-1])[::-1]  # best precision at this recall or higher
+        reached = np.searchsorted(tp / max(n_valid, 1), np.arange(N_SAMPLE_PTS) / (N_SAMPLE_PTS - 1) - 1e-12)
+        return np.where(reached < len(tp), best_beyond[np.minimum(reached, len(tp) - 1)], 0.0)
+    precision[: len(thresholds)] = at_threshold[:N_SAMPLE_PTS]
     return np.maximum.accumulate(precision[::-1])[::-1]
 
 
