@@ -157,6 +157,7 @@ def assemble(
     point_fields: tuple[str, ...] | None = None,
     invalid: str = "drop",
     vertical_margin: float = 0.5,
+    rows: np.ndarray | None = None,
 ) -> RangeImage:
     """Project a point cloud into an L x A range image with collision layers.
 
@@ -170,8 +171,10 @@ def assemble(
     ``invalid``: ``"drop"`` counts non-finite, zero-range and out-of-view
     points in ``stats``; ``"raise"`` raises an ``InputError``. A point of the
     top (bottom) row more than ``vertical_margin`` beam spacings above (below)
-    its beam is outside the vertical field of view. An empty cloud gives an
-    empty image.
+    its beam is outside the vertical field of view. ``rows`` (N,) gives each
+    point's laser row when the input says it (a ring column mapped to
+    rangekit's row order); None: the sensor model assigns them. An empty
+    cloud gives an empty image.
     """
     points, fields = _point_columns(points, point_fields)
     full_width = _check_options(intrinsics, width, layers, invalid, vertical_margin)
@@ -179,7 +182,11 @@ def assemble(
     height, n = intrinsics.num_lasers, len(points)
 
     status, ids, xyzr = _valid_points(points, fields, invalid)
-    row, col = intrinsics.assign(_assign_input(points, fields, ids, xyzr), full_width)
+    if rows is None:
+        row, col = intrinsics.assign(_assign_input(points, fields, ids, xyzr), full_width)
+    else:
+        row = _given_rows(rows, n, intrinsics.num_lasers)[ids]
+        col = intrinsics.columns(_assign_input(points, fields, ids, xyzr), row, full_width)
     row, j = row.astype(np.int64), col.astype(np.int64)
     if offset:
         j = (j - offset) % full_width
@@ -233,6 +240,19 @@ def assemble(
         point_layer=point_layer,
         point_status=status,
     )
+
+
+def _given_rows(rows, n: int, num_lasers: int) -> np.ndarray:
+    """``rows`` as (n,) int64 laser rows, each in 0 .. num_lasers - 1; an ``InputError`` naming the first bad one."""
+    rows = np.asarray(rows)
+    if rows.shape != (n,) or not np.issubdtype(rows.dtype, np.integer):
+        raise InputError(f"rows must be ({n},) whole laser rows, one per point; got {rows.dtype} of shape {rows.shape}")
+    outside = (rows < 0) | (rows >= num_lasers)
+    if outside.any():
+        first = int(np.argmax(outside))
+        raise InputError(f"{int(outside.sum())} of {n} points have a row outside 0..{num_lasers - 1} (first: point "
+                         f"{first}, row {int(rows[first])})", record=first)
+    return rows.astype(np.int64)
 
 
 def _check_options(intrinsics, width, layers, invalid: str, vertical_margin: float) -> int:

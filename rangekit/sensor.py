@@ -118,6 +118,15 @@ class LaserIntrinsics:
         row = self._table().rows(inv_d, q, z, self)
         return row, self._columns(x, y, inv_d, row, width)
 
+    def columns(self, points: np.ndarray, row: np.ndarray, width: int = 2048) -> np.ndarray:
+        """Azimuth column (int32) of each point of (N, >=3) ``points`` fired by laser ``row`` (N,): the column
+        half of :meth:`assign`, for points whose laser is known (an input's ring column)."""
+        width = int(width)
+        if width < 1:
+            raise ConfigError(f"columns: width must be a positive number of columns, got {width}")
+        x, y, _, inv_d, _ = _coordinates(points, "columns")
+        return self._columns(x, y, inv_d, np.asarray(row, dtype=np.int32), width)
+
     def rows(self, points: np.ndarray) -> np.ndarray:
         """Laser row (int32) of each point of (N, >=3) ``points``: the row half of :meth:`assign`."""
         _, _, z, inv_d, q = _coordinates(points, "rows")

@@ -37,6 +37,22 @@ DROP_NONFINITE = typer.Option(False, "--drop-nonfinite",
                               help="Drop a scan's non-finite points and points beyond 1000 m (counted) instead of "
                               "refusing the frame.")
 COMPRESSION = typer.Option("zstd", help="Chunk compression of the shards: zstd, lz4 or none (faster, larger).")
+COLUMNS = typer.Option("", help="points: the columns of raw .bin (and 2-D .npy) files, comma-separated: x, y, z, "
+                       "intensity, ring (aliases such as reflectance, channel), _NAME to skip one (default: KITTI's "
+                       "x,y,z,intensity). Named files (structured .npy, .pcd, .ply) use their own fields.")
+POINT_DTYPE = typer.Option("", help="points: every column's type in raw .bin files, float32 (default) or float64.")
+LABELS = typer.Option(None, help="points: a folder of per-frame labels, FRAME_ID.json (boxes in the sensor frame, "
+                      "docs/points.md) or FRAME_ID.txt (KITTI label_2 rows, with --calib).")
+CALIB = typer.Option(None, help="points: the KITTI calibration of .txt labels: one file for every frame, or a folder "
+                     "of FRAME_ID.txt.")
+
+
+def input_options(columns: str = "", point_dtype: str = "", labels: Path | None = None,
+                  calib: Path | None = None) -> dict | None:
+    """The dataset input options given on the command line (None: none); the adapter checks them."""
+    given = {"columns": columns or None, "point_dtype": point_dtype or None,
+             "labels": str(labels) if labels else None, "calib": str(calib) if calib else None}
+    return {k: v for k, v in given.items() if v is not None} or None
 
 
 def expected_lasers(num_lasers: int, sensor: str) -> int | None:
@@ -147,8 +163,9 @@ def _summary(result: ConvertResult) -> None:
 
 
 INPUTS = typer.Argument(..., metavar="PATH",
-                        help="The inputs: a KITTI object root (holding training/velodyne) or split folder, or Waymo "
-                        ".tfrecord segments. The dataset is detected from the first PATH, or named first: kitti, waymo.")
+                        help="The inputs: a KITTI object root (holding training/velodyne) or split folder, Waymo "
+                        ".tfrecord segments, or point-cloud files or folders (points). The dataset is detected from "
+                        "the first PATH, or named first: kitti, waymo, points.")
 
 
 @reports_errors
@@ -178,11 +195,16 @@ def convert_command(
     accept_low_quality: bool = ACCEPT_LOW_QUALITY,
     compression: str = COMPRESSION,
     drop_nonfinite: bool = DROP_NONFINITE,
+    columns: str = COLUMNS,
+    point_dtype: str = POINT_DTYPE,
+    labels: Path = LABELS,
+    calib: Path = CALIB,
 ) -> None:
-    """Convert a dataset into shards: read (KITTI: estimate or load the laser intrinsics), assemble, write shards.
+    """Convert a dataset into shards: read (raw scans: estimate or load the laser intrinsics), assemble, write shards.
 
-    `rangekit convert PATH` detects the dataset; `rangekit convert kitti ROOT`
-    and `rangekit convert waymo SEGMENT...` name it.
+    `rangekit convert PATH` detects the dataset; `rangekit convert kitti ROOT`,
+    `rangekit convert waymo SEGMENT...` and `rangekit convert points DIR|FILE...`
+    name it.
     """
     adapter, paths = dataset_inputs(inputs)
     config = ConvertConfig(adapter.name, [str(p) for p in paths], split=split or adapter.default_split(paths),
@@ -191,5 +213,6 @@ def convert_command(
                            layers=layers or None, skip_bad=skip_bad, limit=limit,
                            num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),
                            accept_low_quality=accept_low_quality, compression=compression,
-                           drop_nonfinite=drop_nonfinite)
+                           drop_nonfinite=drop_nonfinite,
+                           input_options=input_options(columns, point_dtype, labels, calib))
     _run(config, out, RunOptions(engine=engine, workers=workers, address=address, overwrite=overwrite))

@@ -47,7 +47,10 @@ class ConvertConfig:
     ``compression``: each shard chunk's compression (``zstd``, ``lz4`` or
     ``none``); ``drop_nonfinite``: drop a KITTI scan's non-finite points and
     points beyond ``rangekit.point_checks.MAX_RANGE_M`` (counted) instead of
-    refusing the frame. Input paths are stored absolute and resolved, so two
+    refusing the frame; ``input_options``: the dataset's own input options
+    (points: ``columns``, ``point_dtype``, ``labels``, ``calib``; checked and
+    completed by its adapter; None for datasets that take none, and then left
+    out of the stored config). Input paths are stored absolute and resolved, so two
     spellings of one folder are one config.
     """
 
@@ -69,6 +72,7 @@ class ConvertConfig:
     accept_low_quality: bool = False
     compression: str = "zstd"
     drop_nonfinite: bool = False
+    input_options: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         self.inputs = [str(Path(p).expanduser().resolve()) for p in self.inputs]
@@ -92,6 +96,7 @@ class ConvertConfig:
             raise ConfigError(f"intrinsics_frames must be positive, got {self.intrinsics_frames}")
         if not self.inputs:
             raise ConfigError("no inputs given")
+        self.input_options = adapter.input_options(self.input_options)
         adapter.check_options(self)
 
     def target_class_map(self) -> ClassMap:
@@ -113,7 +118,10 @@ class ConvertConfig:
         return QualityGates(**{**gates, "num_lasers": self.num_lasers})
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        data = asdict(self)
+        if data["input_options"] is None:  # a dataset without input options stores the config it always did
+            del data["input_options"]
+        return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ConvertConfig":

@@ -9,10 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError, InputError
-from . import kitti, waymo
+from . import kitti, points, waymo
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
-ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER)}
+ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER, points.ADAPTER)}
 
 
 def names() -> list[str]:
@@ -55,5 +55,6 @@ __all__ = [
     "get",
     "kitti",
     "names",
+    "points",
     "waymo",
 ]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -43,6 +43,13 @@ class SampleOptions:
     layers: int | None = None
 
 
+def no_input_options(given: Mapping[str, Any] | None) -> None:
+    """The input options of a dataset that takes none: a ``ConfigError`` naming any given."""
+    if given:
+        raise ConfigError(f"this dataset takes no input options, got {', '.join(sorted(given))}")
+    return None
+
+
 @dataclass(frozen=True)
 class DatasetAdapter:
     """One dataset's plug into rangekit (see the module docstring).
@@ -57,6 +64,11 @@ class DatasetAdapter:
     the split a conversion names when none is given; ``difficulty_names``
     the words for its difficulty levels; ``view(path, index, request)`` one
     frame of an input as the viewer shows it (:class:`ViewFrame`).
+    ``input_options(given)`` checks and completes the dataset's own input
+    options (a point-cloud layout, a bag topic: the conversion config's
+    ``input_options``; the default takes none); ``open_scans(inputs,
+    options, drop_nonfinite)``, for point-cloud datasets, opens the inputs
+    as :class:`~rangekit.datasets.points.PointFrames` with those options.
     """
 
     name: str
@@ -72,6 +84,8 @@ class DatasetAdapter:
     view: Callable[[Path, int, "ViewRequest"], "ViewFrame"]
     has_scans: bool = True
     default_width: int | str = 2048
+    open_scans: Callable[[Sequence[Path], Mapping[str, Any] | None, bool], Any] | None = None
+    input_options: Callable[[Mapping[str, Any] | None], dict[str, Any] | None] = no_input_options
 
     def sample_options(self, class_map: ClassMap | None = None, split: str = "", width: int | str | None = None,
                        fov: str | None = None, layers: int | None = None) -> SampleOptions:
@@ -85,7 +99,8 @@ class ViewRequest:
     """How the viewer wants a raw frame: as ``rangekit convert`` would make it (see :class:`SampleOptions`).
 
     None: the dataset's default. ``intrinsics``: a LaserIntrinsics JSON file
-    for raw scans (None: estimate from the frame itself).
+    for raw scans (None: estimate from the frame itself); ``input_options``:
+    the dataset's input options (see ``DatasetAdapter.input_options``).
     """
 
     width: int | str | None = None
@@ -93,6 +108,7 @@ class ViewRequest:
     layers: int | None = None
     split: str | None = None
     intrinsics: Path | None = None
+    input_options: Mapping[str, Any] | None = None
 
 
 @dataclass
@@ -162,6 +178,17 @@ def estimate_from_scans(read: Callable[[int], np.ndarray], count: int, frames: i
     and how many scans the estimate used.
     An ``InputError`` naming ``where`` when no scan could be read.
     """
+    clouds, tried = read_first_scans(read, count, frames, skip_bad, where)
+    return hough_estimate(clouds, num_lasers, config), tried, len(clouds)
+
+
+def read_first_scans(read: Callable[[int], Any], count: int, frames: int, skip_bad: bool = False,
+                     where: str | Path = "") -> tuple[list[Any], list[int]]:
+    """``read(i)`` of the first ``frames`` readable of ``count`` scans, and the indices of every scan tried.
+
+    A scan that raises ``InputError`` fails, or with ``skip_bad`` is passed
+    over; an ``InputError`` naming ``where`` when none could be read.
+    """
     clouds, tried = [], []
     for index in range(count):
         if len(clouds) == frames:
@@ -174,4 +201,4 @@ def estimate_from_scans(read: Callable[[int], np.ndarray], count: int, frames: i
                 raise
     if not clouds:
         raise InputError("no readable frame to estimate the laser intrinsics from", where or None)
-    return hough_estimate(clouds, num_lasers, config), tried, len(clouds)
+    return clouds, tried
