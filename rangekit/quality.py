@@ -286,8 +286,8 @@ def max_row_points(image) -> int:
 
 
 def measured_shot_grid(intrinsics) -> int | None:
-    """The intrinsics' shots per revolution when measured (None for the estimator's placeholder grid)."""
+    """The intrinsics' shots per revolution when measured (None for an estimate's placeholder grid)."""
     diagnostics = intrinsics.diagnostics or {}
-    if diagnostics.get("method") == "hough" and "azimuth_steps_score" not in diagnostics:
+    if diagnostics.get("method") in ("hough", "ring") and "azimuth_steps_score" not in diagnostics:
         return None
     return int(intrinsics.azimuth_steps)

@@ -7,9 +7,10 @@ fit is a robust least-squares line z = h + d tan(theta) (sensor frame:
 d = hypot(x, y) and z in metres, theta in radians): three passes, each
 keeping the points within four robust sigmas (at least ``min_gate`` metres)
 of the last pass's line. A ring seen over too short a span of distance
-(a laser that sees only a road ring) has its height taken from the median
-of its block's well-conditioned neighbours and its slope refitted with that
-height fixed; :mod:`rangekit.calibration.height_prior` then steadies the
+(a laser that sees only a road ring), whose own slope would be less certain
+than one through its block's typical height, takes the median height of its
+block's well-conditioned neighbours and refits its slope with that height
+fixed; :mod:`rangekit.calibration.height_prior` then steadies the
 remaining ill-conditioned ones as in the Hough estimator. Rows are the
 rings sorted by fitted inclination, highest first, whatever the numbering
 (Velodyne's ``ring`` counts bottom-up, Ouster's ``channel`` top-down,
@@ -44,7 +45,7 @@ class RingFitConfig:
 
     min_distance: float = 1.0
     min_gate: float = 0.005
-    min_span: float = 0.5
+    min_span: float = 0.05
     min_ring_points: int = 8
     estimate_azimuth: bool = True
     height_prior: bool = True
@@ -162,32 +163,42 @@ def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def _robust_lines(d, z, row, n_l: int, cfg: RingFitConfig):
     """Per ring (height, slope) by three passes of least squares on the points within the ring's gate.
 
-    Returns height, slope, the inlier mask and whether each ring's own height was fitted (its distances
-    spread by at least ``min_span``); the others keep the median height of the conditioned rings nearest
-    in slope (their block) and refit only their slope.
+    Returns height, slope, the inlier mask and whether each ring's own height was fitted. A ring whose
+    distances spread by less than ``min_span`` (standard deviation), or whose free slope would be less
+    certain than one from its block's height, takes the median height of the four fitted rings nearest
+    in slope (its emitter block) and refits only its slope.
     """
     inlier = np.ones(len(d), dtype=bool)
-    height = np.zeros(n_l)
-    slope = np.zeros(n_l)
     for _ in range(3):
-        n = np.bincount(row, weights=inlier, minlength=n_l)
-        mean_d = np.bincount(row, weights=d * inlier, minlength=n_l) / np.maximum(n, 1)
-        mean_z = np.bincount(row, weights=z * inlier, minlength=n_l) / np.maximum(n, 1)
+        n = np.maximum(np.bincount(row, weights=inlier, minlength=n_l), 1)
+        mean_d = np.bincount(row, weights=d * inlier, minlength=n_l) / n
+        mean_z = np.bincount(row, weights=z * inlier, minlength=n_l) / n
         dd, dz = d - mean_d[row], z - mean_z[row]
-        var_d = np.bincount(row, weights=dd * dd * inlier, minlength=n_l) / np.maximum(n, 1)
-        cov = np.bincount(row, weights=dd * dz * inlier, minlength=n_l) / np.maximum(n, 1)
-        conditioned = var_d >= cfg.min_span**2
-        slope = np.where(conditioned, cov / np.where(conditioned, var_d, 1.0), 0.0)
+        var_d = np.bincount(row, weights=dd * dd * inlier, minlength=n_l) / n
+        cov = np.bincount(row, weights=dd * dz * inlier, minlength=n_l) / n
+        spread = var_d >= cfg.min_span**2
+        slope = np.where(spread, cov / np.where(spread, var_d, 1.0), 0.0)
         height = mean_z - slope * mean_d
-        if conditioned.any() and not conditioned.all():
-            good = np.flatnonzero(conditioned)
-            ratio = np.bincount(row, weights=(z / d) * inlier, minlength=n_l) / np.maximum(n, 1)
-            for ring in np.flatnonzero(~conditioned):
+        conditioned = spread.copy()
+        if spread.any() and not spread.all():
+            e = z - height[row] - d * slope[row]
+            rms = np.sqrt(np.bincount(row, weights=e * e * inlier, minlength=n_l) / n)
+            free_sigma = np.where(spread, rms / np.sqrt(n * np.maximum(var_d, 1e-12)), np.inf)
+            good = np.flatnonzero(spread)
+            ratio = mean_z / np.maximum(mean_d, 1e-9)
+            for ring in range(n_l):
                 near = good[np.argsort(np.abs(slope[good] - ratio[ring]), kind="stable")[:4]]
-                height[ring] = float(np.median(height[near]))
-                slope[ring] = (mean_z[ring] - height[ring]) / max(mean_d[ring], 1e-9)
-        elif not conditioned.any():
-            slope = (mean_z - height) / np.maximum(mean_d, 1e-9)
+                near = near[near != ring] if ring in near and len(near) > 1 else near
+                block_height = float(np.median(height[near]))
+                block_spread = max(float(np.std(height[near])), 0.001)
+                block_sigma = math.sqrt(block_spread**2 + rms[ring] ** 2 / n[ring]) / max(mean_d[ring], 1e-9)
+                if block_sigma < free_sigma[ring]:
+                    conditioned[ring] = False
+                    height[ring] = block_height
+                    slope[ring] = (mean_z[ring] - block_height) / max(mean_d[ring], 1e-9)
+        elif not spread.any():
+            slope = mean_z / np.maximum(mean_d, 1e-9)
+            height = np.zeros(n_l)
         e = np.abs(z - height[row] - d * slope[row])
         sigma = 1.4826 * _group_median(e, row, n_l, inlier)
         inlier = e <= np.maximum(4.0 * sigma, cfg.min_gate)[row]
@@ -195,13 +206,17 @@ def _robust_lines(d, z, row, n_l: int, cfg: RingFitConfig):
 
 
 def _group_median(values: np.ndarray, group: np.ndarray, n_groups: int, use: np.ndarray) -> np.ndarray:
-    """Median of ``values[use]`` within each group (0 for an empty group)."""
+    """Median of the non-negative ``values[use]`` within each group (0 for an empty group)."""
     sel = np.flatnonzero(use)
-    order = sel[np.lexsort((values[sel], group[sel]))]
+    if len(sel) == 0:
+        return np.zeros(n_groups)
+    ceiling = 1e4  # one sort on (group, value): values are metres, far below the ceiling
+    order = sel[np.argsort(group[sel] * (2 * ceiling) + np.minimum(values[sel], ceiling), kind="stable")]
     starts = np.searchsorted(group[order], np.arange(n_groups + 1))
     count = np.diff(starts)
-    lower = values[order[np.minimum(starts[:-1] + (count - 1) // 2, len(order) - 1)]] if len(order) else np.zeros(n_groups)
-    upper = values[order[np.minimum(starts[:-1] + count // 2, len(order) - 1)]] if len(order) else np.zeros(n_groups)
+    last = len(order) - 1
+    lower = values[order[np.minimum(starts[:-1] + (count - 1) // 2, last)]]
+    upper = values[order[np.minimum(starts[:-1] + count // 2, last)]]
     return np.where(count > 0, 0.5 * (lower + upper), 0.0)
 
 

@@ -11,21 +11,20 @@ from rich import box
 from rich.table import Table
 
 from rangekit import datasets
-from rangekit.calibration.hough import HoughConfig
 from rangekit.calibration.plot import write_accumulator_png
-from rangekit.datasets import estimate_from_scans
 from rangekit.errors import ConfigError
 from rangekit.quality import QualityError, QualityGates, check_estimate
 
 from .common import console, dataset_inputs, plain, reports_errors
-from .convert import DROP_NONFINITE, GATE, SENSOR, expected_lasers, report_sensor
+from .convert import COLUMNS, DROP_NONFINITE, GATE, POINT_DTYPE, SENSOR, expected_lasers, input_options, report_sensor
 
 
 
 @reports_errors
 def calibrate_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A dataset of raw scans: a KITTI object root "
-                                       "(holding training/velodyne) or split folder. Detected, or named first (kitti)."),
+                                       "(holding training/velodyne) or split folder, or point-cloud files or folders. "
+                                       "Detected, or named first (kitti, points)."),
     out: Path = typer.Option(..., "--out", "-o", help="Where to write the intrinsics JSON."),
     frames: int = typer.Option(3, help="Frames that vote together (the first N of the split)."),
     split: str = typer.Option("training", help="Split folder under PATH."),
@@ -36,12 +35,16 @@ def calibrate_command(
                                             help="Write the JSON even when the estimate fails a quality gate."),
     png: Path = typer.Option(None, help="Accumulator picture (default: next to --out, .hough.png)."),
     drop_nonfinite: bool = DROP_NONFINITE,
+    columns: str = COLUMNS,
+    point_dtype: str = POINT_DTYPE,
 ) -> None:
     """Estimate a scanner's laser intrinsics; print a per-laser table, write JSON and the accumulator PNG.
 
-    The estimate must pass the quality gates (docs/quality.md); otherwise the
-    table and picture are still shown and written, the JSON only with
-    --accept-low-quality.
+    Scans with a ring column (points --columns ...,ring, or a ring field) take
+    their rows from it and fit only the lines and shot grid (no accumulator
+    picture). The estimate must pass the quality gates (docs/quality.md);
+    otherwise the table and picture are still shown and written, the JSON
+    only with --accept-low-quality.
     """
     if frames < 1:
         raise ConfigError(f"--frames must be at least 1, got {frames}")
@@ -51,28 +54,30 @@ def calibrate_command(
                           "calibrate takes: " + ", ".join(a.description for a in datasets.ADAPTERS.values() if a.has_scans))
     expected = expected_lasers(num_lasers, sensor)
     gates = QualityGates(num_lasers=expected).with_overrides(gate or [])
-    ds = adapter.reader(paths[0], split, drop_nonfinite)
-    n = min(frames, len(ds))
     started = time.perf_counter()
-    result = estimate_from_scans(ds.scan, n, n, expected, where=ds.root, config=HoughConfig())[0]
+    intr, accumulator, root, n = datasets.estimate_laser_model(
+        adapter, paths, split, frames, expected, drop_nonfinite, input_options(columns, point_dtype))
     elapsed = time.perf_counter() - started
-    intr = result.intrinsics
     failures = check_estimate(intr, gates)
     png = png or out.with_suffix(".hough.png")
-    png.parent.mkdir(parents=True, exist_ok=True)
-    title = f"{ds.root.name}: {n} frame(s), {intr.num_lasers} lasers, {intr.diagnostics['num_points']} points"
-    write_accumulator_png(png, result.accumulator, intr, title)
+    title = f"{root.name}: {n} frame(s), {intr.num_lasers} lasers, {intr.diagnostics['num_points']} points"
+    if accumulator is not None:
+        png.parent.mkdir(parents=True, exist_ok=True)
+        write_accumulator_png(png, accumulator, intr, title)
+    else:
+        title += ", rows from the ring column"
     console.print(_table(intr, title))
     report_sensor({"intrinsics": intr.to_dict(), "origin": f"estimated from {n} frame(s)"},
                   [f.to_dict() for f in failures] if accept_low_quality else [])
     if failures and not accept_low_quality:
-        raise QualityError(f"the laser intrinsics estimated from {n} frame(s) (accumulator picture: {png})",
-                           failures, ds.root)
+        picture = f" (accumulator picture: {png})" if accumulator is not None else ""
+        raise QualityError(f"the laser intrinsics estimated from {n} frame(s){picture}", failures, root)
     out.parent.mkdir(parents=True, exist_ok=True)
     intr.to_json(out)
+    wrote = f"[bold]{plain(out)}[/]" + (f" and [bold]{plain(png)}[/]" if accumulator is not None else "")
     console.print(
         f"{intr.num_lasers} lasers, {intr.azimuth_steps} shots per revolution, read and estimated in {elapsed:.2f} s; "
-        f"wrote [bold]{plain(out)}[/] and [bold]{plain(png)}[/]"
+        f"wrote {wrote}"
     )
 
 
@@ -100,7 +105,7 @@ def _table(intr, title: str) -> Table:
             f"{intr.horizontal_offset[i]:+.4f}",
             str(per["points"][i]),
             f"{per['residual_rms_mm'][i]:.2f}",
-            f"{per['peak_strength'][i]:.0f}",
+            f"{per['peak_strength'][i]:.0f}" if "peak_strength" in per else "-",
             f"{grid[i]:.3f}",
             ", ".join(per["flags"][i]) or "ok",
         )

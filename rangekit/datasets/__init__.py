@@ -8,7 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..calibration.hough import HoughAccumulator
 from ..errors import ConfigError, InputError
+from ..sensor import LaserIntrinsics
 from . import kitti, points, waymo
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
@@ -44,6 +46,28 @@ def detect(path: str | Path) -> DatasetAdapter:
     raise InputError(f"not a dataset rangekit reads; pass {described()}", path)
 
 
+def estimate_laser_model(adapter: DatasetAdapter, paths: list[Path], split: str, frames: int,
+                         num_lasers: int | None = None, drop_nonfinite: bool = False,
+                         input_options: dict | None = None) -> tuple[LaserIntrinsics, HoughAccumulator | None, Path, int]:
+    """``rangekit calibrate``'s estimate from the first ``frames`` scans of a dataset of raw scans.
+
+    Point-cloud datasets go through :func:`rangekit.datasets.points.laser_model`
+    (rows from a ring column where every frame has one); others through the
+    Hough estimator on their reader's scans. Returns the intrinsics, the
+    Hough accumulator (None for a ring fit), the dataset's root and the
+    number of frames used.
+    """
+    options = adapter.input_options(input_options)
+    if adapter.open_scans is not None:
+        ds = adapter.open_scans(paths, options, drop_nonfinite)
+        model = points.laser_model(ds, len(ds), frames, num_lasers)
+        return model.intrinsics, model.accumulator, ds.root, model.used
+    ds = adapter.reader(paths[0], split, drop_nonfinite)
+    n = min(frames, len(ds))
+    result = estimate_from_scans(ds.scan, n, n, num_lasers, where=ds.root)[0]
+    return result.intrinsics, result.accumulator, ds.root, n
+
+
 __all__ = [
     "ADAPTERS",
     "DatasetAdapter",
@@ -51,6 +75,7 @@ __all__ = [
     "described",
     "detect",
     "estimate_from_scans",
+    "estimate_laser_model",
     "frame_stats",
     "get",
     "kitti",

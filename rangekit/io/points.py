@@ -183,11 +183,18 @@ def _read_raw(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
         raise InputError("the file is empty (0 bytes)", path)
     if size % layout.point_bytes:
         raise InputError(f"size {size} bytes is not a multiple of {layout.point_bytes} ({layout.describe()}); the file "
-                         "is truncated, or --columns / --point-dtype do not match its layout", path)
+                         f"is truncated, or --columns / --point-dtype do not match its layout{_dividing(size)}", path)
     table = np.fromfile(path, dtype=np.dtype(layout.dtype).newbyteorder("<")).reshape(-1, len(layout.columns))
     columns = _named(table, layout)
     _require_layout(table, layout, columns, path)
     return columns
+
+
+def _dividing(size: int) -> str:
+    """A hint naming the column counts (3 to 8, float32 or float64) a file of ``size`` bytes divides into."""
+    fits = [f"{c} {dtype}" for dtype, itemsize in (("float32", 4), ("float64", 8)) for c in range(3, 9)
+            if size % (c * itemsize) == 0]
+    return f" (its size divides into {', '.join(fits)} columns per point)" if fits else ""
 
 
 def _named(table: np.ndarray, layout: PointLayout) -> dict[str, np.ndarray]:

@@ -22,7 +22,8 @@ from .content import ViewContent, content_from_sample
 
 SOURCE_HELP = (
     "pass a shards folder (holding manifest.json, made by `rangekit convert`), a KITTI object root "
-    "(holding training/velodyne/NNNNNN.bin), a KITTI .bin scan, or a Waymo .tfrecord segment"
+    "(holding training/velodyne/NNNNNN.bin), a KITTI .bin scan, a Waymo .tfrecord segment, or a point-cloud "
+    "file (.npy, .pcd, .ply) or folder of them"
 )
 
 
@@ -33,7 +34,9 @@ class ViewOptions:
     ``"front90"``, ...), ``layers`` cap on collision layers (None: all), ``split`` named in the metadata
     (None: the KITTI split, or a Waymo segment's folder name), ``intrinsics`` a JSON file from
     ``rangekit calibrate`` (None: estimate from the frame), ``with_targets`` log every ``target/*`` tensor,
-    ``color_by`` ``"row"`` (laser row) or ``"range"`` for the 3D points."""
+    ``color_by`` ``"row"`` (laser row) or ``"range"`` for the 3D points; ``input_options`` a point-cloud
+    input's layout (``columns``, ``point_dtype``, ``labels``, ``calib``: a lone ``.bin`` given them is read
+    as a generic point cloud, not as a KITTI scan)."""
 
     width: int | str | None = None
     fov: str | None = None
@@ -42,6 +45,7 @@ class ViewOptions:
     color_by: str = "row"
     layers: int | None = None
     split: str | None = None
+    input_options: dict | None = None
 
     def __post_init__(self) -> None:
         if self.color_by not in ("row", "range"):
@@ -85,7 +89,10 @@ def open_view(source: str | Path, index: int = 0, options: ViewOptions | None = 
     if kind == "shards":
         content = _shards_view(Path(source), index, options)
     else:
-        content = _raw_view(datasets.get(kind.removesuffix("-bin")), Path(source), index, options)
+        adapter = datasets.get(kind.removesuffix("-bin"))
+        if kind == "kitti-bin" and options.input_options:  # a layout named: a generic .bin, not KITTI's
+            adapter = datasets.get("points")
+        content = _raw_view(adapter, Path(source), index, options)
     if options.color_by == "range":
         content.rows = None
     content.notes = {"source": f"{source} ({kind}), frame {index}", **content.notes}
@@ -94,7 +101,8 @@ def open_view(source: str | Path, index: int = 0, options: ViewOptions | None = 
 
 def _raw_view(adapter: DatasetAdapter, path: Path, index: int, options: ViewOptions) -> ViewContent:
     """A raw frame through its dataset adapter: the sample conversion would store, beside the frame itself."""
-    request = ViewRequest(options.width, options.fov, options.layers, options.split, options.intrinsics)
+    request = ViewRequest(options.width, options.fov, options.layers, options.split, options.intrinsics,
+                          adapter.input_options(options.input_options))
     frame = adapter.view(path, index, request)
     content = content_from_sample(frame.sample, with_targets=options.with_targets, title=frame.title)
     content.points = frame.points
