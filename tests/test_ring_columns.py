@@ -174,3 +174,19 @@ def test_ouster_channel_column_gives_the_true_rows_and_factory_inclinations(tmp_
     altitude = np.array(calibration["beam_altitude_angles_deg"])
     assert np.abs(np.degrees(intrinsics["inclination"]) - altitude).max() < 0.01
     assert np.array_equal(point_rows(ds.sample(0), len(points)), rows)
+
+
+def test_assembly_puts_points_in_the_rows_given_not_the_geometrys(hdl32_scans):
+    """Rows from a ring column are taken as given: shifted by one laser, every point follows them."""
+    from rangekit.assembly import assemble
+
+    spec, scans = hdl32_scans
+    scan = scans[0]
+    intrinsics = spec.intrinsics()
+    given = (scan.laser + 1) % 32
+    image = assemble(scan.points, intrinsics, width=HDL32_STEPS, rows=given, vertical_margin=100.0)
+    assert np.array_equal(image.point_row, given)
+    # Columns are the sensor model's for each point's own laser.
+    assert np.array_equal(image.point_col, intrinsics.columns(scan.points, given, HDL32_STEPS))
+    with pytest.raises(InputError, match="row outside 0..31 .first: point 0, row 32"):
+        assemble(scan.points, intrinsics, rows=np.full(len(scan.points), 32))
