@@ -137,14 +137,18 @@ def read_points(path: str | Path, layout: PointLayout | None = None, drop_nonfin
         columns = _read_open3d(path)
     else:
         raise InputError(f"unsupported point-cloud extension {suffix!r} (expected {', '.join(SUFFIXES)})", path)
-    return cloud_from_columns(columns, path, drop_nonfinite)
+    hint = (f" when read as {layout.describe()}: check --columns and --point-dtype (float64 values read as "
+            "float32, or a text file?)") if suffix in (".bin", ".npy") else ""
+    return cloud_from_columns(columns, path, drop_nonfinite, hint)
 
 
-def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, drop_nonfinite: bool = False) -> PointCloud:
+def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, drop_nonfinite: bool = False,
+                       layout_hint: str = "") -> PointCloud:
     """Named (N,) columns -> a checked :class:`PointCloud`; ``where`` (a file, a bag's message) names errors.
 
     Names are matched through :data:`FIELD_ALIASES` (case-insensitive);
-    unknown names are ignored. x, y and z are required.
+    unknown names are ignored. x, y and z are required. ``layout_hint``
+    ends the message of values that are not coordinates (how the bytes were read).
     """
     named: dict[str, np.ndarray] = {}
     for name, values in columns.items():
@@ -165,10 +169,14 @@ def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, dro
     for k, name in enumerate(("x", "y", "z", "intensity")):
         if name in named:
             points[:, k] = named[name]
-    _require_coordinates(named, where)
+    xyz = np.column_stack([named["x"], named["y"], named["z"]])  # as given: float64 beyond float32's range stays
+    share = implausible_fraction(_finite_rows(xyz))
+    if share > GARBAGE_FRACTION:
+        raise InputError(f"{share:.0%} of the {n} points hold values no scan in metres has (beyond "
+                         f"{MAX_RANGE_M:g} m, or nonzero below {MIN_MAGNITUDE_M:g} m){layout_hint}", where)
     ring = named.get("ring")
     ring_values = None if ring is None else ring.astype(np.float64)
-    points, ring_values, dropped = _without_non_measurements(named, points, ring_values, where, drop_nonfinite)
+    points, ring_values, dropped = _without_non_measurements(named, xyz, points, ring_values, where, drop_nonfinite)
     if len(points) < MIN_SCAN_POINTS:
         kept = " after dropping the non-measurements" if dropped else ""
         raise InputError(f"the scan holds {len(points)} point{'' if len(points) == 1 else 's'}{kept}; a scan needs at "
@@ -186,7 +194,7 @@ def _read_raw(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
                          f"is truncated, or --columns / --point-dtype do not match its layout{_dividing(size)}", path)
     table = np.fromfile(path, dtype=np.dtype(layout.dtype).newbyteorder("<")).reshape(-1, len(layout.columns))
     columns = _named(table, layout)
-    _require_layout(table, layout, columns, path)
+    _require_ring_column(table, layout, columns, path)
     return columns
 
 
@@ -201,18 +209,8 @@ def _named(table: np.ndarray, layout: PointLayout) -> dict[str, np.ndarray]:
     return {FIELD_ALIASES[c]: table[:, k] for k, c in enumerate(layout.columns) if not c.startswith(SKIP)}
 
 
-def _require_layout(table: np.ndarray, layout: PointLayout, columns: dict[str, np.ndarray], path: Path) -> None:
-    """Refuse a ``.bin`` that, read with ``layout``, is not a LiDAR scan, and one that looks a ring column short."""
-    xyz = np.column_stack([columns["x"], columns["y"], columns["z"]])
-    measured = xyz[np.isfinite(xyz).all(axis=1)]
-    share = implausible_fraction(measured)
-    if share > GARBAGE_FRACTION:
-        raise InputError(
-            f"{share:.0%} of the {len(xyz)} points hold values no scan in metres has (beyond {MAX_RANGE_M:g} m, or "
-            f"nonzero below {MIN_MAGNITUDE_M:g} m) when read as {layout.describe()}: check --columns and "
-            "--point-dtype (float64 values read as float32, or a text file?)",
-            path,
-        )
+def _require_ring_column(table: np.ndarray, layout: PointLayout, columns: dict[str, np.ndarray], path: Path) -> None:
+    """Refuse a ``.bin`` that, read with ``layout``, looks one ring column short (nuScenes' 5 read as KITTI's 4)."""
     if layout.has_ring or "intensity" not in columns or not (columns["intensity"] < 0).any():
         return
     wider = len(layout.columns) + 1
@@ -271,24 +269,22 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
     return columns
 
 
-def _require_coordinates(named: dict[str, np.ndarray], where) -> None:
-    """Refuse coordinates that are not metres (integers scaled to mm, or garbage), like the estimator does."""
-    xyz = np.column_stack([named["x"], named["y"], named["z"]]).astype(np.float64)
-    finite = xyz[np.isfinite(xyz).all(axis=1)]
-    share = implausible_fraction(finite)
-    if share > GARBAGE_FRACTION:
-        raise InputError(f"{share:.0%} of the {len(xyz)} points hold values no scan in metres has (beyond "
-                         f"{MAX_RANGE_M:g} m, or nonzero below {MIN_MAGNITUDE_M:g} m)", where)
+def _finite_rows(xyz: np.ndarray) -> np.ndarray:
+    """The rows of ``xyz`` without a non-finite value (organised clouds mark "no return" with NaN)."""
+    return xyz if np.isfinite(xyz).all() else xyz[np.isfinite(xyz).all(axis=1)]
 
 
-def _without_non_measurements(named, points, ring, where, drop: bool):
-    """``points`` and ``ring`` without non-finite and beyond-``MAX_RANGE_M`` points when ``drop``; else refuse them."""
-    finite = np.ones(len(points), dtype=bool)
-    for values in named.values():
-        if np.issubdtype(values.dtype, np.floating):
-            finite &= np.isfinite(values)
-    nonfinite = ~finite
-    far = beyond_max_range(np.column_stack([named["x"], named["y"], named["z"]]))  # as given: float64 past float32's range
+def _without_non_measurements(named, xyz, points, ring, where, drop: bool):
+    """``points`` and ``ring`` without non-finite and beyond-``MAX_RANGE_M`` points when ``drop``; else refuse them.
+
+    Non-finite: any named column's value (ring included); far: ``xyz`` (as given) beyond the range.
+    """
+    floating = [v for v in named.values() if np.issubdtype(v.dtype, np.floating)]
+    if all(np.isfinite(v).all() for v in floating):  # the common case, without a per-point pass
+        nonfinite = np.zeros(len(points), dtype=bool)
+    else:
+        nonfinite = ~np.logical_and.reduce([np.isfinite(v) for v in floating])
+    far = beyond_max_range(xyz)
     bad = nonfinite | far
     if not bad.any():
         return points, ring, 0
