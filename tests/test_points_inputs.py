@@ -308,3 +308,14 @@ def test_cli_convert_points_reports_a_bad_size_without_a_traceback(tmp_path, sca
                                "--out", str(tmp_path / "out")])
     assert good.exit_code == 0, good.output
     assert len(ShardDataset(tmp_path / "out")) == 1
+
+
+def test_a_float64_point_beyond_float32_range_is_a_far_point_not_an_inf(tmp_path, scan):
+    table = five_columns(scan).astype("<f8")
+    table[4, 0] = 1e39  # no float32 holds it
+    path = tmp_path / "far.bin"
+    table.tofile(path)
+    layout = PointLayout(RING_LAYOUT.columns, "float64")
+    with pytest.raises(InputError, match=r"1 of \d+ points lie beyond 1000 m.*first at point 4: 1e\+39"):
+        read_points(path, layout)
+    assert read_points(path, layout, drop_nonfinite=True).dropped == 1

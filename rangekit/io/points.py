@@ -166,10 +166,13 @@ def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, dro
         if not (np.issubdtype(values.dtype, np.number) or values.dtype == bool):
             raise InputError(f"field {name} holds {values.dtype}, not numbers", where)
     points = np.zeros((n, 4), dtype=np.float32)
-    for k, name in enumerate(("x", "y", "z", "intensity")):
-        if name in named:
-            points[:, k] = named[name]
-    xyz = np.column_stack([named["x"], named["y"], named["z"]])  # as given: float64 beyond float32's range stays
+    with np.errstate(over="ignore"):  # float64 beyond float32's range: judged as given below
+        for k, name in enumerate(("x", "y", "z", "intensity")):
+            if name in named:
+                points[:, k] = named[name]
+    # Judge the coordinates as given: a float64 value beyond float32's range must not turn into an inf here.
+    exact = all(named[c].dtype.itemsize <= 4 or not np.issubdtype(named[c].dtype, np.floating) for c in "xyz")
+    xyz = points if exact else np.column_stack([named["x"], named["y"], named["z"]])
     share = implausible_fraction(_finite_rows(xyz))
     if share > GARBAGE_FRACTION:
         raise InputError(f"{share:.0%} of the {n} points hold values no scan in metres has (beyond "
@@ -297,7 +300,7 @@ def _without_non_measurements(named, xyz, points, ring, where, drop: bool):
     if far.any():
         first = int(np.argmax(far))
         problems.append(f"{int(far.sum())} of {len(points)} points lie beyond {MAX_RANGE_M:g} m, farther than a LiDAR "
-                        f"measures (first at point {first}: {', '.join(f'{v:.3g}' for v in points[first, :3])})")
+                        f"measures (first at point {first}: {', '.join(f'{v:.3g}' for v in xyz[first, :3])})")
     raise InputError("; ".join(problems) + "; pass drop_nonfinite=True (rangekit convert: --drop-nonfinite) to drop them",
                      where)
 
