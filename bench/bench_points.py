@@ -6,7 +6,8 @@ ascii) and PLY files, each read with ``rangekit.io.points.read_points``; the
 baseline measured in the same run is ``np.fromfile`` of the ``.bin`` (no checks).
 Estimation: the same sweep's laser model from its ring column
 (``calibration.ring_fit``) against the Hough estimator on its points alone, with
-the share of points whose row is their true laser; and the real Ouster OS-0-128
+the share of points whose row is their true laser, also with an ego car under
+the sensor (returns at 1-2.5 m, the lower lasers on flat road only); and the real Ouster OS-0-128
 scan (``../shared/data/ouster``) with its beam as the ring column, against its
 factory inclinations. Prints milliseconds and ratios; asserts nothing.
 
@@ -15,6 +16,7 @@ factory inclinations. Prints milliseconds and ratios; asserts nothing.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -26,6 +28,7 @@ import numpy as np
 
 from rangekit.calibration.hough import hough_estimate
 from rangekit.calibration.ring_fit import fit_rings
+from rangekit.errors import EstimationError
 from rangekit.io.points import PointLayout, read_points
 from rangekit.synth import Scene, SensorSpec, simulate
 
@@ -80,18 +83,31 @@ def main() -> None:
             ms = best_ms(lambda: read_points(path, RING), args.repeat)
             print(f"{name:<24} {ms:>9.2f} {ms / base:>10.1f}x")
 
-    ring_ms = best_ms(lambda: fit_rings([(scan.points, scan.laser)]), max(1, args.repeat // 2))
-    fit = fit_rings([(scan.points, scan.laser)])
-    ring_row = np.argsort(fit.rings)[scan.laser]  # each point's row from its ring number (rings[row] = ring)
-    hough_ms = best_ms(lambda: hough_estimate([scan.points]), 1)
-    hough = hough_estimate([scan.points]).intrinsics
-    print(f"\nestimation, one sweep      {'ms':>8} {'lasers':>6} {'rows right':>10} {'max incl err [deg]':>18}")
-    print(f"{'ring fit':<26} {ring_ms:>8.0f} {fit.intrinsics.num_lasers:>6} {np.mean(ring_row == scan.laser):>10.2%} "
-          f"{np.degrees(np.abs(fit.intrinsics.inclination - spec.inclination)).max():>18.4f}")
-    right = np.mean(hough.rows(scan.points) == scan.laser) if hough.num_lasers == 32 else float("nan")
-    err = np.degrees(np.abs(hough.inclination - spec.inclination)).max() if hough.num_lasers == 32 else float("nan")
-    print(f"{'hough (no ring column)':<26} {hough_ms:>8.0f} {hough.num_lasers:>6} {right:>10.2%} {err:>18.4f}")
-    print(f"ring fit / hough: {ring_ms / hough_ms:.2f}x the time")
+    street = Scene.random(3, ground_z=-1.84)
+    ego = [0.0, 0.0, -1.35, 4.6, 1.9, 1.0, 0.0]  # the car under the sensor: ego returns at 1-2.5 m
+    with_ego = dataclasses.replace(street, structures=np.vstack([street.structures, ego]),
+                                   structure_albedo=np.r_[street.structure_albedo, 0.3])
+    ego_spec = dataclasses.replace(spec, min_range=0.5)
+    sweeps = {"street": (spec, scan), "street + ego car": (ego_spec, simulate(ego_spec, with_ego, seed=2))}
+    print(f"\nestimation, one sweep            {'ms':>8} {'lasers':>6} {'rows right':>10} {'max incl err [deg]':>18}")
+    for label, (truth, sweep) in sweeps.items():
+        ring_ms = best_ms(lambda: fit_rings([(sweep.points, sweep.laser)]), max(1, args.repeat // 2))
+        fit = fit_rings([(sweep.points, sweep.laser)])
+        ring_row = np.argsort(fit.rings)[sweep.laser]  # each point's row from its ring number (rings[row] = ring)
+        print(f"{label + ', ring fit':<32} {ring_ms:>8.0f} {fit.intrinsics.num_lasers:>6} "
+              f"{np.mean(ring_row == sweep.laser):>10.2%} "
+              f"{np.degrees(np.abs(fit.intrinsics.inclination - truth.inclination)).max():>18.4f}")
+        try:
+            hough_ms = best_ms(lambda: hough_estimate([sweep.points]), 1)
+            hough = hough_estimate([sweep.points]).intrinsics
+        except EstimationError as exc:
+            print(f"{label + ', hough':<32} fails: {exc}")
+            continue
+        same = hough.num_lasers == truth.num_lasers
+        right = np.mean(hough.rows(sweep.points) == sweep.laser) if same else float("nan")
+        err = np.degrees(np.abs(hough.inclination - truth.inclination)).max() if same else float("nan")
+        print(f"{label + ', hough (no ring)':<32} {hough_ms:>8.0f} {hough.num_lasers:>6} {right:>10.2%} {err:>18.4f}"
+              f"   ring fit / hough: {ring_ms / hough_ms:.2f}x the time")
 
     ouster = SHARED / "ouster"
     if (ouster / "os0-128.bin").exists():

@@ -190,3 +190,30 @@ def test_assembly_puts_points_in_the_rows_given_not_the_geometrys(hdl32_scans):
     assert np.array_equal(image.point_col, intrinsics.columns(scan.points, given, HDL32_STEPS))
     with pytest.raises(InputError, match="row outside 0..31 .first: point 0, row 32"):
         assemble(scan.points, intrinsics, rows=np.full(len(scan.points), 32))
+
+
+def test_ring_fit_of_a_sweep_with_ego_returns_and_road_only_lower_lasers(tmp_path):
+    """nuScenes' failure modes: the lower lasers see the ego car's roof (1-2.5 m) and flat road only.
+
+    Every return of a laser lies on its cone, the ego car's too, so with the ring column known
+    those returns only widen the distance span; the fit stays within 0.01 degrees and passes the gates.
+    """
+    import dataclasses
+
+    spec = SensorSpec.uniform(32, fov_up=math.radians(10.67), fov_down=math.radians(-30.67),
+                              azimuth_steps=HDL32_STEPS, min_range=0.5)
+    street = Scene.random(3, ground_z=-1.84)
+    ego = [0.0, 0.0, -1.35, 4.6, 1.9, 1.0, 0.0]  # the car under the sensor, its roof 0.85 m below it
+    scene = dataclasses.replace(street, structures=np.vstack([street.structures, ego]),
+                                structure_albedo=np.r_[street.structure_albedo, 0.3])
+    scan = simulate(spec, scene, seed=2)
+    d = np.hypot(scan.points[:, 0], scan.points[:, 1])
+    lowest = scan.laser == 31
+    assert np.mean((d[lowest] > 1.0) & (d[lowest] < 2.5)) > 0.3  # the scene has the failure mode
+    path = tmp_path / "sweep.pcd.bin"
+    write_nuscenes_bin(path, scan, "velodyne-bottom-up")
+    result, ds = convert_points(tmp_path, [path], "x,y,z,intensity,ring", num_lasers=32)
+    intrinsics = result.manifest.sensor["intrinsics"]
+    assert np.degrees(np.abs(np.asarray(intrinsics["inclination"]) - spec.inclination)).max() < 0.01
+    assert intrinsics["azimuth_steps"] == HDL32_STEPS
+    assert np.array_equal(point_rows(ds.sample(0), len(scan.points)), scan.laser)

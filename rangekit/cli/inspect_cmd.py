@@ -6,20 +6,24 @@ import typer
 from rich.table import Table
 
 from .common import console, dataset_inputs, plain, reports_errors
+from .convert import COLUMNS, POINT_DTYPE, input_options
 
 
 @reports_errors
 def inspect_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A KITTI object root (holding training/velodyne) "
-                                       "or split folder, or a Waymo .tfrecord segment. Detected, or named first: "
-                                       "kitti, waymo."),
+                                       "or split folder, a Waymo .tfrecord segment, or point-cloud files or folders. "
+                                       "Detected, or named first: kitti, waymo, points."),
     split: str = typer.Option("training", help="KITTI: the split folder under PATH."),
     limit: int = typer.Option(0, help="Read at most this many frames (0: all)."),
+    columns: str = COLUMNS,
+    point_dtype: str = POINT_DTYPE,
 ) -> None:
     """Summarise a dataset: points, range, boxes per class and difficulty, frame by frame."""
     adapter, paths = dataset_inputs(inputs, "inspect")
+    options = adapter.input_options(input_options(columns, point_dtype))
     for path in paths:
-        ds = adapter.reader(path, split, False)
+        ds = adapter.reader(path, split, False) if adapter.open_scans is None else adapter.open_scans([path], options, False)
         table = Table(title=f"{plain(getattr(ds, 'root', path))} ({len(ds)} frames)")
         for col in ("frame", "points", "max range [m]", "boxes", "classes", "difficulty"):
             table.add_column(plain(col))
