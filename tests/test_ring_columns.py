@@ -217,3 +217,20 @@ def test_ring_fit_of_a_sweep_with_ego_returns_and_road_only_lower_lasers(tmp_pat
     assert np.degrees(np.abs(np.asarray(intrinsics["inclination"]) - spec.inclination)).max() < 0.01
     assert intrinsics["azimuth_steps"] == HDL32_STEPS
     assert np.array_equal(point_rows(ds.sample(0), len(scan.points)), scan.laser)
+
+
+def test_frame_sample_takes_rows_from_the_ring_mapping(hdl32_scans):
+    """With rings 15 and 16 swapped in the model's mapping, their points go to the swapped rows (not the geometry's)."""
+    from rangekit.datasets import points as points_adapter
+    from rangekit.io.points import PointCloud
+
+    spec, scans = hdl32_scans
+    scan = scans[0]
+    frame = points_adapter.PointFrame("f", PointCloud(scan.points, scan.laser.astype(np.int32)), None, "f.bin")
+    rings = list(range(32))
+    rings[15], rings[16] = 16, 15
+    options = points_adapter.ADAPTER.sample_options(width=HDL32_STEPS)
+    sample, stats = points_adapter.frame_sample(frame, spec.intrinsics(), rings, options, "f.bin")
+    expected = np.where(scan.laser == 15, 16, np.where(scan.laser == 16, 15, scan.laser))
+    assert np.array_equal(point_rows(sample, len(scan.points)), expected)
+    assert stats["input"] == len(scan.points) and sample.meta["dataset"] == "points"
