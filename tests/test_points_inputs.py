@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from rangekit import datasets
@@ -319,3 +321,30 @@ def test_a_float64_point_beyond_float32_range_is_a_far_point_not_an_inf(tmp_path
     with pytest.raises(InputError, match=r"1 of \d+ points lie beyond 1000 m.*first at point 4: 1e\+39"):
         read_points(path, layout)
     assert read_points(path, layout, drop_nonfinite=True).dropped == 1
+
+
+def test_explicit_files_keep_the_order_given(tmp_path, scan):
+    for name in ("a.bin", "b.bin"):
+        scan.points.astype("<f4").tofile(tmp_path / name)
+    ds = _convert([tmp_path / "b.bin", tmp_path / "a.bin"], tmp_path / "out", None)
+    assert ds.frame_ids == ["b", "a"]
+    assert [ds.sample(k).meta["source"] for k in range(2)] == ["b.bin", "a.bin"]
+    with pytest.raises(InputError, match="two inputs have the frame id 'a'"):
+        FileFrames([tmp_path / "a.bin", tmp_path / "a.bin"])
+
+
+@settings(derandomize=True, max_examples=60, deadline=None)
+@given(data=st.binary(min_size=0, max_size=4096), repeat=st.integers(1, 10), columns=st.integers(3, 6),
+       wide=st.booleans(), suffix=st.sampled_from([".bin", ".npy", ".pcd", ".ply"]))
+def test_damaged_files_raise_only_input_errors(tmp_path_factory, data, repeat, columns, wide, suffix):
+    """Any bytes under any point-cloud name: a checked cloud or an InputError naming the file, nothing else."""
+    path = tmp_path_factory.mktemp("fuzz") / f"f{suffix}"
+    header = b"# .PCD v0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 9\nHEIGHT 1\nPOINTS 9\nDATA binary\n"
+    path.write_bytes((header if suffix == ".pcd" and data[:1] == b"\0" else b"") + data * repeat)
+    layout = PointLayout(("x", "y", "z", "intensity", "ring", "_a")[:columns], "float64" if wide else "float32")
+    try:
+        cloud = read_points(path, layout)
+    except InputError as exc:
+        assert str(path) in str(exc)
+    else:
+        assert cloud.points.dtype == np.float32 and len(cloud.points) >= 1000
