@@ -139,6 +139,8 @@ def ring_order(clouds: list[tuple[np.ndarray, np.ndarray]], min_distance: float 
 
 def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The clouds' xyz (float64), ring and frame index end to end, without the returns nearer than min_distance."""
+    if cfg.min_distance <= 0 or cfg.min_gate <= 0 or cfg.min_span <= 0 or cfg.min_ring_points < 3:
+        raise ConfigError("RingFitConfig: min_distance, min_gate and min_span must be positive, min_ring_points >= 3")
     parts, rings, frames = [], [], []
     for i, (points, ring) in enumerate(clouds):
         points, ring = np.asarray(points), np.asarray(ring).reshape(-1)
@@ -152,8 +154,6 @@ def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarr
         parts.append(xyz[far])
         rings.append(ring[far].astype(np.int64))
         frames.append(np.full(int(far.sum()), i, dtype=np.int64))
-    if cfg.min_distance <= 0 or cfg.min_gate <= 0 or cfg.min_span <= 0 or cfg.min_ring_points < 3:
-        raise ConfigError("RingFitConfig: min_distance, min_gate and min_span must be positive, min_ring_points >= 3")
     xyz = np.concatenate(parts)
     if len(xyz) == 0:
         raise EstimationError(f"no point lies at least {cfg.min_distance} m from the spin axis")

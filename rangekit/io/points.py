@@ -90,7 +90,7 @@ class PointLayout:
     def parse(cls, columns: str | Sequence[str] | None = None, dtype: str | None = None) -> "PointLayout":
         """A layout from ``--columns`` text (``x,y,z,intensity,ring``) or a list; None: KITTI's."""
         if isinstance(columns, str):
-            columns = [c for c in columns.split(",")]
+            columns = columns.split(",")
         return cls(tuple(columns) if columns else DEFAULT_COLUMNS, dtype or "float32")
 
     @property
@@ -163,7 +163,7 @@ def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, dro
     if any(len(v) != n for v in named.values()):
         raise InputError("the fields hold different numbers of points", where)
     for name, values in named.items():
-        if not (np.issubdtype(values.dtype, np.number) or values.dtype == bool):
+        if not np.issubdtype(values.dtype, np.number):
             raise InputError(f"field {name} holds {values.dtype}, not numbers", where)
     points = np.zeros((n, 4), dtype=np.float32)
     with np.errstate(over="ignore"):  # float64 beyond float32's range: judged as given below
