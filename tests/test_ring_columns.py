@@ -234,3 +234,29 @@ def test_frame_sample_takes_rows_from_the_ring_mapping(hdl32_scans):
     expected = np.where(scan.laser == 15, 16, np.where(scan.laser == 16, 15, scan.laser))
     assert np.array_equal(point_rows(sample, len(scan.points)), expected)
     assert stats["input"] == len(scan.points) and sample.meta["dataset"] == "points"
+
+
+def test_calibrate_and_view_take_the_ring_column(tmp_path, hdl32_scans):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+    from rangekit.sensor import LaserIntrinsics
+    from rangekit.viz import ViewOptions, open_view
+
+    spec, scans = hdl32_scans
+    scan = scans[0]
+    path = tmp_path / "sweep.bin"
+    write_nuscenes_bin(path, scan, "velodyne-bottom-up")
+    out = tmp_path / "intrinsics.json"
+    result = CliRunner().invoke(app, ["calibrate", "points", str(path), "--columns", "x,y,z,intensity,ring",
+                                      "--frames", "1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "rows from the ring column" in " ".join(result.output.split())
+    calibrated = LaserIntrinsics.from_json(out)
+    assert calibrated.num_lasers == 32 and calibrated.diagnostics["method"] == "ring"
+    assert not out.with_suffix(".hough.png").exists()  # a ring fit has no accumulator
+    # The viewer: a lone .bin given a layout is a generic cloud; its rows are the ring's.
+    content = open_view(path, 0, ViewOptions(input_options={"columns": "x,y,z,intensity,ring"}))
+    assert np.array_equal(content.rows, scan.laser)
+    _, ds = convert_points(tmp_path, [path], "x,y,z,intensity,ring", intrinsics_frames=1)
+    assert np.array_equal(content.sample["range_image"], ds.sample(0)["range_image"])  # the shard's sample
