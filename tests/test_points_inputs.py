@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from rangekit import datasets
 from rangekit.cli.main import app
 from rangekit.convert import ConvertConfig, convert
-from rangekit.datasets.points import FileFrames
+from rangekit.datasets.point_frames import FileFrames
 from rangekit.errors import ConfigError, InputError
 from rangekit.io.kitti import KittiDataset
 from rangekit.io.points import PointLayout, read_points

@@ -221,16 +221,18 @@ def test_ring_fit_of_a_sweep_with_ego_returns_and_road_only_lower_lasers(tmp_pat
 
 def test_frame_sample_takes_rows_from_the_ring_mapping(hdl32_scans):
     """With rings 15 and 16 swapped in the model's mapping, their points go to the swapped rows (not the geometry's)."""
-    from rangekit.datasets import points as points_adapter
+    from rangekit.datasets import points
+    from rangekit.datasets.point_frames import PointFrame
+    from rangekit.datasets.point_source import frame_sample
     from rangekit.io.points import PointCloud
 
     spec, scans = hdl32_scans
     scan = scans[0]
-    frame = points_adapter.PointFrame("f", PointCloud(scan.points, scan.laser.astype(np.int32)), None, "f.bin")
+    frame = PointFrame("f", PointCloud(scan.points, scan.laser.astype(np.int32)), None, "f.bin")
     rings = list(range(32))
     rings[15], rings[16] = 16, 15
-    options = points_adapter.ADAPTER.sample_options(width=HDL32_STEPS)
-    sample, stats = points_adapter.frame_sample(frame, spec.intrinsics(), rings, options, "f.bin")
+    options = points.ADAPTER.sample_options(width=HDL32_STEPS)
+    sample, stats = frame_sample(frame, spec.intrinsics(), rings, options, "f.bin", "points")
     expected = np.where(scan.laser == 15, 16, np.where(scan.laser == 16, 15, scan.laser))
     assert np.array_equal(point_rows(sample, len(scan.points)), expected)
     assert stats["input"] == len(scan.points) and sample.meta["dataset"] == "points"

@@ -11,7 +11,7 @@ from pathlib import Path
 from ..calibration.hough import HoughAccumulator
 from ..errors import ConfigError, InputError
 from ..sensor import LaserIntrinsics
-from . import kitti, points, waymo
+from . import kitti, point_source, points, waymo
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
 ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER, points.ADAPTER)}
@@ -51,7 +51,7 @@ def estimate_laser_model(adapter: DatasetAdapter, paths: list[Path], split: str,
                          input_options: dict | None = None) -> tuple[LaserIntrinsics, HoughAccumulator | None, Path, int]:
     """``rangekit calibrate``'s estimate from the first ``frames`` scans of a dataset of raw scans.
 
-    Point-cloud datasets go through :func:`rangekit.datasets.points.laser_model`
+    Point-cloud datasets go through :func:`rangekit.datasets.point_source.laser_model`
     (rows from a ring column where every frame has one); others through the
     Hough estimator on their reader's scans. Returns the intrinsics, the
     Hough accumulator (None for a ring fit), the dataset's root and the
@@ -60,7 +60,7 @@ def estimate_laser_model(adapter: DatasetAdapter, paths: list[Path], split: str,
     options = adapter.input_options(input_options)
     if adapter.open_scans is not None:
         ds = adapter.open_scans(paths, options, drop_nonfinite)
-        model = points.laser_model(ds, len(ds), frames, num_lasers)
+        model = point_source.laser_model(ds, len(ds), frames, num_lasers)
         return model.intrinsics, model.accumulator, ds.root, model.used
     ds = adapter.reader(paths[0], split, drop_nonfinite)
     n = min(frames, len(ds))

@@ -68,7 +68,7 @@ class DatasetAdapter:
     options (a point-cloud layout, a bag topic: the conversion config's
     ``input_options``; the default takes none); ``open_scans(inputs,
     options, drop_nonfinite)``, for point-cloud datasets, opens the inputs
-    as :class:`~rangekit.datasets.points.PointFrames` with those options.
+    as :class:`~rangekit.datasets.point_frames.PointFrames` with those options.
     """
 
     name: str
