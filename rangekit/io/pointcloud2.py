@@ -1,0 +1,222 @@
+"""ROS ``sensor_msgs/msg/PointCloud2`` messages as point arrays: one structured-dtype view, no per-point Python.
+
+A message's ``fields`` (name, byte offset, datatype code, count),
+``point_step``, ``row_step``, ``height`` x ``width`` and ``is_bigendian``
+describe its ``data`` bytes completely: :func:`point_dtype` turns them into
+one numpy structured dtype (``itemsize = point_step``, byte order from
+``is_bigendian``; a field with ``count`` > 1 is a sub-array, one with count 0
+takes no bytes), and :func:`decode_pointcloud2` views ``data`` through it with
+rows ``row_step`` bytes apart and copies out the columns rangekit uses:
+
+- ``x``, ``y``, ``z`` (metres, the message's ``header.frame_id`` frame):
+  float32 or float64, kept at the wider of the types given;
+- intensity from the first of :data:`INTENSITY_FIELDS` present, as float32;
+- the laser ring from the first of :data:`RING_FIELDS` present (Velodyne,
+  Hesai and Ouster ROS drivers: ``ring``; Ouster exports: ``channel``).
+
+Points that are not measurements follow rangekit's rules
+(:mod:`rangekit.point_checks`): a non-dense cloud (``is_dense`` false, the
+organised clouds of most drivers) marks "no return" with NaN, so its
+non-finite points are dropped and counted; a cloud that says it is dense
+but holds non-finite points, and any point beyond
+:data:`~rangekit.point_checks.MAX_RANGE_M`, is refused unless
+``drop_nonfinite`` drops them too. Every layout problem is an ``InputError``
+naming the file and the message.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..point_checks import MAX_RANGE_M, beyond_max_range
+
+DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+"""PointField datatype code -> numpy type without byte order (INT8 .. FLOAT64, sensor_msgs/msg/PointField)."""
+DATATYPE_NAMES: dict[int, str] = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32",
+                                  7: "FLOAT32", 8: "FLOAT64"}
+INTENSITY_FIELDS: tuple[str, ...] = ("intensity", "reflectivity")
+"""Field names read as intensity, first present wins."""
+RING_FIELDS: tuple[str, ...] = ("ring", "channel")
+"""Field names read as the laser ring, first present wins."""
+
+
+@dataclass
+class PointCloud:
+    """One decoded PointCloud2 message.
+
+    ``xyz`` (N, 3) float32 or float64 (as the message stores them), metres
+    in the ``frame_id`` frame; ``intensity`` (N,) float32 or None;
+    ``ring`` (N,) int64 laser number as the driver numbers it, or None;
+    ``stamp_ns`` the header stamp in nanoseconds; ``height`` x ``width`` the
+    message's grid; ``dropped`` how many of its points were left out as
+    non-measurements; ``intensity_field`` and ``ring_field`` the fields
+    read (None where absent); ``fields`` every field name of the message.
+    """
+
+    xyz: np.ndarray
+    intensity: np.ndarray | None
+    ring: np.ndarray | None
+    stamp_ns: int
+    frame_id: str
+    height: int
+    width: int
+    dropped: int
+    intensity_field: str | None
+    ring_field: str | None
+    fields: tuple[str, ...]
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+def point_dtype(fields: list[Any], point_step: int, is_bigendian: bool, path: str | Path | None = None,
+                record: str | None = None) -> np.dtype:
+    """The structured dtype of one point: every field at its offset, ``itemsize = point_step``.
+
+    ``fields`` are PointField-like objects (``name``, ``offset``,
+    ``datatype``, ``count``). An ``InputError`` naming ``path`` and
+    ``record`` for a duplicate name, an unknown datatype code, a field that
+    runs past ``point_step`` and two fields that share bytes.
+    """
+    order = ">" if is_bigendian else "<"
+    names, formats, offsets, spans = [], [], [], []
+    for field in fields:
+        name, offset, code, count = field.name, int(field.offset), int(field.datatype), int(field.count)
+        if name in names:
+            raise InputError(f"field {name!r} appears twice in fields", path, record)
+        if code not in DATATYPES:
+            raise InputError(f"field {name!r} has unknown datatype code {code} (PointField knows 1..8: "
+                             f"{', '.join(f'{k} {v}' for k, v in DATATYPE_NAMES.items())})", path, record)
+        if count == 0:
+            continue
+        kind = np.dtype(order + DATATYPES[code])
+        size = kind.itemsize * count
+        if offset < 0 or count < 0 or offset + size > point_step:
+            raise InputError(f"field {name!r} ({DATATYPE_NAMES[code]} x {count} at byte offset {offset}) runs past "
+                             f"point_step {point_step}", path, record)
+        names.append(name)
+        formats.append(kind if count == 1 else (kind, (count,)))
+        offsets.append(offset)
+        spans.append((offset, offset + size, name))
+    spans.sort()
+    for (_, end, first), (start, _, second) in zip(spans, spans[1:]):
+        if start < end:
+            raise InputError(f"fields {first!r} and {second!r} share bytes (offsets overlap)", path, record)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+
+
+def _scalar(dtype: np.dtype, name: str, path, record) -> np.dtype:
+    """The type of scalar field ``name`` of a point dtype; an ``InputError`` for a sub-array field."""
+    kind = dtype.fields[name][0]
+    if kind.shape:
+        raise InputError(f"field {name!r} has count {kind.shape[0]}; rangekit reads {name} as one value per point",
+                         path, record)
+    return kind
+
+
+def _first_present(dtype: np.dtype, candidates: tuple[str, ...]) -> str | None:
+    return next((name for name in candidates if name in dtype.names), None)
+
+
+def _grid_view(message: Any, dtype: np.dtype, path, record) -> np.ndarray:
+    """(height, width) structured view of ``message.data``; an ``InputError`` when the sizes disagree."""
+    height, width, point_step, row_step = (int(message.height), int(message.width), int(message.point_step),
+                                           int(message.row_step))
+    data = message.data
+    if height < 0 or width < 0 or point_step <= 0:
+        raise InputError(f"height {height}, width {width}, point_step {point_step}: a cloud needs point_step > 0",
+                         path, record)
+    if height and row_step < width * point_step:
+        raise InputError(f"row_step {row_step} is shorter than width {width} x point_step {point_step} = "
+                         f"{width * point_step} bytes", path, record)
+    expected = height * row_step
+    if len(data) != expected:
+        what = "truncated" if len(data) < expected else "longer than its layout"
+        raise InputError(f"data is {what}: {len(data)} bytes, height {height} x row_step {row_step} = {expected}",
+                         path, record)
+    return np.ndarray((height, width), dtype=dtype, buffer=data, strides=(row_step, point_step))
+
+
+def decode_pointcloud2(message: Any, path: str | Path | None = None, record: str | None = None,
+                       drop_nonfinite: bool = False) -> PointCloud:
+    """A decoded ``sensor_msgs/msg/PointCloud2`` (as mcap-ros2-support returns it) as a :class:`PointCloud`.
+
+    ``path`` and ``record`` (the topic and message) name it in every
+    ``InputError``: missing or non-float x, y, z, a used field with count
+    > 1, a non-integer ring, data whose length disagrees with
+    ``height * row_step``, and the layout errors of :func:`point_dtype`.
+    Non-measurements follow the module docstring's rules.
+    """
+    dtype = point_dtype(list(message.fields), int(message.point_step), bool(message.is_bigendian), path, record)
+    missing = [axis for axis in "xyz" if axis not in dtype.names]
+    if missing:
+        raise InputError(f"no {', '.join(missing)} field (fields: {', '.join(dtype.names) or 'none'})", path, record)
+    axes = [_scalar(dtype, axis, path, record) for axis in "xyz"]
+    if any(kind.kind != "f" for kind in axes):
+        raise InputError("x, y, z must be FLOAT32 or FLOAT64, got "
+                         f"{', '.join(kind.name for kind in axes)}", path, record)
+    view = _grid_view(message, dtype, path, record).reshape(-1) if message.height else np.empty(0, dtype)
+    xyz = np.empty((len(view), 3), dtype=np.result_type(*axes).newbyteorder("="))
+    for column, axis in enumerate("xyz"):
+        xyz[:, column] = view[axis]
+    intensity_field = _first_present(dtype, INTENSITY_FIELDS)
+    intensity = None
+    if intensity_field is not None:
+        _scalar(dtype, intensity_field, path, record)
+        intensity = view[intensity_field].astype(np.float32)
+    ring_field = _first_present(dtype, RING_FIELDS)
+    ring = _ring(view, dtype, ring_field, path, record) if ring_field is not None else None
+    keep = _measurements(xyz, intensity, bool(message.is_dense), drop_nonfinite, path, record)
+    dropped = 0
+    if keep is not None:
+        dropped = len(xyz) - int(keep.sum())
+        xyz = xyz[keep]
+        intensity = None if intensity is None else intensity[keep]
+        ring = None if ring is None else ring[keep]
+    stamp = message.header.stamp
+    return PointCloud(xyz, intensity, ring, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
+                      str(message.header.frame_id), int(message.height), int(message.width), dropped,
+                      intensity_field, ring_field, tuple(field.name for field in message.fields))
+
+
+def _ring(view: np.ndarray, dtype: np.dtype, name: str, path, record) -> np.ndarray:
+    """The ring column as int64; a float ring must hold whole non-negative numbers."""
+    kind = _scalar(dtype, name, path, record)
+    values = view[name]
+    if kind.kind == "f":
+        whole = np.isfinite(values) & (values == np.rint(values)) & (values >= 0)
+        if not whole.all():
+            first = int(np.argmin(whole))
+            raise InputError(f"ring field {name!r} ({kind.name}) holds {values[first]!r} at point {first}, not a "
+                             "laser number", path, record)
+    return values.astype(np.int64)
+
+
+def _measurements(xyz: np.ndarray, intensity: np.ndarray | None, is_dense: bool, drop_nonfinite: bool,
+                  path, record) -> np.ndarray | None:
+    """Which points to keep (None: all), or an ``InputError`` counting the points rangekit refuses."""
+    finite = np.isfinite(xyz).all() and (intensity is None or np.isfinite(intensity).all())
+    nonfinite = np.zeros(len(xyz), dtype=bool)
+    if not finite:
+        nonfinite = ~np.isfinite(xyz).all(axis=1)
+        if intensity is not None:
+            nonfinite |= ~np.isfinite(intensity)
+    far = beyond_max_range(xyz)
+    refused = far | nonfinite if is_dense else far
+    if refused.any() and not drop_nonfinite:
+        problems = []
+        if is_dense and nonfinite.any():
+            problems.append(f"{int(nonfinite.sum())} of {len(xyz)} points have non-finite values (first at point "
+                            f"{int(np.argmax(nonfinite))}) though is_dense says every point is finite")
+        if far.any():
+            first = int(np.argmax(far))
+            problems.append(f"{int(far.sum())} of {len(xyz)} points lie beyond {MAX_RANGE_M:g} m, farther than a "
+                            f"LiDAR measures (first at point {first}: {', '.join(f'{v:.3g}' for v in xyz[first])})")
+        raise InputError("; ".join(problems) + "; pass drop_nonfinite=True (rangekit convert: --drop-nonfinite) to "
+                         "drop them", path, record)
+    bad = nonfinite | far
+    return ~bad if bad.any() else None
