@@ -36,11 +36,12 @@ def _magnitudes(xyz: np.ndarray) -> np.ndarray:
 def beyond_max_range(xyz: np.ndarray) -> np.ndarray:
     """(N,) bool: finite points of (N, >=3) ``xyz`` farther than ``MAX_RANGE_M`` from the origin (3D)."""
     xyz = np.asarray(xyz)
-    with np.errstate(invalid="ignore"):  # NaN compares False: the per-point pass sorts it out
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN compares False: the per-point pass sorts it out
         if _magnitudes(xyz).max(initial=0) <= MAX_RANGE_M / np.sqrt(3.0):  # the common case, without a per-point pass
             return np.zeros(len(xyz), dtype=bool)
-        squared = np.square(xyz[:, :3], dtype=np.float64).sum(axis=1)  # float64: a float32 1e30 squares without overflow
-        return np.isfinite(squared) & (squared > MAX_RANGE_M**2)
+        # float64: a float32 1e30 squares without overflow; a float64 1e200 squares to inf, and is far all the same
+        squared = np.square(xyz[:, :3], dtype=np.float64).sum(axis=1)
+        return np.isfinite(xyz[:, :3]).all(axis=1) & (squared > MAX_RANGE_M**2)
 
 
 def implausible_fraction(xyz: np.ndarray) -> float:

@@ -165,7 +165,8 @@ class RosBag:
 
     def topics_text(self) -> str:
         """The bag's topics as ``/topic (type, N messages)``, for error messages."""
-        listed = ", ".join(f"{t.topic} ({t.schema_name}, {t.message_count} messages)" for t in self.topics())
+        listed = ", ".join(f"{t.topic} ({t.schema_name}, {t.message_count} message{'' if t.message_count == 1 else 's'})"
+                           for t in self.topics())
         return listed or "none"
 
     def topic_channels(self, topic: str, schema_name: str | None = None) -> list[Channel]:

@@ -1,0 +1,160 @@
+"""ROS 2 bags (MCAP) of PointCloud2: decoded points equal the simulator's exactly, in every layout drivers use.
+
+The bags are written here with mcap-ros2-support's writer from simulator
+scans (``rangekit.synth``, which knows each point's true laser row); one
+message is packed byte by byte with ``struct`` so that the decoder is also
+checked against a writer that shares no code with it.
+"""
+from __future__ import annotations
+
+import struct
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from mcap.writer import CompressionType, IndexType
+
+from rangekit.io.pointcloud2 import decode_pointcloud2
+from rangekit.io.rosbag import POINTCLOUD2, PointCloudTopic, RosBag
+from rangekit.synth.rosbag_writer import CloudLayout, pointcloud2_message, velodyne_rings, write_pointcloud2_bag
+from rosbag_builder import STAMP_NS, STRING_DEFINITION, rewrite_bag, small_scan, write_bag
+
+
+@pytest.fixture(scope="module")
+def scans():
+    return [small_scan(0), small_scan(1)]
+
+
+LAYOUTS = {
+    "float32-ring-little": CloudLayout(),
+    "float64-ring-big": CloudLayout(xyz_type="f8", big_endian=True),
+    "float32-no-ring": CloudLayout(ring_field=None),
+    "float32-channel-padded": CloudLayout(ring_field="channel", point_padding=7),
+    "float64-big-padded-no-intensity": CloudLayout(xyz_type="f8", big_endian=True, point_padding=5, intensity=False),
+    "organised-float32-little": CloudLayout(organised=True),
+    "organised-float64-big-row-padding": CloudLayout(xyz_type="f8", big_endian=True, organised=True, point_padding=3,
+                                                     row_padding=11),
+    "organised-no-ring-padded": CloudLayout(organised=True, ring_field=None, point_padding=4),
+}
+
+
+@pytest.mark.parametrize("name", LAYOUTS)
+def test_decoded_points_equal_the_simulator_s(tmp_path, scans, name):
+    layout = LAYOUTS[name]
+    bag = write_bag(tmp_path / "scan.mcap", scans, layout)
+    with PointCloudTopic(bag, "/points") as topic:
+        assert len(topic) == 2
+        for i, scan in enumerate(scans):
+            cloud = topic[i]
+            assert cloud.xyz.dtype == np.dtype(layout.xyz_type)
+            assert np.array_equal(cloud.xyz, scan.points[:, :3])
+            if layout.intensity:
+                assert cloud.intensity_field == "intensity" and np.array_equal(cloud.intensity, scan.points[:, 3])
+            else:
+                assert cloud.intensity is None and cloud.intensity_field is None
+            if layout.ring_field:
+                assert cloud.ring_field == layout.ring_field
+                assert np.array_equal(cloud.ring, velodyne_rings(16)[scan.laser])
+            else:
+                assert cloud.ring is None
+            cells = 16 * 900 if layout.organised else len(scan.points)
+            assert (cloud.height, cloud.width) == ((16, 900) if layout.organised else (1, len(scan.points)))
+            assert cloud.dropped == cells - len(scan.points)  # organised: the shots without a return
+            assert (cloud.dropped > 0) == layout.organised
+            assert cloud.stamp_ns == STAMP_NS + i * 100_000_000 and cloud.frame_id == f"lidar{i}"
+            assert topic.log_time(i) == 1_000_000_000 + i * 100_000_000
+
+
+def _field(name: str, offset: int, datatype: int, count: int = 1) -> SimpleNamespace:
+    return SimpleNamespace(name=name, offset=offset, datatype=datatype, count=count)
+
+
+def test_a_message_packed_byte_by_byte_decodes_to_its_values():
+    # Big-endian: x, y, z float64, a 3-byte gap, ring uint16 (Ouster's "channel"), intensity uint8, 1 pad byte;
+    # two rows of two points, each row followed by 6 padding bytes.
+    points = [(1.5, -2.25, 0.125, 7, 200), (3.0, 4.0, -1.0, 0, 13), (-0.5, 0.0, 2.0, 65535, 0), (10.0, 20.0, 30.0, 9, 255)]
+    point_step, row_step = 24 + 3 + 2 + 1 + 1, 2 * 31 + 6
+    rows = []
+    for row in (points[:2], points[2:]):
+        packed = b"".join(struct.pack(">ddd", x, y, z) + b"\xee" * 3 + struct.pack(">HB", ring, i) + b"\xee"
+                          for x, y, z, ring, i in row)
+        rows.append(packed + b"\xff" * 6)
+    fields = [_field("x", 0, 8), _field("y", 8, 8), _field("z", 16, 8), _field("channel", 27, 4),
+              _field("intensity", 29, 2)]
+    message = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=12, nanosec=34), frame_id="os_lidar"),
+                              height=2, width=2, fields=fields, is_bigendian=True, point_step=point_step,
+                              row_step=row_step, data=b"".join(rows), is_dense=True)
+    cloud = decode_pointcloud2(message)
+    assert cloud.xyz.tolist() == [list(p[:3]) for p in points]
+    assert cloud.ring.tolist() == [7, 0, 65535, 9] and cloud.ring_field == "channel"
+    assert cloud.intensity.tolist() == [200.0, 13.0, 0.0, 255.0]
+    assert cloud.stamp_ns == 12_000_000_034 and cloud.frame_id == "os_lidar"
+
+
+def test_an_unused_field_with_count_above_one_is_skipped_over():
+    # x, y, z float32, then "normal" FLOAT32 x 3 (a sub-array), then intensity float32.
+    values = [(1.0, 2.0, 3.0, (0.1, 0.2, 0.3), 0.5), (-4.0, 5.5, 6.0, (0.0, 0.0, 1.0), 0.25)]
+    data = b"".join(struct.pack("<3f3ff", *p[:3], *p[3], p[4]) for p in values)
+    fields = [_field("x", 0, 7), _field("y", 4, 7), _field("z", 8, 7), _field("normal", 12, 7, 3),
+              _field("intensity", 24, 7)]
+    message = SimpleNamespace(header=SimpleNamespace(stamp=SimpleNamespace(sec=0, nanosec=0), frame_id=""), height=1,
+                              width=2, fields=fields, is_bigendian=False, point_step=28, row_step=56, data=data,
+                              is_dense=True)
+    cloud = decode_pointcloud2(message)
+    assert cloud.xyz.tolist() == [[1.0, 2.0, 3.0], [-4.0, 5.5, 6.0]]
+    assert cloud.intensity.tolist() == [0.5, 0.25] and cloud.ring is None
+
+
+def test_messages_come_in_log_time_order(tmp_path, scans):
+    layout = CloudLayout()
+    third = small_scan(2)
+    messages = [("/points", pointcloud2_message(scan, layout, STAMP_NS, str(seed)), log_time)
+                for scan, seed, log_time in ((scans[0], 0, 300), (scans[1], 1, 100), (third, 2, 200))]
+    bag = write_pointcloud2_bag(tmp_path / "shuffled.mcap", messages, chunk_size=1)
+    with PointCloudTopic(bag, "/points") as topic:
+        assert [topic.log_time(i) for i in range(3)] == [100, 200, 300]
+        assert [topic[i].frame_id for i in range(3)] == ["1", "2", "0"]
+        assert np.array_equal(topic[1].xyz, third.points[:, :3])
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", ""])
+@pytest.mark.parametrize("chunk_size", [1, 1 << 24])
+def test_every_chunk_compression_and_chunking_reads_back(tmp_path, scans, compression, chunk_size):
+    bag = write_bag(tmp_path / "scan.mcap", scans, compression=compression, chunk_size=chunk_size)
+    with PointCloudTopic(bag, "/points") as topic:
+        for i in (1, 0, 1):  # out of order: a chunk kept for the next read must not serve another
+            assert np.array_equal(topic[i].xyz, scans[i].points[:, :3])
+        spans = [topic.input_span(i) for i in range(2)]
+    size = bag.stat().st_size
+    assert all(span.path == str(bag) and 0 < span.offset and span.offset + span.length < size for span in spans)
+    if chunk_size == 1:  # one chunk per message: each frame's span is its own
+        assert spans[0].offset + spans[0].length <= spans[1].offset
+    else:
+        assert spans[0] == spans[1]
+
+
+def test_chunks_without_message_indexes_are_read_to_index_them(tmp_path, scans):
+    bag = write_bag(tmp_path / "scan.mcap", scans, chunk_size=1)
+    bare = rewrite_bag(bag, tmp_path / "bare.mcap", index_types=IndexType.CHUNK, chunk_size=1)
+    with RosBag(bare) as opened:
+        assert opened.chunks and all(not chunk.message_index_offsets for chunk in opened.chunks)
+    with PointCloudTopic(bare, "/points") as topic:
+        assert len(topic) == 2
+        assert all(np.array_equal(topic[i].xyz, scans[i].points[:, :3]) for i in range(2))
+
+
+def test_topics_are_listed_with_their_types_and_counts(tmp_path, scans):
+    extra = [("/chatter", "std_msgs/msg/String", STRING_DEFINITION, {"data": f"hello {i}"}, 5 + i) for i in range(3)]
+    messages = [(topic, pointcloud2_message(scans[0], CloudLayout(), STAMP_NS), t)
+                for topic, t in (("/points", 10), ("/points", 20), ("/velodyne_points", 30))]
+    bag = write_pointcloud2_bag(tmp_path / "mixed.mcap", messages, extra_topics=extra)
+    with RosBag(bag) as opened:
+        listed = [(t.topic, t.schema_name, t.message_count) for t in opened.topics()]
+    assert listed == [("/chatter", "std_msgs/msg/String", 3), ("/points", POINTCLOUD2, 2),
+                      ("/velodyne_points", POINTCLOUD2, 1)]
+    # Counted from the message indexes where a bag has no statistics record.
+    plain = rewrite_bag(bag, tmp_path / "no-stats.mcap", use_statistics=False, compression=CompressionType.NONE)
+    with RosBag(plain) as opened:
+        assert opened.statistics is None
+        assert [(t.topic, t.message_count) for t in opened.topics()] == [("/chatter", 3), ("/points", 2),
+                                                                          ("/velodyne_points", 1)]
