@@ -170,13 +170,8 @@ def decode_pointcloud2(message: Any, path: str | Path | None = None, record: str
         intensity = view[intensity_field].astype(np.float32)
     ring_field = _first_present(dtype, RING_FIELDS)
     ring = _ring(view, dtype, ring_field, path, record) if ring_field is not None else None
-    keep = _measurements(xyz, intensity, bool(message.is_dense), drop_nonfinite, path, record)
-    dropped = 0
-    if keep is not None:
-        dropped = len(xyz) - int(keep.sum())
-        xyz = xyz[keep]
-        intensity = None if intensity is None else intensity[keep]
-        ring = None if ring is None else ring[keep]
+    xyz, intensity, ring, dropped = _measurements(xyz, intensity, ring, bool(message.is_dense), drop_nonfinite,
+                                                  path, record)
     stamp = message.header.stamp
     return PointCloud(xyz, intensity, ring, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
                       str(message.header.frame_id), int(message.height), int(message.width), dropped,
@@ -196,27 +191,43 @@ def _ring(view: np.ndarray, dtype: np.dtype, name: str, path, record) -> np.ndar
     return values.astype(np.int64)
 
 
-def _measurements(xyz: np.ndarray, intensity: np.ndarray | None, is_dense: bool, drop_nonfinite: bool,
-                  path, record) -> np.ndarray | None:
-    """Which points to keep (None: all), or an ``InputError`` counting the points rangekit refuses."""
-    finite = np.isfinite(xyz).all() and (intensity is None or np.isfinite(intensity).all())
-    nonfinite = np.zeros(len(xyz), dtype=bool)
-    if not finite:
-        nonfinite = ~np.isfinite(xyz).all(axis=1)
-        if intensity is not None:
-            nonfinite |= ~np.isfinite(intensity)
+def _finite(xyz: np.ndarray, intensity: np.ndarray | None) -> np.ndarray | None:
+    """(N,) bool: points whose x, y, z and intensity are all finite; None when every point is (the common case)."""
+    if np.isfinite(xyz).all() and (intensity is None or np.isfinite(intensity).all()):
+        return None
+    finite = np.isfinite(xyz[:, 0]) & np.isfinite(xyz[:, 1]) & np.isfinite(xyz[:, 2])  # columns: faster than all(axis=1)
+    return finite if intensity is None else finite & np.isfinite(intensity)
+
+
+def _measurements(xyz: np.ndarray, intensity: np.ndarray | None, ring: np.ndarray | None, is_dense: bool,
+                  drop_nonfinite: bool, path, record):
+    """(xyz, intensity, ring, dropped): the points kept by the module docstring's rules, and how many were left out.
+
+    An ``InputError`` counts the points rangekit refuses. The range check
+    runs on the finite points only, where it needs no per-point pass unless
+    one is far; points are left out with ``np.compress``, several times
+    faster than boolean indexing of (N, 3).
+    """
+    count = len(xyz)
+    finite = _finite(xyz, intensity)
+    if finite is not None:
+        index = np.flatnonzero(finite)
+        xyz, intensity, ring = (None if a is None else np.compress(finite, a, axis=0) for a in (xyz, intensity, ring))
     far = beyond_max_range(xyz)
-    refused = far | nonfinite if is_dense else far
-    if refused.any() and not drop_nonfinite:
+    refused_nonfinite = count - len(xyz) if is_dense else 0
+    if (refused_nonfinite or far.any()) and not drop_nonfinite:
         problems = []
-        if is_dense and nonfinite.any():
-            problems.append(f"{int(nonfinite.sum())} of {len(xyz)} points have non-finite values (first at point "
-                            f"{int(np.argmax(nonfinite))}) though is_dense says every point is finite")
+        if refused_nonfinite:
+            problems.append(f"{refused_nonfinite} of {count} points have non-finite values (first at point "
+                            f"{int(np.argmin(finite))}) though is_dense says every point is finite")
         if far.any():
             first = int(np.argmax(far))
-            problems.append(f"{int(far.sum())} of {len(xyz)} points lie beyond {MAX_RANGE_M:g} m, farther than a "
-                            f"LiDAR measures (first at point {first}: {', '.join(f'{v:.3g}' for v in xyz[first])})")
+            problems.append(f"{int(far.sum())} of {count} points lie beyond {MAX_RANGE_M:g} m, farther than a LiDAR "
+                            f"measures (first at point {first if finite is None else int(index[first])}: "
+                            f"{', '.join(f'{v:.3g}' for v in xyz[first])})")
         raise InputError("; ".join(problems) + "; pass drop_nonfinite=True (rangekit convert: --drop-nonfinite) to "
                          "drop them", path, record)
-    bad = nonfinite | far
-    return ~bad if bad.any() else None
+    if far.any():
+        near = ~far
+        xyz, intensity, ring = (None if a is None else np.compress(near, a, axis=0) for a in (xyz, intensity, ring))
+    return xyz, intensity, ring, count - len(xyz)
