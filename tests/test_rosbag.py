@@ -158,3 +158,115 @@ def test_topics_are_listed_with_their_types_and_counts(tmp_path, scans):
         assert opened.statistics is None
         assert [(t.topic, t.message_count) for t in opened.topics()] == [("/chatter", 3), ("/points", 2),
                                                                           ("/velodyne_points", 1)]
+
+
+# ---------------------------------------------------------------- the adapter: conversion, resume, CLI, viewer
+NUMBERINGS = {
+    # Velodyne's driver counts rings from the lowest laser up, Ouster's channel from the top down; the third
+    # interleaves the halves as raw laser ids do.
+    "velodyne-ring-bottom-up": ("ring", lambda laser: 15 - laser),
+    "ouster-channel-top-down": ("channel", lambda laser: laser),
+    "interleaved-ring": ("ring", lambda laser: np.r_[np.arange(15, 0, -2), np.arange(14, -1, -2)][laser]),
+}
+
+
+def _numbered_bag(path, scans, numbering: str, organised: bool = False):
+    field, number = NUMBERINGS[numbering]
+    layout = CloudLayout(ring_field=field, organised=organised, point_padding=6)
+    rings = number(np.arange(16))
+    messages = [("/points", pointcloud2_message(scan, layout, STAMP_NS + i, "lidar", rings), 10 + i)
+                for i, scan in enumerate(scans)]
+    return write_pointcloud2_bag(path, messages, chunk_size=1)
+
+
+def _convert(bag, out, **config):
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+
+    return convert(ConvertConfig("rosbag", [str(bag)], input_options={"topic": "/points"}, **config), out,
+                   RunOptions(workers=1))
+
+
+@pytest.mark.parametrize("numbering, organised", [("velodyne-ring-bottom-up", False), ("ouster-channel-top-down", True),
+                                                  ("interleaved-ring", False)])
+def test_converted_rows_from_the_ring_field_are_the_simulators_true_rows(tmp_path, scans, numbering, organised):
+    from rangekit.shards import ShardDataset
+    from test_ring_columns import point_rows
+
+    bag = _numbered_bag(tmp_path / "drive.mcap", scans, numbering, organised)
+    result = _convert(bag, tmp_path / "out", intrinsics_frames=1)
+    sensor = result.manifest.sensor
+    assert sensor["rings"] == [int(v) for v in NUMBERINGS[numbering][1](np.arange(16))]  # row r holds laser r's ring
+    assert sensor["intrinsics"]["diagnostics"]["method"] == "ring"
+    ds = ShardDataset(tmp_path / "out")
+    assert ds.frame_ids == ["drive-000000", "drive-000001"]
+    for k, scan in enumerate(scans):
+        sample = ds.sample(k)
+        assert sample.meta["source"] == f"drive.mcap:/points:{k}" and sample.meta["dataset"] == "rosbag"
+        assert np.array_equal(point_rows(sample, len(scan.points)), scan.laser)  # frame 1 was not fitted on
+    assert result.manifest.config["input_options"] == {"topic": "/points"}
+
+
+def test_resume_reuses_unchanged_messages_and_redoes_a_changed_one(tmp_path, scans):
+    bag = _numbered_bag(tmp_path / "drive.mcap", scans, "velodyne-ring-bottom-up")
+    first = _convert(bag, tmp_path / "out", intrinsics_frames=1, frames_per_shard=1)
+    assert (first.written, first.reused) == (2, 0)
+    again = _convert(bag, tmp_path / "out", intrinsics_frames=1, frames_per_shard=1)
+    assert (again.written, again.reused) == (0, 2)
+    # The second message replaced by another sweep: its chunk record changes, the first message's does not.
+    _numbered_bag(bag, [scans[0], small_scan(2)], "velodyne-ring-bottom-up")
+    changed = _convert(bag, tmp_path / "out", intrinsics_frames=1, frames_per_shard=1)
+    assert (changed.written, changed.reused) == (1, 1)
+    fresh = _convert(bag, tmp_path / "fresh", intrinsics_frames=1, frames_per_shard=1)
+    for name in ("shard-00000.mcap", "shard-00001.mcap"):
+        assert (tmp_path / "out" / name).read_bytes() == (tmp_path / "fresh" / name).read_bytes()
+    assert fresh.manifest.frames[1].inputs == changed.manifest.frames[1].inputs
+
+
+def test_the_viewer_shows_the_shards_sample(tmp_path, scans):
+    from rangekit.shards import ShardDataset
+    from rangekit.viz import ViewOptions, open_view
+    from test_adapters import assert_same_sample
+
+    bag = _numbered_bag(tmp_path / "drive.mcap", scans, "interleaved-ring")
+    _convert(bag, tmp_path / "out", intrinsics_frames=1, layers=2, split="drive")  # the CLI's split: the bag's name
+    content = open_view(bag, 0, ViewOptions(layers=2, input_options={"topic": "/points"}))
+    assert_same_sample(content.sample, ShardDataset(tmp_path / "out").sample(0))
+    assert np.array_equal(content.rows, scans[0].laser)
+
+
+def test_calibrate_fits_the_lines_of_the_ring_rows(tmp_path, scans):
+    from rangekit import datasets
+
+    bag = _numbered_bag(tmp_path / "drive.mcap", scans, "velodyne-ring-bottom-up")
+    intrinsics, accumulator, root, used = datasets.estimate_laser_model(
+        datasets.get("rosbag"), [bag], "", 2, None, False, {"topic": "/points"})
+    assert (intrinsics.num_lasers, accumulator, root, used) == (16, None, bag, 2)
+    truth = scans[0].spec
+    assert np.degrees(np.abs(intrinsics.inclination - truth.inclination)).max() < 0.01
+    assert np.abs(intrinsics.height - truth.height).max() < 0.01
+
+
+def test_cli_inspect_lists_the_topics_and_convert_names_a_missing_one(tmp_path, scans):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+
+    extra = [("/chatter", "std_msgs/msg/String", STRING_DEFINITION, {"data": "hi"}, 5)]
+    messages = [(topic, pointcloud2_message(scans[0], CloudLayout(), STAMP_NS), t)
+                for topic, t in (("/front/points", 10), ("/rear/points", 20), ("/rear/points", 30))]
+    bag = write_pointcloud2_bag(tmp_path / "two.mcap", messages, extra_topics=extra)
+    runner = CliRunner()
+    listed = runner.invoke(app, ["inspect", str(bag)], terminal_width=200)
+    assert listed.exit_code == 0, listed.output
+    lines = [" ".join(line.replace("│", " ").split()) for line in listed.output.splitlines()]
+    assert "/chatter std_msgs/msg/String 1" in lines
+    assert "/front/points sensor_msgs/msg/PointCloud2 1 yes (--topic)" in lines
+    assert "/rear/points sensor_msgs/msg/PointCloud2 2 yes (--topic)" in lines
+    missing = runner.invoke(app, ["convert", "rosbag", str(bag), "--out", str(tmp_path / "o")], terminal_width=400)
+    assert missing.exit_code == 2 and "Traceback" not in missing.output
+    assert (f"error: {bag}: pass --topic: the bag's sensor_msgs/msg/PointCloud2 topics are /front/points, "
+            "/rear/points") in " ".join(missing.output.split())
+    wrong = runner.invoke(app, ["convert", str(bag), "--topic", "/chatter", "--out", str(tmp_path / "o")],
+                          terminal_width=400)
+    assert wrong.exit_code == 2
+    assert "topic '/chatter' carries std_msgs/msg/String, not sensor_msgs/msg/PointCloud2" in " ".join(wrong.output.split())

@@ -16,15 +16,16 @@ from rangekit.errors import ConfigError
 from rangekit.quality import QualityError, QualityGates, check_estimate
 
 from .common import console, dataset_inputs, plain, reports_errors
-from .convert import COLUMNS, DROP_NONFINITE, GATE, POINT_DTYPE, SENSOR, expected_lasers, input_options, report_sensor
+from .convert import (COLUMNS, DROP_NONFINITE, GATE, POINT_DTYPE, SENSOR, TOPIC, expected_lasers, input_options,
+                      report_sensor)
 
 
 
 @reports_errors
 def calibrate_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A dataset of raw scans: a KITTI object root "
-                                       "(holding training/velodyne) or split folder, or point-cloud files or folders. "
-                                       "Detected, or named first (kitti, points)."),
+                                       "(holding training/velodyne) or split folder, point-cloud files or folders, or "
+                                       "a ROS 2 bag. Detected, or named first (kitti, points, rosbag)."),
     out: Path = typer.Option(..., "--out", "-o", help="Where to write the intrinsics JSON."),
     frames: int = typer.Option(3, help="Frames that vote together (the first N of the split)."),
     split: str = typer.Option("training", help="Split folder under PATH."),
@@ -37,6 +38,7 @@ def calibrate_command(
     drop_nonfinite: bool = DROP_NONFINITE,
     columns: str = COLUMNS,
     point_dtype: str = POINT_DTYPE,
+    topic: str = TOPIC,
 ) -> None:
     """Estimate a scanner's laser intrinsics; print a per-laser table, write JSON and the accumulator PNG.
 
@@ -56,7 +58,7 @@ def calibrate_command(
     gates = QualityGates(num_lasers=expected).with_overrides(gate or [])
     started = time.perf_counter()
     intr, accumulator, root, n = datasets.estimate_laser_model(
-        adapter, paths, split, frames, expected, drop_nonfinite, input_options(columns, point_dtype))
+        adapter, paths, split, frames, expected, drop_nonfinite, input_options(columns, point_dtype, topic=topic))
     elapsed = time.perf_counter() - started
     failures = check_estimate(intr, gates)
     png = png or out.with_suffix(".hough.png")

@@ -45,13 +45,15 @@ LABELS = typer.Option(None, help="points: a folder of per-frame labels, FRAME_ID
                       "docs/points.md) or FRAME_ID.txt (KITTI label_2 rows, with --calib).")
 CALIB = typer.Option(None, help="points: the KITTI calibration of .txt labels: one file for every frame, or a folder "
                      "of FRAME_ID.txt.")
+TOPIC = typer.Option("", help="rosbag: the sensor_msgs/msg/PointCloud2 topic, one frame per message (default: the "
+                     "bag's only PointCloud2 topic).")
 
 
 def input_options(columns: str = "", point_dtype: str = "", labels: Path | None = None,
-                  calib: Path | None = None) -> dict | None:
+                  calib: Path | None = None, topic: str = "") -> dict | None:
     """The dataset input options given on the command line (None: none); the adapter checks them."""
     given = {"columns": columns or None, "point_dtype": point_dtype or None,
-             "labels": str(labels) if labels else None, "calib": str(calib) if calib else None}
+             "labels": str(labels) if labels else None, "calib": str(calib) if calib else None, "topic": topic or None}
     return {k: v for k, v in given.items() if v is not None} or None
 
 
@@ -164,8 +166,9 @@ def _summary(result: ConvertResult) -> None:
 
 INPUTS = typer.Argument(..., metavar="PATH",
                         help="The inputs: a KITTI object root (holding training/velodyne) or split folder, Waymo "
-                        ".tfrecord segments, or point-cloud files or folders (points). The dataset is detected from "
-                        "the first PATH, or named first: kitti, waymo, points.")
+                        ".tfrecord segments, point-cloud files or folders (points), or ROS 2 bags (.mcap files or "
+                        "rosbag2 folders; rosbag). The dataset is detected from the first PATH, or named first: "
+                        "kitti, waymo, points, rosbag.")
 
 
 @reports_errors
@@ -199,12 +202,13 @@ def convert_command(
     point_dtype: str = POINT_DTYPE,
     labels: Path = LABELS,
     calib: Path = CALIB,
+    topic: str = TOPIC,
 ) -> None:
     """Convert a dataset into shards: read (raw scans: estimate or load the laser intrinsics), assemble, write shards.
 
     `rangekit convert PATH` detects the dataset; `rangekit convert kitti ROOT`,
-    `rangekit convert waymo SEGMENT...` and `rangekit convert points DIR|FILE...`
-    name it.
+    `rangekit convert waymo SEGMENT...`, `rangekit convert points DIR|FILE...`
+    and `rangekit convert rosbag BAG.mcap --topic /points` name it.
     """
     adapter, paths = dataset_inputs(inputs)
     config = ConvertConfig(adapter.name, [str(p) for p in paths], split=split or adapter.default_split(paths),
@@ -214,5 +218,5 @@ def convert_command(
                            num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),
                            accept_low_quality=accept_low_quality, compression=compression,
                            drop_nonfinite=drop_nonfinite,
-                           input_options=input_options(columns, point_dtype, labels, calib))
+                           input_options=input_options(columns, point_dtype, labels, calib, topic))
     _run(config, out, RunOptions(engine=engine, workers=workers, address=address, overwrite=overwrite))

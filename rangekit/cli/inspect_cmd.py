@@ -5,21 +5,46 @@ import numpy as np
 import typer
 from rich.table import Table
 
+from rangekit.datasets.rosbag import bag_files
+from rangekit.io.rosbag import POINTCLOUD2, RosBag
+
 from .common import console, dataset_inputs, plain, reports_errors
+
+
+def bag_topics_table(bag) -> Table:
+    """A ROS 2 bag's topics: name, message type, message count; PointCloud2 topics (what rangekit reads) marked."""
+    with RosBag(bag) as opened:
+        topics = opened.topics()
+    table = Table(title=f"{plain(bag)} ({len(topics)} topic{'' if len(topics) == 1 else 's'})")
+    for col in ("topic", "type", "messages", "frames"):
+        table.add_column(plain(col))
+    for t in topics:
+        table.add_row(plain(t.topic), plain(t.schema_name), str(t.message_count),
+                      "yes (--topic)" if t.schema_name == POINTCLOUD2 else "")
+    return table
 
 
 @reports_errors
 def inspect_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A KITTI object root (holding training/velodyne) "
-                                       "or split folder, or a Waymo .tfrecord segment. Detected, or named first: "
-                                       "kitti, waymo."),
+                                       "or split folder, a Waymo .tfrecord segment, or a ROS 2 bag (.mcap). Detected, "
+                                       "or named first: kitti, waymo, points, rosbag."),
     split: str = typer.Option("training", help="KITTI: the split folder under PATH."),
     limit: int = typer.Option(0, help="Read at most this many frames (0: all)."),
+    topic: str = typer.Option("", help="ROS 2 bags: a PointCloud2 topic to read frame by frame (without it, the "
+                              "bag's topics are listed)."),
 ) -> None:
-    """Summarise a dataset: points, range, boxes per class and difficulty, frame by frame."""
+    """Summarise a dataset: points, range, boxes per class and difficulty, frame by frame; a ROS 2 bag's topics."""
     adapter, paths = dataset_inputs(inputs, "inspect")
     for path in paths:
-        ds = adapter.reader(path, split, False)
+        if adapter.name == "rosbag":
+            for bag in bag_files(path):
+                console.print(bag_topics_table(bag))
+            if not topic:
+                continue
+            ds = adapter.open_scans([path], {"topic": topic}, False)
+        else:
+            ds = adapter.reader(path, split, False)
         table = Table(title=f"{plain(getattr(ds, 'root', path))} ({len(ds)} frames)")
         for col in ("frame", "points", "max range [m]", "boxes", "classes", "difficulty"):
             table.add_column(plain(col))

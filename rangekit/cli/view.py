@@ -6,7 +6,7 @@ from pathlib import Path
 import typer
 
 from .common import console, err_console, plain, reports_errors
-from .convert import CALIB, COLUMNS, LABELS, POINT_DTYPE, input_options
+from .convert import CALIB, COLUMNS, LABELS, POINT_DTYPE, TOPIC, input_options
 
 app = typer.Typer(help="Look at data in the Rerun viewer (or save a recording to open later).", no_args_is_help=True)
 
@@ -17,8 +17,8 @@ def view_frame(
     source: Path = typer.Argument(
         ...,
         help="A shards folder (manifest.json), a KITTI object root (training/velodyne/*.bin), "
-        "a KITTI .bin scan, a Waymo .tfrecord segment, or a point-cloud file (.npy, .pcd, .ply; a .bin with "
-        "--columns) or folder of them.",
+        "a KITTI .bin scan, a Waymo .tfrecord segment, a point-cloud file (.npy, .pcd, .ply; a .bin with "
+        "--columns) or folder of them, or a ROS 2 bag (.mcap, with --topic).",
     ),
     index: int = typer.Option(0, "--index", "-i", help="Frame to show, 0-based, in the source's frame order."),
     save: Path | None = typer.Option(
@@ -47,6 +47,7 @@ def view_frame(
     point_dtype: str = POINT_DTYPE,
     labels: Path = LABELS,
     calib: Path = CALIB,
+    topic: str = TOPIC,
 ) -> None:
     """Show one frame: 3D points and boxes beside the range image, masks, labels, layers and RCD fields."""
     from rangekit import datasets, rcd, viz  # the viewer (Rerun) loads only for this command
@@ -60,7 +61,7 @@ def view_frame(
     if rcd_pixels is not None and len(pixels) == 0:
         overlay = None
     options = ViewOptions(width=width or None, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by,
-                          layers=layers or None, input_options=input_options(columns, point_dtype, labels, calib))
+                          layers=layers or None, input_options=input_options(columns, point_dtype, labels, calib, topic))
     kind = source_kind(source)
     if save is None and connect is None:
         viz.require_display()

@@ -11,10 +11,11 @@ from pathlib import Path
 from ..calibration.hough import HoughAccumulator
 from ..errors import ConfigError, InputError
 from ..sensor import LaserIntrinsics
-from . import kitti, points, waymo
+from . import kitti, points, rosbag, waymo
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
-ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER, points.ADAPTER)}
+ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER, points.ADAPTER,
+                                                                          rosbag.ADAPTER)}
 
 
 def names() -> list[str]:
@@ -81,5 +82,6 @@ __all__ = [
     "kitti",
     "names",
     "points",
+    "rosbag",
     "waymo",
 ]

@@ -38,14 +38,14 @@ DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4
 """PointField datatype code -> numpy type without byte order (INT8 .. FLOAT64, sensor_msgs/msg/PointField)."""
 DATATYPE_NAMES: dict[int, str] = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32",
                                   7: "FLOAT32", 8: "FLOAT64"}
-INTENSITY_FIELDS: tuple[str, ...] = ("intensity", "reflectivity")
+INTENSITY_FIELDS: tuple[str, ...] = ("intensity", "reflectivity", "reflectance")
 """Field names read as intensity, first present wins."""
 RING_FIELDS: tuple[str, ...] = ("ring", "channel")
 """Field names read as the laser ring, first present wins."""
 
 
 @dataclass
-class PointCloud:
+class CloudMessage:
     """One decoded PointCloud2 message.
 
     ``xyz`` (N, 3) float32 or float64 (as the message stores them), metres
@@ -142,8 +142,8 @@ def _grid_view(message: Any, dtype: np.dtype, path, record) -> np.ndarray:
 
 
 def decode_pointcloud2(message: Any, path: str | Path | None = None, record: str | None = None,
-                       drop_nonfinite: bool = False) -> PointCloud:
-    """A decoded ``sensor_msgs/msg/PointCloud2`` (as mcap-ros2-support returns it) as a :class:`PointCloud`.
+                       drop_nonfinite: bool = False) -> CloudMessage:
+    """A decoded ``sensor_msgs/msg/PointCloud2`` (as mcap-ros2-support returns it) as a :class:`CloudMessage`.
 
     ``path`` and ``record`` (the topic and message) name it in every
     ``InputError``: missing or non-float x, y, z, a used field with count
@@ -173,7 +173,7 @@ def decode_pointcloud2(message: Any, path: str | Path | None = None, record: str
     xyz, intensity, ring, dropped = _measurements(xyz, intensity, ring, bool(message.is_dense), drop_nonfinite,
                                                   path, record)
     stamp = message.header.stamp
-    return PointCloud(xyz, intensity, ring, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
+    return CloudMessage(xyz, intensity, ring, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
                       str(message.header.frame_id), int(message.height), int(message.width), dropped,
                       intensity_field, ring_field, tuple(field.name for field in message.fields))
 

@@ -10,7 +10,7 @@ read from its chunk, which is inflated and checked
 (:func:`~rangekit.shards.mcapread.inflate_chunk`) and kept while the next
 message comes from it too. :class:`PointCloudTopic` decodes a
 ``sensor_msgs/msg/PointCloud2`` topic through mcap-ros2-support into
-:class:`~rangekit.io.pointcloud2.PointCloud` frames.
+:class:`~rangekit.io.pointcloud2.CloudMessage` frames.
 
 A frame's input span (what a resumed conversion fingerprints) is the chunk
 record its message lies in: the smallest byte range of the bag that fixes
@@ -37,7 +37,7 @@ from ..errors import InputError
 from ..fingerprints import InputSpan
 from ..shards.mcapio import MAGIC
 from ..shards.mcapread import COMPRESSIONS, _parse, _records, inflate_chunk, pread_exactly
-from .pointcloud2 import PointCloud, decode_pointcloud2
+from .pointcloud2 import CloudMessage, decode_pointcloud2
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 _FOOTER = struct.Struct("<BQQQI")
@@ -267,7 +267,7 @@ class PointCloudTopic:
     """The ``sensor_msgs/msg/PointCloud2`` messages of one topic of a bag, as point clouds by index.
 
     ``len(topic)`` messages in log-time order; ``topic[i]`` the decoded
-    :class:`PointCloud` (see :func:`decode_pointcloud2` for
+    :class:`CloudMessage` (see :func:`decode_pointcloud2` for
     ``drop_nonfinite``); ``log_time(i)`` (ns) and ``input_span(i)``.
     """
 
@@ -327,7 +327,7 @@ class PointCloudTopic:
                 NotImplementedError) as exc:
             raise InputError(f"the message does not decode as {POINTCLOUD2}: {exc!r}", self.path, record) from None
 
-    def __getitem__(self, index: int) -> PointCloud:
+    def __getitem__(self, index: int) -> CloudMessage:
         if not 0 <= index < len(self):
             raise IndexError(f"message {index} of {len(self)}")
         return decode_pointcloud2(self.message(index), self.path, self.record(index), self.drop_nonfinite)
