@@ -14,6 +14,10 @@ rows ``row_step`` bytes apart and copies out the columns rangekit uses:
 - the laser ring from the first of :data:`RING_FIELDS` present (Velodyne,
   Hesai and Ouster ROS drivers: ``ring``; Ouster exports: ``channel``).
 
+Both name lists are :data:`rangekit.io.points.FIELD_ALIASES`', so a
+PointCloud2 names its columns as every other point-cloud input does; other
+fields (``time``, ``reflectivity``, ...) are skipped over.
+
 Points that are not measurements follow rangekit's rules
 (:mod:`rangekit.point_checks`): a non-dense cloud (``is_dense`` false, the
 organised clouds of most drivers) marks "no return" with NaN, so its
@@ -33,15 +37,16 @@ import numpy as np
 
 from ..errors import InputError
 from ..point_checks import MAX_RANGE_M, beyond_max_range
+from .points import FIELD_ALIASES
 
 DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 """PointField datatype code -> numpy type without byte order (INT8 .. FLOAT64, sensor_msgs/msg/PointField)."""
 DATATYPE_NAMES: dict[int, str] = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32",
                                   7: "FLOAT32", 8: "FLOAT64"}
-INTENSITY_FIELDS: tuple[str, ...] = ("intensity", "reflectivity", "reflectance")
-"""Field names read as intensity, first present wins."""
-RING_FIELDS: tuple[str, ...] = ("ring", "channel")
-"""Field names read as the laser ring, first present wins."""
+INTENSITY_FIELDS: tuple[str, ...] = tuple(name for name, column in FIELD_ALIASES.items() if column == "intensity")
+"""Field names read as intensity (the aliases every point-cloud reader takes), first present wins."""
+RING_FIELDS: tuple[str, ...] = tuple(name for name, column in FIELD_ALIASES.items() if column == "ring")
+"""Field names read as the laser ring (``ring``, Ouster's ``channel``, ...), first present wins."""
 
 
 @dataclass
