@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from mcap.writer import CompressionType, IndexType
 
+from rangekit.errors import ConfigError, InputError
 from rangekit.io.pointcloud2 import decode_pointcloud2
 from rangekit.io.rosbag import POINTCLOUD2, PointCloudTopic, RosBag
 from rangekit.synth.rosbag_writer import CloudLayout, pointcloud2_message, velodyne_rings, write_pointcloud2_bag
@@ -270,3 +271,58 @@ def test_cli_inspect_lists_the_topics_and_convert_names_a_missing_one(tmp_path, 
                           terminal_width=400)
     assert wrong.exit_code == 2
     assert "topic '/chatter' carries std_msgs/msg/String, not sensor_msgs/msg/PointCloud2" in " ".join(wrong.output.split())
+
+
+def test_a_rosbag2_folder_s_bags_are_read_in_name_order(tmp_path, scans):
+    from rangekit import datasets
+    from rangekit.datasets.rosbag import BagFrames
+
+    folder = tmp_path / "drive"
+    folder.mkdir()
+    (folder / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: mcap\n")
+    third = small_scan(2)
+    write_bag(folder / "drive_1.mcap", [third])
+    write_bag(folder / "drive_0.mcap", scans)
+    assert datasets.detect(folder) is datasets.get("rosbag")
+    frames = BagFrames([folder], "/points")
+    assert len(frames) == 3
+    assert [frames.frame_id(i) for i in range(3)] == ["drive_0-000000", "drive_0-000001", "drive_1-000000"]
+    assert frames.source_name(2) == "drive_1.mcap:/points:0" and frames.spans(2)[0].path == str(folder / "drive_1.mcap")
+    for i, scan in enumerate([*scans, third]):
+        assert np.array_equal(frames[i].points[:, :3], scan.points[:, :3])
+    frames.close()
+
+
+def test_two_bags_of_one_name_are_refused(tmp_path, scans):
+    from rangekit.datasets.rosbag import BagFrames
+
+    for side in ("left", "right"):
+        (tmp_path / side).mkdir()
+        write_bag(tmp_path / side / "drive.mcap", scans[:1])
+    with pytest.raises(InputError, match="two bags are named 'drive'"):
+        BagFrames([tmp_path / "left" / "drive.mcap", tmp_path / "right" / "drive.mcap"], "/points")
+
+
+def test_a_bag_without_pointcloud2_and_a_schema_rangekit_cannot_decode_are_refused(tmp_path, scans):
+    from mcap.writer import Writer
+
+    from rangekit.datasets.rosbag import resolve_topic
+
+    extra = [("/chatter", "std_msgs/msg/String", STRING_DEFINITION, {"data": "hi"}, 5)]
+    chatter = write_pointcloud2_bag(tmp_path / "chatter.mcap", [], extra_topics=extra)
+    with pytest.raises(ConfigError) as caught:
+        resolve_topic(None, [chatter])
+    assert str(caught.value) == (f"{chatter}: the bag has no sensor_msgs/msg/PointCloud2 topic (its topics: /chatter "
+                                 "(std_msgs/msg/String, 1 message))")
+    idl = tmp_path / "idl.mcap"
+    with open(idl, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="ros2")
+        schema = writer.register_schema(POINTCLOUD2, "ros2idl", b"module sensor_msgs {};")
+        channel = writer.register_channel("/points", "cdr", schema)
+        writer.add_message(channel, 1, b"\0\1\0\0", 1)
+        writer.finish()
+    with pytest.raises(InputError) as caught:
+        PointCloudTopic(idl, "/points")
+    assert str(caught.value) == (f"{idl}: topic '/points': rangekit reads ROS 2 messages as cdr with a ros2msg "
+                                 "schema, got cdr messages, ros2idl schema")

@@ -340,3 +340,17 @@ def test_float64_points_too_far_to_square_are_refused_as_beyond_1000_m(tmp_path,
     bag = _bag_of(tmp_path, scan, far_x, CloudLayout(xyz_type="f8"))
     assert _decode_error(bag).startswith(f"1 of {len(scan.points)} points lie beyond 1000 m, farther than a LiDAR "
                                          "measures (first at point 7: 1e+200, ")
+
+
+def test_message_indexes_disagreeing_with_the_statistics_are_refused(tmp_path, scan):
+    bag = write_bag(tmp_path / "two.mcap", [scan, small_scan(1)], chunk_size=1 << 24)  # both messages in one chunk
+    with RosBag(bag) as opened:
+        (offset,) = opened.chunks[0].message_index_offsets.values()
+    data = bytearray(bag.read_bytes())
+    opcode, length, channel, entries = struct.unpack_from("<BQHI", data, offset)
+    struct.pack_into("<BQHI", data, offset, opcode, length - 16, channel, entries - 16)  # now it lists one message
+    bag.write_bytes(bytes(data))
+    with pytest.raises(InputError) as caught:
+        PointCloudTopic(bag, "/points")
+    assert caught.value.reason.startswith("the message indexes list 1 messages of '/points', the summary's statistics "
+                                          "count 2: the bag's index is corrupt; `mcap recover")

@@ -60,9 +60,10 @@ def resolve_topic(topic: str | None, bags: Sequence[Path]) -> str:
         return topic
     with RosBag(bags[0]) as opened:
         found = [t.topic for t in opened.topics() if t.schema_name == POINTCLOUD2]
-        if len(found) != 1:
-            listed = ", ".join(found) if found else f"none (its topics: {opened.topics_text()})"
-            raise ConfigError(f"{bags[0]}: pass --topic: the bag's {POINTCLOUD2} topics are {listed}")
+        if not found:
+            raise ConfigError(f"{bags[0]}: the bag has no {POINTCLOUD2} topic (its topics: {opened.topics_text()})")
+        if len(found) > 1:
+            raise ConfigError(f"{bags[0]}: pass --topic: the bag's {POINTCLOUD2} topics are {', '.join(found)}")
     return found[0]
 
 

@@ -184,8 +184,19 @@ class RosBag:
         return sorted(channels, key=lambda c: c.id)
 
     def locations(self, topic: str, schema_name: str | None = None) -> list[MessageLocation]:
-        """Every message of ``topic`` (see :meth:`topic_channels`), in log-time order."""
-        return self._locations([c.id for c in self.topic_channels(topic, schema_name)])
+        """Every message of ``topic`` (see :meth:`topic_channels`), in log-time order.
+
+        The message indexes lie outside the summary's CRC: where the
+        statistics count the topic's messages, the indexes must list as many.
+        """
+        channels = self.topic_channels(topic, schema_name)
+        found = self._locations([c.id for c in channels])
+        counts = self.statistics.channel_message_counts if self.statistics else {}
+        if all(c.id in counts for c in channels) and sum(counts[c.id] for c in channels) != len(found):
+            raise InputError(f"the message indexes list {len(found)} messages of {topic!r}, the summary's statistics "
+                             f"count {sum(counts[c.id] for c in channels)}: the bag's index is corrupt; "
+                             f"{RECOVER_HINT}", self.path)
+        return found
 
     def _locations(self, channel_ids: list[int]) -> list[MessageLocation]:
         found: list[MessageLocation] = []
