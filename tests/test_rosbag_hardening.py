@@ -354,3 +354,34 @@ def test_message_indexes_disagreeing_with_the_statistics_are_refused(tmp_path, s
         PointCloudTopic(bag, "/points")
     assert caught.value.reason.startswith("the message indexes list 1 messages of '/points', the summary's statistics "
                                           "count 2: the bag's index is corrupt; `mcap recover")
+
+
+@pytest.mark.parametrize("definition, message", [
+    ("string data\n", {"data": "hello"}),
+    ("uint32 height\nuint32 width\nstring fields\n", {"height": 1, "width": 2, "fields": "x"}),
+])
+def test_a_schema_named_pointcloud2_that_defines_another_message_is_refused(tmp_path, definition, message):
+    from mcap_ros2.writer import Writer
+
+    bag = tmp_path / "impostor.mcap"
+    with open(bag, "wb") as stream:
+        writer = Writer(stream)
+        schema = writer.register_msgdef("sensor_msgs/msg/PointCloud2", definition)
+        writer.write_message("/points", schema, message, log_time=1_000_000_000)
+        writer.finish()
+    reason = _decode_error(bag)
+    assert reason.startswith("the message is no sensor_msgs/msg/PointCloud2: it lacks "), reason
+
+
+def test_a_schema_that_does_not_parse_is_refused(tmp_path):
+    from mcap.writer import Writer
+
+    bag = tmp_path / "garbled.mcap"
+    with open(bag, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="ros2")
+        schema = writer.register_schema("sensor_msgs/msg/PointCloud2", "ros2msg", b"uint32[ height\n!!! ???\n")
+        writer.add_message(writer.register_channel("/points", "cdr", schema), 1, b"\0\1\0\0", 1)
+        writer.finish()
+    with pytest.raises(InputError, match="topic '/points': its sensor_msgs/msg/PointCloud2 schema does not parse"):
+        PointCloudTopic(bag, "/points")

@@ -156,6 +156,7 @@ def decode_pointcloud2(message: Any, path: str | Path | None = None, record: str
     ``height * row_step``, and the layout errors of :func:`point_dtype`.
     Non-measurements follow the module docstring's rules.
     """
+    _require_layout_fields(message, path, record)
     dtype = point_dtype(list(message.fields), int(message.point_step), bool(message.is_bigendian), path, record)
     missing = [axis for axis in "xyz" if axis not in dtype.names]
     if missing:
@@ -181,6 +182,28 @@ def decode_pointcloud2(message: Any, path: str | Path | None = None, record: str
     return CloudMessage(xyz, intensity, ring, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec),
                       str(message.header.frame_id), int(message.height), int(message.width), dropped,
                       intensity_field, ring_field, tuple(field.name for field in message.fields))
+
+
+_MESSAGE_TYPES = {"height": int, "width": int, "point_step": int, "row_step": int, "is_bigendian": int,
+                  "is_dense": int, "data": bytes, "fields": list}
+_FIELD_TYPES = {"name": str, "offset": int, "datatype": int, "count": int}
+
+
+def _require_layout_fields(message: Any, path, record) -> None:
+    """An ``InputError`` when the decoded message lacks a PointCloud2 field or holds one of another type (a bag
+    whose schema is named sensor_msgs/msg/PointCloud2 but defines something else)."""
+    stamp = getattr(getattr(message, "header", None), "stamp", None)
+    wrong = [f"{name} ({kind.__name__})" for name, kind in _MESSAGE_TYPES.items()
+             if not isinstance(getattr(message, name, None), kind)]
+    if not (isinstance(getattr(stamp, "sec", None), int) and isinstance(getattr(stamp, "nanosec", None), int)
+            and isinstance(getattr(message.header, "frame_id", None), str)):
+        wrong.append("header (stamp.sec, stamp.nanosec, frame_id)")
+    if not wrong:
+        wrong = [f"fields[{k}].{name} ({kind.__name__})" for k, field in enumerate(message.fields)
+                 for name, kind in _FIELD_TYPES.items() if not isinstance(getattr(field, name, None), kind)]
+    if wrong:
+        raise InputError(f"the message is no sensor_msgs/msg/PointCloud2: it lacks {', '.join(wrong[:4])}"
+                         f"{', ...' if len(wrong) > 4 else ''} (its schema defines another message)", path, record)
 
 
 def _ring(view: np.ndarray, dtype: np.dtype, name: str, path, record) -> np.ndarray:

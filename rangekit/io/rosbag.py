@@ -301,7 +301,7 @@ class PointCloudTopic:
                              f"got {got}", self.bag.path)
         try:
             decoder = DecoderFactory().decoder_for("cdr", schema)
-        except (McapError, ValueError, KeyError, IndexError, UnicodeDecodeError) as exc:
+        except Exception as exc:  # the vendored rosidl parser raises its own classes (InvalidSpecification, ...)
             raise InputError(f"topic {channel.topic!r}: its {schema.name} schema does not parse: {exc}",
                              self.bag.path) from None
         return decoder
