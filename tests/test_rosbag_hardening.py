@@ -75,6 +75,13 @@ def test_a_field_that_runs_past_point_step_is_refused(tmp_path, scan):
     assert _decode_error(bag) == "field 'ring' (UINT16 x 1 at byte offset 17) runs past point_step 18"
 
 
+@pytest.mark.parametrize("point_step", [0, 1 << 31])
+def test_a_point_step_that_is_no_point_size_is_refused(tmp_path, scan, point_step):
+    # 2**31 bytes: numpy cannot make such a dtype ("integer won't fit into a C int"), found by the payload fuzzer.
+    bag = _bag_of(tmp_path, scan, lambda m: m.update(point_step=point_step))
+    assert _decode_error(bag) == f"point_step {point_step} is not a point size (1 to 65536 bytes)"
+
+
 @pytest.mark.parametrize("code", [0, 9, 255])
 def test_an_unknown_datatype_code_is_refused(tmp_path, scan, code):
     bag = _bag_of(tmp_path, scan, lambda m: _field(m, "intensity").update(datatype=code))
@@ -385,3 +392,21 @@ def test_a_schema_that_does_not_parse_is_refused(tmp_path):
         writer.finish()
     with pytest.raises(InputError, match="topic '/points': its sensor_msgs/msg/PointCloud2 schema does not parse"):
         PointCloudTopic(bag, "/points")
+
+
+@settings(derandomize=True, max_examples=300, deadline=None)
+@given(flips=st.lists(st.tuples(st.integers(0, 159), st.integers(1, 255)), min_size=1, max_size=3),
+       cut=st.sampled_from([None, None, None, 20, 90, 150]))
+def test_fuzz_mutated_message_payloads_decode_or_give_a_clear_error(tiny_bag, flips, cut):
+    # The CDR bytes of the header, the sizes and the field descriptions (the first 160 of a tiny message) changed.
+    with PointCloudTopic(tiny_bag, "/points") as topic:
+        payload = bytearray(topic.bag.message_data(topic.locations[0], topic.record(0), 0))
+        for position, mask in flips:
+            payload[position] ^= mask
+        topic.bag.message_data = lambda *args: bytes(payload[:cut])
+        try:
+            cloud = topic[0]
+        except InputError as exc:
+            assert str(exc).startswith(f"{tiny_bag} [/points message 0, log time 10 ns]: ")
+            return
+    assert cloud.xyz.shape == (len(cloud), 3) and len(cloud) + cloud.dropped == cloud.height * cloud.width

@@ -43,6 +43,8 @@ DATATYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4
 """PointField datatype code -> numpy type without byte order (INT8 .. FLOAT64, sensor_msgs/msg/PointField)."""
 DATATYPE_NAMES: dict[int, str] = {1: "INT8", 2: "UINT8", 3: "INT16", 4: "UINT16", 5: "INT32", 6: "UINT32",
                                   7: "FLOAT32", 8: "FLOAT64"}
+MAX_POINT_STEP = 1 << 16
+"""Most bytes one point may take (a lidar point with every field a driver adds takes under 100)."""
 INTENSITY_FIELDS: tuple[str, ...] = tuple(name for name, column in FIELD_ALIASES.items() if column == "intensity")
 """Field names read as intensity (the aliases every point-cloud reader takes), first present wins."""
 RING_FIELDS: tuple[str, ...] = tuple(name for name, column in FIELD_ALIASES.items() if column == "ring")
@@ -84,9 +86,12 @@ def point_dtype(fields: list[Any], point_step: int, is_bigendian: bool, path: st
 
     ``fields`` are PointField-like objects (``name``, ``offset``,
     ``datatype``, ``count``). An ``InputError`` naming ``path`` and
-    ``record`` for a duplicate name, an unknown datatype code, a field that
-    runs past ``point_step`` and two fields that share bytes.
+    ``record`` for a ``point_step`` that is no point size, a duplicate name,
+    an unknown datatype code, a field that runs past ``point_step`` and two
+    fields that share bytes.
     """
+    if not 0 < point_step <= MAX_POINT_STEP:
+        raise InputError(f"point_step {point_step} is not a point size (1 to {MAX_POINT_STEP} bytes)", path, record)
     order = ">" if is_bigendian else "<"
     names, formats, offsets, spans = [], [], [], []
     for field in fields:
@@ -132,9 +137,8 @@ def _grid_view(message: Any, dtype: np.dtype, path, record) -> np.ndarray:
     height, width, point_step, row_step = (int(message.height), int(message.width), int(message.point_step),
                                            int(message.row_step))
     data = message.data
-    if height < 0 or width < 0 or point_step <= 0:
-        raise InputError(f"height {height}, width {width}, point_step {point_step}: a cloud needs point_step > 0",
-                         path, record)
+    if height < 0 or width < 0:
+        raise InputError(f"height {height}, width {width}: a cloud's sizes are not negative", path, record)
     if height and row_step < width * point_step:
         raise InputError(f"row_step {row_step} is shorter than width {width} x point_step {point_step} = "
                          f"{width * point_step} bytes", path, record)
