@@ -9,6 +9,7 @@ from rangekit.datasets.rosbag import bag_files
 from rangekit.io.rosbag import POINTCLOUD2, RosBag
 
 from .common import console, dataset_inputs, plain, reports_errors
+from .convert import COLUMNS, POINT_DTYPE, input_options
 
 
 def bag_topics_table(bag) -> Table:
@@ -27,24 +28,25 @@ def bag_topics_table(bag) -> Table:
 @reports_errors
 def inspect_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A KITTI object root (holding training/velodyne) "
-                                       "or split folder, a Waymo .tfrecord segment, or a ROS 2 bag (.mcap). Detected, "
-                                       "or named first: kitti, waymo, points, rosbag."),
+                                       "or split folder, a Waymo .tfrecord segment, point-cloud files or folders, or a "
+                                       "ROS 2 bag (.mcap). Detected, or named first: kitti, waymo, points, rosbag."),
     split: str = typer.Option("training", help="KITTI: the split folder under PATH."),
     limit: int = typer.Option(0, help="Read at most this many frames (0: all)."),
+    columns: str = COLUMNS,
+    point_dtype: str = POINT_DTYPE,
     topic: str = typer.Option("", help="ROS 2 bags: a PointCloud2 topic to read frame by frame (without it, the "
                               "bag's topics are listed)."),
 ) -> None:
     """Summarise a dataset: points, range, boxes per class and difficulty, frame by frame; a ROS 2 bag's topics."""
     adapter, paths = dataset_inputs(inputs, "inspect")
+    options = adapter.input_options(input_options(columns, point_dtype, topic=topic))
     for path in paths:
         if adapter.name == "rosbag":
             for bag in bag_files(path):
                 console.print(bag_topics_table(bag))
             if not topic:
                 continue
-            ds = adapter.open_scans([path], {"topic": topic}, False)
-        else:
-            ds = adapter.reader(path, split, False)
+        ds = adapter.reader(path, split, False) if adapter.open_scans is None else adapter.open_scans([path], options, False)
         table = Table(title=f"{plain(getattr(ds, 'root', path))} ({len(ds)} frames)")
         for col in ("frame", "points", "max range [m]", "boxes", "classes", "difficulty"):
             table.add_column(plain(col))

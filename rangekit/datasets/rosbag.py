@@ -6,7 +6,7 @@ bag's ``.mcap`` files, taken in name order); frames are the topic's
 messages in log-time order, bag after bag. Each message is decoded by
 :mod:`rangekit.io.pointcloud2` and checked as every point-cloud input is
 (:func:`rangekit.io.points.cloud_from_columns`); from there the generic
-point-cloud machinery of :mod:`rangekit.datasets.points` takes over: rows
+point-cloud machinery of :mod:`rangekit.datasets.point_source` takes over: rows
 from the ring field where the messages carry one (``ring``, Ouster's
 ``channel``), the laser model, assembly, the viewer. A frame's input span
 is the chunk record of the bag its message lies in.
@@ -27,7 +27,9 @@ from ..io.points import cloud_from_columns
 from ..io.rosbag import POINTCLOUD2, PointCloudTopic, RosBag
 from ..targets import keep_difficulty
 from .base import DatasetAdapter, ViewFrame, ViewRequest
-from .points import CLASS_MAP, PointCloudSource, PointFrame, PointFrames, view_point_frame
+from .point_frames import PointFrame, PointFrames
+from .point_source import PointCloudSource, view_point_frame
+from .points import CLASS_MAP
 
 if TYPE_CHECKING:
     from ..convert.config import ConvertConfig
