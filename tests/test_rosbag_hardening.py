@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, IndexType
 
 from rangekit.errors import InputError
 from rangekit.io.pointcloud2 import DATATYPES, decode_pointcloud2
@@ -209,9 +209,11 @@ def test_corrupt_chunk_bytes_are_refused(tmp_path, scan, compression):
     assert reason.startswith("chunk CRC mismatch" if compression == "" else "corrupt chunk"), reason
 
 
-def test_a_bag_without_chunks_is_refused(tmp_path, good_bag):
-    flat = rewrite_bag(good_bag, tmp_path / "flat.mcap", use_chunking=False, compression=CompressionType.NONE)
-    with pytest.raises(InputError, match="not in chunks, so it has no message index; `mcap recover"):
+@pytest.mark.parametrize("options", [{"use_chunking": False}, {"use_chunking": False, "use_statistics": False},
+                                     {"index_types": IndexType.NONE}])
+def test_a_bag_without_indexed_chunks_is_refused(tmp_path, good_bag, options):
+    flat = rewrite_bag(good_bag, tmp_path / "flat.mcap", compression=CompressionType.NONE, **options)
+    with pytest.raises(InputError, match="not in indexed chunks, so it has no message index; `mcap recover"):
         RosBag(flat)
 
 

@@ -196,11 +196,12 @@ _FIELD_TYPES = {"name": str, "offset": int, "datatype": int, "count": int}
 def _require_layout_fields(message: Any, path, record) -> None:
     """An ``InputError`` when the decoded message lacks a PointCloud2 field or holds one of another type (a bag
     whose schema is named sensor_msgs/msg/PointCloud2 but defines something else)."""
-    stamp = getattr(getattr(message, "header", None), "stamp", None)
+    header = getattr(message, "header", None)
+    stamp = getattr(header, "stamp", None)
     wrong = [f"{name} ({kind.__name__})" for name, kind in _MESSAGE_TYPES.items()
              if not isinstance(getattr(message, name, None), kind)]
     if not (isinstance(getattr(stamp, "sec", None), int) and isinstance(getattr(stamp, "nanosec", None), int)
-            and isinstance(getattr(message.header, "frame_id", None), str)):
+            and isinstance(getattr(header, "frame_id", None), str)):
         wrong.append("header (stamp.sec, stamp.nanosec, frame_id)")
     if not wrong:
         wrong = [f"fields[{k}].{name} ({kind.__name__})" for k, field in enumerate(message.fields)

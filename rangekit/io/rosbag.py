@@ -130,8 +130,11 @@ class RosBag:
         self.chunks: list[ChunkIndex] = sorted(found[Opcode.CHUNK_INDEX], key=lambda c: c.chunk_start_offset)
         self._summary_start = summary_start
         self._check_chunks()
-        if self.statistics and self.statistics.message_count and not self.chunks:
-            raise InputError(f"the bag's messages are not in chunks, so it has no message index; {RECOVER_HINT}", path)
+        # Messages outside chunks (or chunks without index entries) cannot be found; with no statistics to say
+        # whether there are any, channels without a chunk index are taken for such messages.
+        if not self.chunks and (self.statistics.message_count if self.statistics else self.channels):
+            raise InputError(f"the bag's messages are not in indexed chunks, so it has no message index; {RECOVER_HINT}",
+                             path)
 
     def _check_chunks(self) -> None:
         previous_end = len(MAGIC)
