@@ -36,7 +36,7 @@ from mcap_ros2.decoder import DecoderFactory
 from ..errors import InputError
 from ..fingerprints import InputSpan
 from ..shards.mcapio import MAGIC
-from ..shards.mcapread import COMPRESSIONS, _parse, _records, inflate_chunk, pread_exactly
+from ..shards.mcapread import COMPRESSIONS, inflate_chunk, iter_records, parse_record, pread_exactly
 from .pointcloud2 import CloudMessage, decode_pointcloud2
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -121,9 +121,9 @@ class RosBag:
         if crc and zlib.crc32(tail[: 1 + 8 + 8 + 8], zlib.crc32(summary)) != crc:
             raise InputError("summary CRC mismatch: the bag's index is corrupt", path)
         found: dict[int, list] = {opcode: [] for opcode in _SUMMARY_RECORDS}
-        for opcode, body in _records(summary, path, "summary"):
+        for opcode, body in iter_records(summary, path, "summary"):
             if opcode in _SUMMARY_RECORDS:
-                found[opcode].append(_parse(_SUMMARY_RECORDS[opcode], bytes(body), path, Opcode(opcode).name.lower()))
+                found[opcode].append(parse_record(_SUMMARY_RECORDS[opcode], bytes(body), path, Opcode(opcode).name.lower()))
         self.schemas: dict[int, Schema] = {schema.id: schema for schema in found[Opcode.SCHEMA]}
         self.channels: dict[int, Channel] = {channel.id: channel for channel in found[Opcode.CHANNEL]}
         self.statistics: Statistics | None = found[Opcode.STATISTICS][0] if found[Opcode.STATISTICS] else None
@@ -236,7 +236,7 @@ class RosBag:
         """The messages of ``channel_ids`` in chunk ``k``, found by reading it (a chunk without message indexes)."""
         data = memoryview(self._chunk_data(k, f"chunk {k}", k))
         found, offset = [], 0
-        for opcode, body in _records(data, self.path, f"chunk {k}"):
+        for opcode, body in iter_records(data, self.path, f"chunk {k}"):
             if opcode == Opcode.MESSAGE and len(body) >= _MESSAGE_HEAD.size:
                 channel, _, log_time, _ = _MESSAGE_HEAD.unpack_from(body)
                 if channel in channel_ids:

@@ -50,7 +50,7 @@ class ShardLayout:
     file_size: int
 
 
-def _parse(record_type, body: bytes, path, what: str):
+def parse_record(record_type, body: bytes, path, what: str):
     """``record_type.read`` of exactly ``body`` (a record's bytes after opcode and length)."""
     stream = ReadDataStream(io.BytesIO(body))
     try:
@@ -62,7 +62,7 @@ def _parse(record_type, body: bytes, path, what: str):
     return record
 
 
-def _records(data: bytes, path, what: str):
+def iter_records(data: bytes, path, what: str):
     """(opcode, body) of each record of a section, every length checked to stay inside it."""
     pos = 0
     while pos < len(data):
@@ -105,9 +105,9 @@ def read_layout(fd: int, path, topic: str, metadata_name: str) -> ShardLayout:
     if crc == 0 or zlib.crc32(tail[: 1 + 8 + 8 + 8], zlib.crc32(summary)) != crc:
         raise InputError("summary CRC mismatch: the shard's index or footer is corrupt", path)
     found: dict[int, list] = {opcode: [] for opcode in _SUMMARY_RECORDS}
-    for opcode, body in _records(summary[: (offsets_start or footer_start) - summary_start], path, "summary"):
+    for opcode, body in iter_records(summary[: (offsets_start or footer_start) - summary_start], path, "summary"):
         if opcode in _SUMMARY_RECORDS:
-            found[opcode].append(_parse(_SUMMARY_RECORDS[opcode], body, path, Opcode(opcode).name.lower()))
+            found[opcode].append(parse_record(_SUMMARY_RECORDS[opcode], body, path, Opcode(opcode).name.lower()))
     channels = [c for c in found[Opcode.CHANNEL] if c.topic == topic]
     if len(channels) != 1:
         raise InputError(f"expected one {topic} channel, found {len(channels)}", path)
@@ -149,7 +149,7 @@ def _metadata(fd: int, index: MetadataIndex, data_end: int, path) -> Metadata:
     opcode, length = struct.unpack_from("<BQ", record)
     if opcode != Opcode.METADATA or length != index.length - 9:
         raise InputError(f"no metadata record where the index puts {index.name!r}", path)
-    metadata = _parse(Metadata, record[9:], path, "metadata")
+    metadata = parse_record(Metadata, record[9:], path, "metadata")
     if metadata.name != index.name:
         raise InputError(f"metadata record is named {metadata.name!r}, its index says {index.name!r}", path)
     return metadata
@@ -244,7 +244,7 @@ def message_payload(data: np.ndarray, channel_id: int, log_time: int, path, fram
     """The data of the one message in an inflated chunk, which must be on ``channel_id`` at ``log_time``."""
     found = None
     view = memoryview(data)
-    for opcode, body in _records(view, path, f"chunk of frame {frame}"):
+    for opcode, body in iter_records(view, path, f"chunk of frame {frame}"):
         if opcode != Opcode.MESSAGE:
             continue
         if found is not None:
