@@ -19,6 +19,7 @@ from ..calibration.hough import HoughConfig, HoughResult, hough_estimate
 from ..class_map import ClassMap
 from ..errors import ConfigError, InputError
 from ..frame import Frame
+from ..quality import measured_shot_grid
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
 from ..targets import DifficultyRule
@@ -130,6 +131,26 @@ class ViewFrame:
     notes: dict[str, str] = field(default_factory=dict)
     intrinsics: LaserIntrinsics | None = None
     accumulator: object | None = None
+
+
+class EstimatedSensorSource:
+    """What a conversion source whose sensor is a laser-model estimate (``sensor["intrinsics"]``) shares.
+
+    Its :class:`~rangekit.sensor.LaserIntrinsics` are built once and kept
+    between frames (their row lookup table costs more than a frame).
+    """
+
+    _intrinsics: tuple[dict[str, Any], LaserIntrinsics] | None = None
+
+    def intrinsics(self, sensor: dict[str, Any]) -> LaserIntrinsics:
+        """``sensor``'s LaserIntrinsics, kept while the sensor stays the same."""
+        if self._intrinsics is None or self._intrinsics[0] != sensor["intrinsics"]:
+            self._intrinsics = (sensor["intrinsics"], LaserIntrinsics.from_dict(sensor["intrinsics"]))
+        return self._intrinsics[1]
+
+    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
+        """The intrinsics' measured shots per revolution (None where the estimate found no shot grid)."""
+        return measured_shot_grid(self.intrinsics(sensor))
 
 
 def check_index(index: int, count: int, path: Path) -> None:

@@ -16,13 +16,14 @@ from ..fingerprints import InputSpan
 from ..frame import Frame
 from ..boxes import Boxes
 from ..io.kitti import DIFFICULTY_NAMES, KittiDataset, read_velodyne
-from ..quality import max_row_points, measured_shot_grid
+from ..quality import max_row_points
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
 from ..class_map import IGNORE, ClassMap
 from ..targets import build_sample, keep_difficulty
 from .base import (
     DatasetAdapter,
+    EstimatedSensorSource,
     SampleOptions,
     ViewFrame,
     ViewRequest,
@@ -115,7 +116,7 @@ def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
                      intrinsics, accumulator)
 
 
-class KittiSource:
+class KittiSource(EstimatedSensorSource):
     """A KITTI object split (``config.inputs[0]``) for conversion; frames in sorted frame-id order."""
 
     def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
@@ -125,7 +126,6 @@ class KittiSource:
         self.options = config.sample_options(self.split)
         n = len(self.ds)
         self.count = n if config.limit <= 0 else min(config.limit, n)
-        self._intrinsics: tuple[dict[str, Any], LaserIntrinsics] | None = None
 
     def __len__(self) -> int:
         return self.count
@@ -177,15 +177,6 @@ class KittiSource:
             return [self.config.intrinsics]
         return list(self.ds.frame_ids[:tried])
 
-    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
-        """The intrinsics' measured shots per revolution (None where the estimate found no shot grid)."""
-        return measured_shot_grid(self.intrinsics(sensor))
-
-    def intrinsics(self, sensor: dict[str, Any]) -> LaserIntrinsics:
-        """``sensor``'s LaserIntrinsics, kept between frames (its row lookup table costs more than a frame)."""
-        if self._intrinsics is None or self._intrinsics[0] != sensor["intrinsics"]:
-            self._intrinsics = (sensor["intrinsics"], LaserIntrinsics.from_dict(sensor["intrinsics"]))
-        return self._intrinsics[1]
 
     def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
         """Frame ``index`` read and made a training sample by :func:`frame_sample`."""

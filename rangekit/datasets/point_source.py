@@ -27,12 +27,13 @@ from ..calibration.ring_fit import fit_rings, ring_order
 from ..errors import EstimationError, InputError
 from ..fingerprints import InputSpan
 from ..io.points import MAX_RINGS
-from ..quality import max_row_points, measured_shot_grid
+from ..quality import max_row_points
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
 from ..targets import build_sample, keep_difficulty
 from .base import (
     DatasetAdapter,
+    EstimatedSensorSource,
     SampleOptions,
     ViewFrame,
     ViewRequest,
@@ -132,7 +133,7 @@ def frame_sample(frame: PointFrame, intrinsics: LaserIntrinsics, rings: list[int
 
 
 # ------------------------------------------------------- conversion source
-class PointCloudSource:
+class PointCloudSource(EstimatedSensorSource):
     """The conversion frame source of a point-cloud dataset; subclasses override :meth:`open_frames` only.
 
     The sensor description is ``{"intrinsics", "origin"}`` plus ``rings``
@@ -146,7 +147,6 @@ class PointCloudSource:
         self.options = config.sample_options(self.split)
         n = len(self.frames)
         self.count = n if config.limit <= 0 else min(config.limit, n)
-        self._intrinsics: tuple[dict[str, Any], LaserIntrinsics] | None = None
 
     @classmethod
     def open_frames(cls, config: "ConvertConfig") -> PointFrames:
@@ -199,14 +199,6 @@ class PointCloudSource:
         ids = [self.frames.frame_id(i) for i in range(min(count, len(self)))]
         return ([self.config.intrinsics] if self.config.intrinsics != "auto" else []) + ids
 
-    def shots_per_revolution(self, sensor: dict[str, Any]) -> int | None:
-        return measured_shot_grid(self.intrinsics(sensor))
-
-    def intrinsics(self, sensor: dict[str, Any]) -> LaserIntrinsics:
-        """``sensor``'s LaserIntrinsics, kept between frames (its row lookup table costs more than a frame)."""
-        if self._intrinsics is None or self._intrinsics[0] != sensor["intrinsics"]:
-            self._intrinsics = (sensor["intrinsics"], LaserIntrinsics.from_dict(sensor["intrinsics"]))
-        return self._intrinsics[1]
 
     def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
         """Frame ``index`` read and made a training sample by :func:`frame_sample`."""

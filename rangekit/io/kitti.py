@@ -17,6 +17,7 @@ from ..boxes import Boxes
 from ..errors import InputError
 from ..frame import Frame
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
+from .open3d_files import read_open3d_cloud
 
 KITTI_CLASSES: tuple[str, ...] = (
     "Car",
@@ -163,16 +164,7 @@ def _without_non_measurements(points: np.ndarray, path: Path, drop: bool) -> np.
 
 
 def _read_open3d(path: Path) -> np.ndarray:
-    try:
-        import open3d as o3d
-    except (ImportError, OSError) as exc:  # open3d's native libraries need e.g. libusb-1.0
-        raise InputError(
-            f"reading {path.suffix} needs open3d, which failed to load ({exc}); its native libraries need the "
-            "system package libusb-1.0-0 (Debian/Ubuntu: apt-get install libusb-1.0-0)",
-            path,
-        ) from None
-
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    cloud = read_open3d_cloud(path)
     if "positions" not in cloud.point:
         raise InputError("no points could be read (empty or not a point cloud)", path)
     xyz = cloud.point["positions"].numpy().astype(np.float32)

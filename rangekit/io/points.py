@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
 from .kitti import MIN_SCAN_POINTS
+from .open3d_files import read_open3d_cloud
 
 FIELDS: tuple[str, ...] = ("x", "y", "z", "intensity", "ring")
 """The columns rangekit uses: coordinates (m, sensor frame), intensity, and the point's laser ring."""
@@ -249,17 +250,7 @@ def _read_npy(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
 
 def _read_open3d(path: Path) -> dict[str, np.ndarray]:
     """A PCD's or PLY's fields through open3d's tensor API (ascii, binary and binary_compressed PCD)."""
-    try:
-        import open3d as o3d
-    except (ImportError, OSError) as exc:  # open3d's native libraries need e.g. libusb-1.0
-        raise InputError(
-            f"reading {path.suffix} needs open3d, which failed to load ({exc}); its native libraries need the "
-            "system package libusb-1.0-0 (Debian/Ubuntu: apt-get install libusb-1.0-0)",
-            path,
-        ) from None
-    if path.stat().st_size == 0:
-        raise InputError("the file is empty (0 bytes)", path)
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    cloud = read_open3d_cloud(path)
     if "positions" not in cloud.point:
         raise InputError(f"open3d read no points: not a {path.suffix[1:].upper()} point cloud, or a damaged one", path)
     columns: dict[str, np.ndarray] = {}
