@@ -236,11 +236,11 @@ def _calibration(buf: memoryview) -> LaserCalibration:
     lo = as_double(*fields[3][-1], 3) if 3 in fields else 0.0
     hi = as_double(*fields[4][-1], 4) if 4 in fields else 0.0
     extrinsic = _transform(as_bytes(*fields[5][-1], 5), f"{name} extrinsic")
-    _check_calibration(name, extrinsic, inclinations, lo, hi)
+    check_calibration(name, extrinsic, inclinations, lo, hi)
     return LaserCalibration(name, extrinsic, inclinations, lo, hi)
 
 
-def _check_calibration(name: str, extrinsic: np.ndarray, inclinations: np.ndarray | None, lo: float, hi: float) -> None:
+def check_calibration(name: str, extrinsic: np.ndarray, inclinations: np.ndarray | None, lo: float, hi: float) -> None:
     """Raise ``FrameDecodeError`` for a calibration outside ``limits`` (it would corrupt every frame)."""
     problem = limits.rigid_transform_problem(extrinsic, limits.MAX_EXTRINSIC_TRANSLATION_M)
     if problem:
@@ -376,6 +376,13 @@ def inflate_matrix(blob: bytes | memoryview, channels: int, what: str) -> np.nda
         dims = repeated_ints(group_fields(as_bytes(*fields[2][-1], 2)).get(1, []), 1) if 2 in fields else []
     except WireError as exc:
         raise FrameDecodeError(f"{what} is not a MatrixFloat ({exc})") from None
+    return shaped_matrix(data, dims, channels, what)
+
+
+def shaped_matrix(data: np.ndarray, dims, channels: int, what: str) -> np.ndarray:
+    """Flat float32 ``data`` as the (H, W, channels) array its declared shape ``dims`` says; a
+    ``FrameDecodeError`` unless ``dims`` is [H, W, channels] (all > 0) and ``data`` holds H * W * channels values."""
+    dims = [int(d) for d in dims]
     if len(dims) != 3 or dims[2] != channels or min(dims) <= 0:
         raise FrameDecodeError(f"{what} has shape {dims}, expected [H, W, {channels}]")
     if data.size != dims[0] * dims[1] * dims[2]:

@@ -32,7 +32,13 @@ def inflate_return(record: FrameRecord, name: str, ret: int) -> np.ndarray:
     calibration = record.calibrations[name]
     if ret not in laser.range_images:
         raise FrameDecodeError(f"{name} laser has no return {ret} range image")
-    image = inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image")
+    return checked_return(inflate_matrix(laser.range_images[ret], 4, f"{name} return {ret} range image"),
+                          calibration, name, ret)
+
+
+def checked_return(image: np.ndarray, calibration: LaserCalibration, name: str, ret: int) -> np.ndarray:
+    """``image`` (laser ``name``'s return ``ret``, [H, W, 4]), its rows checked against ``calibration`` and
+    its values against ``limits``; a ``FrameDecodeError`` naming the problem."""
     if calibration.beam_inclinations is not None and len(calibration.beam_inclinations) != image.shape[0]:
         raise FrameDecodeError(
             f"{name} return {ret} range image has {image.shape[0]} rows but the {name} calibration has "
@@ -60,8 +66,13 @@ def top_pixel_poses(record: FrameRecord) -> "PixelPoses | None":
         return None  # inflate_return says so
     if laser.pixel_pose is None:
         raise FrameDecodeError("TOP laser has no range_image_pose_compressed (per-pixel pose)")
-    poses = PixelPoses(inflate_matrix(laser.pixel_pose, 6, "TOP range image pose"))
-    problem = limits.sweep_motion_problem(poses.image[:1] if poses.per_column else poses.image, record.pose[:3, 3])
+    return checked_pixel_poses(inflate_matrix(laser.pixel_pose, 6, "TOP range image pose"), record.pose)
+
+
+def checked_pixel_poses(image: np.ndarray, frame_pose: np.ndarray) -> "PixelPoses":
+    """``PixelPoses`` of a TOP pose image [H, W, 6], checked against ``limits`` and the frame pose (4, 4)."""
+    poses = PixelPoses(image)
+    problem = limits.sweep_motion_problem(poses.image[:1] if poses.per_column else poses.image, frame_pose[:3, 3])
     if problem:
         raise FrameDecodeError(f"TOP range image pose {problem}")
     if poses.per_column:
@@ -74,11 +85,16 @@ def inflate_checked(
 ) -> np.ndarray:
     """``inflate_return``, and for TOP the check that ``pixel_pose()`` has the image's (H, W)."""
     image = inflate_return(record, name, ret)
+    check_pose_shape(name, image, pixel_pose)
+    return image
+
+
+def check_pose_shape(name: str, image: np.ndarray, pixel_pose: "Callable[[], PixelPoses | None]") -> None:
+    """For TOP, a ``FrameDecodeError`` unless ``pixel_pose()`` has the range image's (H, W)."""
     if name == "TOP":
         poses = pixel_pose()
         if poses is not None and poses.image.shape[:2] != image.shape[:2]:
             raise FrameDecodeError(f"TOP pixel pose is {poses.image.shape[:2]}, its range image is {image.shape[:2]}")
-    return image
 
 
 def return_range_image(
@@ -96,9 +112,22 @@ def return_range_image(
     views of one allocation (``output_arrays``), from ``slabs`` when given.
     """
     image = inflate_checked(record, name, ret, pixel_pose)
+    return laser_range_image(image, name, record.calibrations[name], world_to_vehicle, pixel_pose, slabs)
+
+
+def laser_range_image(
+    image: np.ndarray,
+    name: str,
+    calibration: LaserCalibration,
+    world_to_vehicle: np.ndarray | None,
+    pixel_pose: "Callable[[], PixelPoses | None]",
+    slabs: SlabPool | None = None,
+) -> RangeImage:
+    """``build_range_image`` of laser ``name``'s checked [H, W, 4] ``image`` into ``output_arrays`` (from
+    ``slabs`` when given), with ``pixel_pose()`` for TOP."""
     poses = pixel_pose() if name == "TOP" else None
     out = output_arrays(*image.shape[:2], slabs=slabs)
-    return build_range_image(image, record.calibrations[name], poses, world_to_vehicle, out=out)
+    return build_range_image(image, calibration, poses, world_to_vehicle, out=out)
 
 
 def output_arrays(height: int, width: int, slabs: SlabPool | None = None) -> tuple[np.ndarray, ...]:

@@ -1,6 +1,7 @@
 """WaymoSegment: one WOD ``.tfrecord`` segment as a sequence of decoded frames."""
 from __future__ import annotations
 
+import abc
 import functools
 import os
 from collections.abc import Callable, Iterator, Sequence
@@ -149,17 +150,103 @@ def frame_boxes(labels: dict[str, np.ndarray]) -> Boxes:
     )
 
 
-class WaymoSegment:
+class ImageScheduler(abc.ABC):
+    """Decodes a frame's range images, one job per laser and return, on a thread pool; the base of the segments.
+
+    ``lasers`` and ``returns`` restrict what is decoded. ``workers`` threads
+    decode a frame's images concurrently (inflating and numpy release the
+    GIL); ``workers=1`` decodes in the calling thread. The output does not
+    depend on ``workers``. A frame's arrays fill memory that frames dropped
+    earlier filled (``slabs.SlabPool``; never while anything still views
+    it): up to two frames' worth of it is kept, freed by ``close()``.
+    Subclasses say where a frame's TOP pixel poses and boxes come from
+    (``_pixel_poses``, ``_boxes``).
+    """
+
+    def __init__(self, lasers: Sequence[str], returns: Sequence[int], workers: int | None):
+        unknown = [name for name in lasers if name not in LASER_IDS]
+        if unknown or not returns or not set(returns) <= set(RETURNS):
+            raise ConfigError(f"lasers must be among {tuple(LASER_IDS)} and returns a non-empty subset of {RETURNS}")
+        # TOP first: it is the largest job, so it starts while the others queue.
+        self.lasers = tuple(sorted(dict.fromkeys(lasers), key=lambda name: LASER_IDS[name]))
+        self.returns = tuple(sorted(set(returns)))
+        jobs = len(self.lasers) * len(self.returns) + ("TOP" in self.lasers)  # one per image, and the TOP pixel poses
+        self.workers = max(1, min(jobs, workers if workers is not None else (os.cpu_count() or 1)))
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_pid: int | None = None
+        self._slabs = SlabPool(keep=2 * len(self.lasers) * len(self.returns))  # two frames' worth of images of one size
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_pool"] = None
+        state["_pool_pid"] = None
+        return state
+
+    def _executor(self) -> ThreadPoolExecutor | None:
+        if self.workers == 1:
+            return None
+        if self._pool is None or self._pool_pid != os.getpid():  # threads do not survive fork
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="rangekit-waymo")
+            self._pool_pid = os.getpid()
+        return self._pool
+
+    def _close_pool(self) -> None:
+        """Stop the decoding threads and forget the output memory."""
+        if self._pool is not None and self._pool_pid == os.getpid():
+            self._pool.shutdown()
+        self._pool = None
+        self._slabs.clear()
+
+    @abc.abstractmethod
+    def _pixel_poses(self, parsed: Any) -> Any:
+        """The TOP pixel poses (``images.PixelPoses``) of a parsed frame."""
+
+    @abc.abstractmethod
+    def _boxes(self, parsed: Any) -> Boxes:
+        """The boxes of a parsed frame."""
+
+    def _images(self, parsed: Any, job: Callable) -> tuple[dict[tuple[str, int], Any], Boxes]:
+        """``job(parsed, laser, return, pixel_pose)`` for every image of the frame, and the frame's boxes.
+
+        ``pixel_pose`` is a function giving the TOP pixel poses (inflated
+        once). On the thread pool the poses inflate in a job of their own,
+        submitted first so that it has started before a TOP job waits for it,
+        and the boxes are decoded meanwhile in this thread. Errors come in one
+        order on every path: the labels', then the images' in job order, then
+        a laser's returns of different shapes.
+        """
+        jobs = self._jobs()
+        pool = self._executor()
+        if pool is None:
+            boxes = self._boxes(parsed)
+            poses = functools.cache(lambda: self._pixel_poses(parsed))  # once, for both TOP returns
+            results = {key: job(parsed, *key, poses) for key in jobs}
+        else:
+            poses = pool.submit(self._pixel_poses, parsed) if "TOP" in self.lasers else None
+            futures = {key: pool.submit(job, parsed, *key, poses and poses.result) for key in jobs}
+            try:
+                boxes = self._boxes(parsed)
+            finally:
+                wait([*futures.values(), *([poses] if poses else [])])  # no job may still read the payload
+            results = {key: future.result() for key, future in futures.items()}
+        for name in self.lasers:
+            check_same_shapes(name, {ret: results[(name, ret)] for ret in self.returns})
+        return {(name, ret): results[(name, ret)] for name in self.lasers for ret in self.returns}, boxes
+
+    def _jobs(self) -> list[tuple[str, int]]:
+        """A frame's images in decoding order: first returns first, TOP (the largest) leading, so that
+        threads working through them finish close together."""
+        return [(name, ret) for ret in self.returns for name in self.lasers]
+
+
+class WaymoSegment(ImageScheduler):
     """A WOD perception segment (``.tfrecord`` of ``Frame`` protos): ``len(seg)``, ``seg[i]``, iteration.
 
     The file is streamed: ``len()`` reads only the record headers (an offset
-    index built once), ``seg[i]`` reads and decodes one record. ``lasers`` and
-    ``returns`` restrict what is decoded. ``workers`` threads decode a
-    frame's images concurrently (inflating and numpy release the GIL);
-    ``workers=1`` decodes in the calling thread. The output does not depend
-    on ``workers``. A frame's arrays fill memory that frames dropped earlier
-    filled (``slabs.SlabPool``; never while anything still views it):
-    the segment keeps up to two frames' worth of it, freed by ``close()``.
+    index built once), ``seg[i]`` reads and decodes one record. ``lasers``,
+    ``returns`` and ``workers`` as in ``ImageScheduler``: a frame's images
+    decode on threads, and the segment keeps up to two frames' worth of
+    output memory, freed by ``close()``.
 
     Bad records (truncated, CRC mismatch, corrupt zlib data, a range image
     whose shape does not match its calibration, a record that is not a
@@ -180,42 +267,21 @@ class WaymoSegment:
     ):
         self.path = Path(path)
         self.skip_bad = skip_bad
-        unknown = [name for name in lasers if name not in LASER_IDS]
-        if unknown or not returns or not set(returns) <= set(RETURNS):
-            raise ConfigError(f"lasers must be among {tuple(LASER_IDS)} and returns a non-empty subset of {RETURNS}")
-        # TOP first: it is the largest job, so it starts while the others queue.
-        self.lasers = tuple(sorted(dict.fromkeys(lasers), key=lambda name: LASER_IDS[name]))
-        self.returns = tuple(sorted(set(returns)))
-        jobs = len(self.lasers) * len(self.returns) + ("TOP" in self.lasers)  # one per image, and the TOP pixel poses
-        self.workers = max(1, min(jobs, workers if workers is not None else (os.cpu_count() or 1)))
+        super().__init__(lasers, returns, workers)
         self.records = TFRecordFile(self.path, stop_at_bad_framing=skip_bad)
         self.skipped: list[tuple[int, str]] = []
         self._good: list[int] | None = None
-        self._pool: ThreadPoolExecutor | None = None
-        self._pool_pid: int | None = None
-        self._slabs = SlabPool(keep=2 * len(self.lasers) * len(self.returns))  # two frames' worth of images of one size
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_pool"] = None
-        state["_pool_pid"] = None
-        return state
-
-    def _executor(self) -> ThreadPoolExecutor | None:
-        if self.workers == 1:
-            return None
-        if self._pool is None or self._pool_pid != os.getpid():  # threads do not survive fork
-            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="rangekit-waymo")
-            self._pool_pid = os.getpid()
-        return self._pool
 
     def close(self) -> None:
         """Stop the decoding threads and close the file."""
-        if self._pool is not None and self._pool_pid == os.getpid():
-            self._pool.shutdown()
-        self._pool = None
-        self._slabs.clear()
+        self._close_pool()
         self.records.close()
+
+    def _pixel_poses(self, parsed: FrameRecord):
+        return top_pixel_poses(parsed)
+
+    def _boxes(self, parsed: FrameRecord) -> Boxes:
+        return frame_boxes(parsed.labels)
 
     # -- record level --------------------------------------------------------------
     def _error(self, record: int, exc: Exception) -> InputError:
@@ -249,39 +315,6 @@ class WaymoSegment:
                 if not self.skip_bad:
                     raise first_error from None
         raise InputError(f"no record has a usable context (record 0: {first_error.reason})", self.path)
-
-    def _images(self, parsed: FrameRecord, job: Callable) -> tuple[dict[tuple[str, int], Any], Boxes]:
-        """``job(parsed, laser, return, pixel_pose)`` for every image of the frame, and the frame's boxes.
-
-        ``pixel_pose`` is a function giving the TOP pixel poses (inflated
-        once). On the thread pool the poses inflate in a job of their own,
-        submitted first so that it has started before a TOP job waits for it,
-        and the boxes are decoded meanwhile in this thread. Errors come in one
-        order on every path: the labels', then the images' in job order, then
-        a laser's returns of different shapes.
-        """
-        jobs = self._jobs()
-        pool = self._executor()
-        if pool is None:
-            boxes = frame_boxes(parsed.labels)
-            poses = functools.cache(lambda: top_pixel_poses(parsed))  # once, for both TOP returns
-            results = {key: job(parsed, *key, poses) for key in jobs}
-        else:
-            poses = pool.submit(top_pixel_poses, parsed) if "TOP" in self.lasers else None
-            futures = {key: pool.submit(job, parsed, *key, poses and poses.result) for key in jobs}
-            try:
-                boxes = frame_boxes(parsed.labels)
-            finally:
-                wait([*futures.values(), *([poses] if poses else [])])  # no job may still read the payload
-            results = {key: future.result() for key, future in futures.items()}
-        for name in self.lasers:
-            check_same_shapes(name, {ret: results[(name, ret)] for ret in self.returns})
-        return {(name, ret): results[(name, ret)] for name in self.lasers for ret in self.returns}, boxes
-
-    def _jobs(self) -> list[tuple[str, int]]:
-        """A frame's images in decoding order: first returns first, TOP (the largest) leading, so that
-        threads working through them finish close together."""
-        return [(name, ret) for ret in self.returns for name in self.lasers]
 
     def decode(self, record: int, payload: bytes | memoryview | None = None) -> WaymoFrame:
         """Fully decode record ``record`` (file order) into a ``WaymoFrame``."""
