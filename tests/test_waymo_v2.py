@@ -1,0 +1,125 @@
+"""The Waymo v2 (parquet) reader against the official reference and against the v1 reader, frame for frame.
+
+``../shared/data/waymo_v2/training`` holds the two frames of
+``../shared/data/waymo/segment.tfrecord``, written by the official
+v1-to-v2 extractors; the official v2 utilities give exactly
+``reference_points.npz`` for them (its README). So every point of every
+laser and return must match the reference as the v1 reader's do, and every
+array of a frame must equal the v1 reader's bit for bit.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import require_shared
+from rangekit import CHANNELS
+from rangekit.errors import ConfigError, InputError
+from rangekit.io.waymo import LASER_NAMES, WaymoSegment
+from rangekit.waymo import open_segment
+
+CONTEXT = "1024360143612057520_3580_000_3600_000"
+COLUMNS = [CHANNELS.index(c) for c in ("range", "intensity", "elongation", "x", "y", "z")]
+XYZ_TOLERANCE = 1e-4  # metres, as the v1 conformance test
+
+
+@pytest.fixture(scope="session")
+def v2_split() -> Path:
+    """The shared v2 split folder (``training/`` with the five lidar components)."""
+    return require_shared("waymo_v2/training/lidar")
+
+
+@pytest.fixture(scope="module")
+def both(v2_split, waymo_dir):
+    v2 = open_segment(v2_split.parent)
+    v1 = WaymoSegment(waymo_dir / "segment.tfrecord")
+    reference = np.load(waymo_dir / "reference_points.npz")
+    return [v2[i] for i in range(len(v2))], [v1[i] for i in range(len(v1))], {k: reference[k] for k in reference.files}
+
+
+def test_v2_frames_give_the_official_points(both):
+    """Every reference key is decoded, every point in order: range/intensity/elongation exact, x/y/z within 1e-4 m."""
+    v2_frames, _, reference = both
+    assert len(v2_frames) == 2
+    decoded = {f"frame{i}_laser{laser_id}_return{r}" for i, frame in enumerate(v2_frames)
+               for laser_id, name in LASER_NAMES.items() for r in (1, 2) if (name, r) in frame.range_images}
+    assert decoded == set(reference)
+    for key, expected in reference.items():
+        frame_index, laser_id, ret = int(key[5]), int(key.split("laser")[1][0]), int(key[-1])
+        got = v2_frames[frame_index].range_images[(LASER_NAMES[laser_id], ret)].unproject()[:, COLUMNS]
+        assert got.shape == expected.shape, key
+        assert np.array_equal(got[:, :3], expected[:, :3]), key
+        assert float(np.abs(got[:, 3:] - expected[:, 3:]).max()) <= XYZ_TOLERANCE, key
+
+
+def test_v2_frames_equal_the_v1_frames_bit_for_bit(both):
+    v2_frames, v1_frames, _ = both
+    for v2, v1 in zip(v2_frames, v1_frames, strict=True):
+        assert (v2.frame_id, v2.context_name, v2.timestamp_micros, v2.record) == (v1.frame_id, v1.context_name,
+                                                                                  v1.timestamp_micros, v1.record)
+        assert sorted(v2.range_images) == sorted(v1.range_images)
+        for key, image in v1.range_images.items():
+            other = v2.range_images[key]
+            assert np.array_equal(other.tensor.view(np.uint32), image.tensor.view(np.uint32)), key  # bits: -0.0 too
+            assert np.array_equal(other.mask, image.mask) and np.array_equal(other.point_index, image.point_index)
+            assert np.array_equal(other.fields["no_label_zone"], image.fields["no_label_zone"]) and other.stats == image.stats
+        assert np.array_equal(v2.points, v1.points) and v2.points.dtype == v1.points.dtype
+        assert np.array_equal(v2.pose, v1.pose)
+        assert np.array_equal(v2.boxes.params, v1.boxes.params)
+        assert np.array_equal(v2.boxes.class_names, v1.boxes.class_names)
+        assert np.array_equal(v2.boxes.difficulty, v1.boxes.difficulty)
+        assert sorted(v2.boxes.attrs) == sorted(v1.boxes.attrs)
+        for name, values in v1.boxes.attrs.items():
+            assert v2.boxes.attrs[name].dtype == values.dtype and np.array_equal(v2.boxes.attrs[name], values), name
+        assert list(v2.calibrations) == list(v1.calibrations)
+        for name, calibration in v1.calibrations.items():
+            other = v2.calibrations[name]
+            assert np.array_equal(other.extrinsic, calibration.extrinsic)
+            assert (other.beam_inclination_min, other.beam_inclination_max) == (calibration.beam_inclination_min,
+                                                                                calibration.beam_inclination_max)
+            if calibration.beam_inclinations is None:
+                assert other.beam_inclinations is None
+            else:
+                assert np.array_equal(other.beam_inclinations, calibration.beam_inclinations)
+
+
+def test_v2_options_and_iteration_give_the_same_frames(both, v2_split):
+    """One thread, TOP only, and iteration decode what the default reader decodes."""
+    v2_frames, _, _ = both
+    split = v2_split.parent
+    serial = open_segment(split, CONTEXT, workers=1)
+    top = open_segment(split, lasers=("TOP",), returns=(1,))
+    iterated = list(open_segment(split))
+    for i, expected in enumerate(v2_frames):
+        assert np.array_equal(serial[i].points, expected.points)
+        assert np.array_equal(iterated[i].points, expected.points)
+        frame = top[i]
+        assert list(frame.range_images) == [("TOP", 1)]
+        assert np.array_equal(frame.range_images[("TOP", 1)].tensor, expected.range_images[("TOP", 1)].tensor)
+
+
+def test_v2_frame_sample_is_the_v1_frame_sample_but_its_source(both):
+    """``frame.sample()`` goes through the same adapter step; only the source name differs (a context, not a file)."""
+    v2_frames, v1_frames, _ = both
+    v2, v1 = v2_frames[0].sample(split="training"), v1_frames[0].sample(split="training")
+    assert sorted(v2.tensors) == sorted(v1.tensors)
+    for name, value in v1.tensors.items():
+        np.testing.assert_array_equal(v2.tensors[name], value, err_msg=name)
+    assert v2.meta["source"] == CONTEXT and v1.meta["source"] == "segment.tfrecord"
+    assert {**v2.meta, "source": None} == {**v1.meta, "source": None}
+    assert v2_frames[0].sample().meta["split"] == "training"  # default: the split folder's name
+
+
+def test_open_segment_takes_either_form(v2_split, waymo_dir):
+    from rangekit.io.waymo_v2 import WaymoV2Segment
+
+    v1 = open_segment(waymo_dir / "segment.tfrecord")
+    assert type(v1) is WaymoSegment and len(v1) == 2
+    v2 = open_segment(v2_split.parent, CONTEXT)
+    assert type(v2) is WaymoV2Segment and v2.context_name == CONTEXT and len(v2) == 2
+    with pytest.raises(ConfigError, match="context_name is for v2 split folders"):
+        open_segment(waymo_dir / "segment.tfrecord", CONTEXT)
+    with pytest.raises(InputError, match=f"has no context 'nope' \\(it holds: {CONTEXT}\\)"):
+        open_segment(v2_split.parent, "nope")
