@@ -9,6 +9,9 @@ array of a frame must equal the v1 reader's bit for bit.
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -123,3 +126,84 @@ def test_open_segment_takes_either_form(v2_split, waymo_dir):
         open_segment(waymo_dir / "segment.tfrecord", CONTEXT)
     with pytest.raises(InputError, match=f"has no context 'nope' \\(it holds: {CONTEXT}\\)"):
         open_segment(v2_split.parent, "nope")
+
+
+# ---- conversion: the v2 tree writes the v1 segment's shard bytes ----------------------------------
+
+
+def _shard_sums(out: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(out.glob("shard-*.mcap"))}
+
+
+def _cli(*words: str):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+
+    return CliRunner().invoke(app, [*words], env={"COLUMNS": "200"})
+
+
+def test_convert_of_the_v2_tree_writes_the_v1_shard_bytes(tmp_path, v2_split, waymo_dir):
+    """Same frames, same config: byte-identical shards, by the CLI named or detected, and by the API.
+
+    A sample's metadata names its source (the v1 file name; for v2 the
+    context) and split (the v1 segment's folder; the v2 split folder): so
+    the v1 segment is converted from a copy named as the context, in a
+    folder named as the split.
+    """
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+
+    v1_copy = tmp_path / "training" / CONTEXT
+    v1_copy.parent.mkdir()
+    shutil.copyfile(waymo_dir / "segment.tfrecord", v1_copy)
+    convert(ConvertConfig("waymo", [str(v1_copy)]), tmp_path / "v1", RunOptions(workers=1))
+    v1_sums = _shard_sums(tmp_path / "v1")
+    assert len(v1_sums) == 1
+    for name, words in (("named", ["waymo"]), ("detected", [])):
+        result = _cli("convert", *words, str(v2_split.parent), "--out", str(tmp_path / name), "--workers", "1")
+        assert result.exit_code == 0, result.output
+        assert _shard_sums(tmp_path / name) == v1_sums, name
+    v1, v2 = (json.loads((tmp_path / name / "manifest.json").read_text()) for name in ("v1", "named"))
+    assert v2["source"]["dataset"] == "waymo" and v2["source"]["split"] == "training"
+    assert [f["frame_id"] for f in v2["frames"]] == [f["frame_id"] for f in v1["frames"]]
+    assert [f["stats"] for f in v2["frames"]] == [f["stats"] for f in v1["frames"]]
+    assert [s["calibrations"] for s in v2["sensor"]["segments"]] == [s["calibrations"] for s in v1["sensor"]["segments"]]
+    assert v2["frames"][0]["source"] == str(v2_split.resolve() / f"{CONTEXT}.parquet")
+    spans = {(Path(i["path"]).parent.name, i["length"] is None) for i in v2["frames"][0]["inputs"]}
+    assert spans == {("lidar", False), ("lidar_pose", False), ("vehicle_pose", False), ("lidar_box", False),
+                     ("lidar_calibration", True)}  # row groups, and the small calibration file whole
+
+
+def test_converting_the_v2_tree_again_reuses_its_shards(tmp_path, v2_split):
+    """The row-group fingerprints are stable: a second run finds every input unchanged."""
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+
+    config = ConvertConfig("waymo", [str(v2_split.parent)], frames_per_shard=1)
+    first = convert(config, tmp_path, RunOptions(workers=1))
+    again = convert(config, tmp_path, RunOptions(workers=1))
+    assert (first.written, first.reused) == (2, 0) and (again.written, again.reused) == (0, 2)
+
+
+def test_inspect_and_view_take_a_v2_split_folder(tmp_path, v2_split):
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+    from rangekit.shards import ShardDataset
+    from rangekit.viz import ViewOptions, open_view
+
+    result = _cli("inspect", str(v2_split.parent))
+    assert result.exit_code == 0, result.output
+    assert f"{CONTEXT}_1553735853462203" in result.output and "(2 frames)" in result.output
+    convert(ConvertConfig("waymo", [str(v2_split.parent)], fov="front90"), tmp_path, RunOptions(workers=1))
+    stored = ShardDataset(tmp_path).sample(1)
+    viewed = open_view(v2_split.parent, 1, ViewOptions(fov="front90")).sample
+    assert sorted(viewed.tensors) == sorted(stored.tensors) and viewed.meta == stored.meta
+    for name, value in stored.tensors.items():
+        np.testing.assert_array_equal(viewed.tensors[name], value, err_msg=name)
+
+
+def test_the_folder_above_the_split_folders_is_refused_naming_them(tmp_path, v2_split):
+    """A conversion is one split: the download's top folder gets a clear error that names its split folders."""
+    result = _cli("convert", str(v2_split.parents[1]), "--out", str(tmp_path / "out"))
+    text = " ".join(result.output.split())
+    assert result.exit_code == 2 and "Traceback" not in text
+    assert "not a Waymo v2 split folder" in text and "it holds the split folders training: pass one of them" in text
+    assert not (tmp_path / "out").exists()

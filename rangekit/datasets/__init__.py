@@ -9,10 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import ConfigError, InputError
-from . import kitti, waymo
+from . import kitti, waymo, waymo_v2
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
-ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER)}
+# waymo_v2.ADAPTER is the waymo adapter taking v2 split folders too (the same dataset, name and shard bytes)
+ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo_v2.ADAPTER)}
 
 
 def names() -> list[str]:
@@ -56,4 +57,5 @@ __all__ = [
     "kitti",
     "names",
     "waymo",
+    "waymo_v2",
 ]

@@ -93,7 +93,11 @@ def frame_sample(frame: WaymoFrame, options: SampleOptions, laser: str = LASER) 
 
 def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
     """Frame ``index`` of a segment: the TOP lidar's sample as conversion makes it, every laser's points in 3D."""
-    segment = WaymoSegment(path)
+    return view_frames(WaymoSegment(path), path, index, request)
+
+
+def view_frames(segment, path: Path, index: int, request: ViewRequest) -> ViewFrame:
+    """Frame ``index`` of ``segment`` (a sequence of ``WaymoFrame`` read from ``path``) as ``view`` shows it."""
     check_index(index, len(segment), path)
     frame = segment[index]
     if (LASER, 1) not in frame.range_images:

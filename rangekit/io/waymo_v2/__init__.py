@@ -4,12 +4,26 @@
 split folder (``training/`` holding ``lidar/``, ``lidar_pose/``,
 ``lidar_calibration/``, ``lidar_box/``, ``vehicle_pose/``) with pyarrow,
 a row group and the needed columns at a time, into the same ``WaymoFrame``
-objects as the v1 reader (``rangekit.io.waymo``), array for array.
+objects as the v1 reader (``rangekit.io.waymo``), array for array;
+``WaymoV2Split(split_folder)`` numbers the frames of all its contexts.
+The path helpers (``layout``) load without pyarrow; the readers import it
+when first named.
 """
 from __future__ import annotations
 
-from .components import COMPONENTS, Component, ComponentFile
-from .segment import WaymoV2Segment, is_split_folder, split_contexts, split_folders
+import importlib
+from typing import Any
 
-__all__ = ["COMPONENTS", "Component", "ComponentFile", "WaymoV2Segment", "is_split_folder", "split_contexts",
-           "split_folders"]
+from .layout import COMPONENT_FOLDERS, is_split_folder, split_contexts, split_folders
+
+_LAZY = {"WaymoV2Segment": "segment", "WaymoV2Split": "segment", "ComponentFile": "components"}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+
+
+__all__ = ["COMPONENT_FOLDERS", "ComponentFile", "WaymoV2Segment", "WaymoV2Split", "is_split_folder",
+           "split_contexts", "split_folders"]

@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from ...errors import InputError
 from ...fingerprints import InputSpan
+from .layout import EXPECTED, component_path
 
 CONTEXT = "key.segment_context_name"
 TIMESTAMP = "key.frame_timestamp_micros"
@@ -77,7 +78,6 @@ BOX_COLUMNS: dict[str, pa.DataType] = {
 }
 LIDAR_BOX = Component("lidar_box", (TIMESTAMP,), BOX_COLUMNS)
 VEHICLE_POSE = Component("vehicle_pose", (TIMESTAMP,), {WORLD_FROM_VEHICLE: pa.list_(pa.float64(), 16)})
-COMPONENTS: tuple[Component, ...] = (LIDAR, LIDAR_POSE, LIDAR_CALIBRATION, LIDAR_BOX, VEHICLE_POSE)
 
 
 @dataclass(frozen=True)
@@ -102,17 +102,18 @@ class ComponentFile:
     def __init__(self, split_folder: Path, component: Component, context_name: str):
         self.component = component
         self.context_name = context_name
-        self.path = Path(split_folder) / component.name / f"{context_name}.parquet"
+        self.path = component_path(split_folder, component.name, context_name)
         if not self.path.is_file():
             raise InputError(f"missing component file: the {component.name} component of context {context_name} "
-                             f"is not there (a v2 split folder holds {', '.join(c.name + '/' for c in COMPONENTS)} "
-                             "with one <context_name>.parquet each)", self.path)
+                             f"is not there (a v2 split folder holds {EXPECTED} with one <context_name>.parquet each)",
+                             self.path)
         try:
             self.file = pq.ParquetFile(self.path)
         except (pa.ArrowException, OSError) as exc:
             raise InputError(f"not a readable parquet file ({exc})", self.path) from None
         self._check_schema()
         self.rows = self._index()
+        self._groups: dict[int, list[int]] | None = None
         self._cached: tuple[tuple[int, tuple[str, ...]], pa.Table] | None = None
 
     def _check_schema(self) -> None:
@@ -160,6 +161,15 @@ class ComponentFile:
             self._cached = None  # let the old table go before reading the next
             self._cached = (key, self._read_group(group, columns))
         return self._cached[1]
+
+    def groups_of(self, timestamp: int) -> list[int]:
+        """The row groups holding rows of frame ``timestamp`` (the first key), in file order."""
+        if self._groups is None:
+            groups: dict[int, set[int]] = {}
+            for key, locations in self.rows.items():
+                groups.setdefault(key[0], set()).update(location.group for location in locations)
+            self._groups = {timestamp: sorted(found) for timestamp, found in groups.items()}
+        return self._groups.get(timestamp, [])
 
     def group_span(self, group: int) -> InputSpan:
         """The bytes of row group ``group`` (all its column chunks, contiguous in the file)."""

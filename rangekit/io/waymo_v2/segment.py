@@ -10,6 +10,7 @@ and give the same frames, bit for bit.
 """
 from __future__ import annotations
 
+import bisect
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ import numpy as np
 
 from ...boxes import Boxes
 from ...errors import InputError
+from ...fingerprints import InputSpan
 from ..waymo import f32math, limits
 from ..waymo.frame import LASER_IDS, LASER_NAMES, FrameDecodeError, LaserCalibration, check_calibration, shaped_matrix
 from ..waymo.images import PixelPoses, check_pose_shape, checked_pixel_poses, checked_return, laser_range_image
@@ -25,7 +27,6 @@ from ..waymo.segment import RETURNS, ImageScheduler, WaymoFrame, frame_boxes
 from .components import (
     BOX,
     CALIBRATION,
-    COMPONENTS,
     LIDAR,
     LIDAR_BOX,
     LIDAR_CALIBRATION,
@@ -38,36 +39,10 @@ from .components import (
     list_values,
     scalar_values,
 )
+from .layout import split_contexts
 
 PER_FRAME = (LIDAR, VEHICLE_POSE, LIDAR_POSE, LIDAR_BOX)
 """Components with rows per frame; a frame is every timestamp any of them holds (``lidar_pose`` when TOP is read)."""
-
-
-def is_split_folder(path: str | Path) -> bool:
-    """A folder holding a ``lidar/`` component folder: a v2 split folder (``training/``, ``validation/``, ...)."""
-    path = Path(path)
-    return path.is_dir() and (path / LIDAR.name).is_dir()
-
-
-def split_folders(root: str | Path) -> list[Path]:
-    """The split folders directly inside ``root`` (a v2 download's top folder), sorted by name."""
-    root = Path(root)
-    return sorted(p for p in root.iterdir() if is_split_folder(p)) if root.is_dir() else []
-
-
-def split_contexts(folder: str | Path) -> list[str]:
-    """The context names of a v2 split folder (its ``lidar/*.parquet`` files), sorted."""
-    folder = Path(folder)
-    if not is_split_folder(folder):
-        splits = split_folders(folder)
-        hint = (f"it holds the split folders {', '.join(p.name for p in splits)}: pass one of them" if splits
-                else f"a v2 split folder holds {', '.join(c.name + '/' for c in COMPONENTS)}")
-        raise InputError(f"not a Waymo v2 split folder: no {LIDAR.name}/ folder ({hint})", folder)
-    contexts = sorted(p.name.removesuffix(".parquet") for p in (folder / LIDAR.name).iterdir()
-                      if p.name.endswith(".parquet"))
-    if not contexts:
-        raise InputError(f"{LIDAR.name}/ holds no <context_name>.parquet files", folder)
-    return contexts
 
 
 @dataclass
@@ -283,6 +258,17 @@ class WaymoV2Segment(ImageScheduler):
                                       "TOP range image pose", index)
         return V2FrameRecord(index, timestamp, pose, calibrations, images, pixel_pose, self._labels(index))
 
+    def frame_spans(self, index: int) -> list[InputSpan]:
+        """The bytes frame ``index`` is read from: every row group holding its rows in each component file it
+        reads, and the calibration file whole (a few kB)."""
+        spans = []
+        for file in self.files.values():
+            if file.component is LIDAR_CALIBRATION:
+                spans.append(InputSpan(str(file.path)))
+            else:
+                spans += [file.group_span(group) for group in file.groups_of(self.timestamps[index])]
+        return spans
+
     # -- decoding ---------------------------------------------------------------------
     def _pixel_poses(self, parsed: V2FrameRecord) -> PixelPoses | None:
         if parsed.pixel_pose is None:
@@ -389,3 +375,50 @@ class WaymoV2Segment(ImageScheduler):
 
     def __repr__(self) -> str:
         return f"WaymoV2Segment({str(self.folder)!r}, {self.context_name!r}, frames={len(self.timestamps)})"
+
+
+class WaymoV2Split:
+    """Every context of a v2 split folder as one sequence of ``WaymoFrame``: contexts sorted by name, frames in
+    timestamp order. ``options`` as in ``WaymoV2Segment``; each context is opened on first use."""
+
+    def __init__(self, folder: str | Path, **options):
+        self.root = Path(folder)
+        self.contexts = split_contexts(self.root)
+        self.options = options
+        self._segments: dict[int, WaymoV2Segment] = {}
+        self._starts: list[int] | None = None
+
+    def segment(self, c: int) -> WaymoV2Segment:
+        """The segment of context ``c`` (index into ``contexts``)."""
+        if c not in self._segments:
+            self._segments[c] = WaymoV2Segment(self.root, self.contexts[c], **self.options)
+        return self._segments[c]
+
+    def _offsets(self) -> list[int]:
+        """Index of each context's first frame, plus the total (opens every context once)."""
+        if self._starts is None:
+            starts = [0]
+            for c in range(len(self.contexts)):
+                starts.append(starts[-1] + len(self.segment(c)))
+            self._starts = starts
+        return self._starts
+
+    def locate(self, index: int) -> tuple[WaymoV2Segment, int]:
+        """(segment, frame index within it) of split frame ``index``."""
+        starts = self._offsets()
+        if not -starts[-1] <= index < starts[-1]:
+            raise IndexError(f"frame {index} out of range ({starts[-1]} frames in {len(self.contexts)} contexts)")
+        index %= starts[-1]
+        c = bisect.bisect_right(starts, index) - 1
+        return self.segment(c), index - starts[c]
+
+    def __len__(self) -> int:
+        return self._offsets()[-1]
+
+    def __getitem__(self, index: int) -> WaymoFrame:
+        segment, local = self.locate(index)
+        return segment[local]
+
+    def __iter__(self) -> Iterator[WaymoFrame]:
+        for c in range(len(self.contexts)):
+            yield from self.segment(c)
