@@ -127,7 +127,8 @@ class ComponentFile:
                                  self.path)
             actual = schema.field(index).type
             if actual != expected:
-                raise InputError(f"column {name!r} is {actual}, the official v2 schema has {expected}", self.path)
+                raise InputError(f"column {name!r} is {_type_name(actual)}, the official v2 schema has "
+                                 f"{_type_name(expected)}", self.path)
 
     def _index(self) -> dict[tuple[int, ...], list[RowLocation]]:
         rows: dict[tuple[int, ...], list[RowLocation]] = {}
@@ -185,6 +186,11 @@ class ComponentFile:
     def close(self) -> None:
         self._cached = None
         self.file.close()
+
+
+def _type_name(kind: pa.DataType) -> str:
+    """An arrow type as text without list element names (``list<float>``: files say ``element``, pyarrow ``item``)."""
+    return str(kind).replace("element: ", "").replace("item: ", "")
 
 
 def list_values(column: pa.ChunkedArray, row: int, what: str) -> np.ndarray | None:
