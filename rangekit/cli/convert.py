@@ -148,7 +148,8 @@ def _summary(result: ConvertResult) -> None:
 
 INPUTS = typer.Argument(..., metavar="PATH",
                         help="The inputs: a KITTI object root (holding training/velodyne) or split folder, or Waymo "
-                        ".tfrecord segments. The dataset is detected from the first PATH, or named first: kitti, waymo.")
+                        ".tfrecord segments, or Waymo v2 split folders (training/ holding lidar/, lidar_box/, ...: "
+                        "every context). The dataset is detected from the first PATH, or named first: kitti, waymo.")
 
 
 @reports_errors
@@ -156,7 +157,7 @@ def convert_command(
     inputs: list[str] = INPUTS,
     out: Path = OUT,
     split: str = typer.Option("", help="KITTI: the split folder under the root (default training); Waymo: the split "
-                              "named in the manifest (default: the segments' folder name)."),
+                              "named in the manifest (default: the segments' folder name; a v2 split folder's own name)."),
     width: str = typer.Option("", help="Columns of the full 360 degree sweep, or 'native' (default: the dataset's: "
                               "KITTI 2048, Waymo native, the TOP lidar's own 2650)."),
     fov: str = FOV,

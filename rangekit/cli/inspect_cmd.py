@@ -11,7 +11,7 @@ from .common import console, dataset_inputs, plain, reports_errors
 @reports_errors
 def inspect_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A KITTI object root (holding training/velodyne) "
-                                       "or split folder, or a Waymo .tfrecord segment. Detected, or named first: "
+                                       "or split folder, a Waymo .tfrecord segment or v2 split folder. Detected, or named first: "
                                        "kitti, waymo."),
     split: str = typer.Option("training", help="KITTI: the split folder under PATH."),
     limit: int = typer.Option(0, help="Read at most this many frames (0: all)."),

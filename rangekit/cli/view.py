@@ -16,7 +16,7 @@ def view_frame(
     source: Path = typer.Argument(
         ...,
         help="A shards folder (manifest.json), a KITTI object root (training/velodyne/*.bin), "
-        "a KITTI .bin scan or a Waymo .tfrecord segment.",
+        "a KITTI .bin scan, a Waymo .tfrecord segment or a Waymo v2 split folder (frames numbered through its contexts).",
     ),
     index: int = typer.Option(0, "--index", "-i", help="Frame to show, 0-based, in the source's frame order."),
     save: Path | None = typer.Option(
