@@ -39,7 +39,7 @@ def split_contexts(folder: str | Path) -> list[str]:
     if not is_split_folder(folder):
         splits = split_folders(folder)
         hint = (f"it holds the split folders {', '.join(p.name for p in splits)}: pass one of them" if splits
-                else f"a v2 split folder holds {EXPECTED}")
+                else f"pass a .tfrecord segment, or a v2 split folder holding {EXPECTED}")
         raise InputError(f"not a Waymo v2 split folder: no lidar/ folder ({hint})", folder)
     contexts = sorted(p.name.removesuffix(".parquet") for p in (folder / "lidar").iterdir()
                       if p.name.endswith(".parquet"))
