@@ -259,3 +259,19 @@ def test_a_split_folder_of_several_contexts_asks_for_one(split):
         open_segment(split)
     assert str(caught.value) == f"{split}: holds 2 contexts; pass context_name, one of: {CONTEXT}, other"
     assert len(open_segment(split, CONTEXT)) == 2
+
+
+def test_a_page_whose_crc_does_not_match_is_named_for_the_frames_that_need_it(split):
+    """Where a file carries page CRCs (pyarrow's ``write_page_checksum``), a flipped bit is found, not decoded."""
+    path = component(split, "lidar_box")
+    pq.write_table(pq.read_table(path), path, write_page_checksum=True, use_dictionary=False)
+    chunk = pq.ParquetFile(path).metadata.row_group(0).column(3)  # box.center.x
+    damaged = bytearray(path.read_bytes())
+    damaged[chunk.data_page_offset + chunk.total_compressed_size // 2] ^= 0x04
+    path.write_bytes(bytes(damaged))
+    with pytest.raises(InputError) as caught:
+        open_segment(split)[0]
+    assert str(caught.value).startswith(where(split, "lidar_box", 0) + "row group 0 does not read (")
+    assert "CRC checksum verification failed" in caught.value.reason
+    skipping = open_segment(split, skip_bad=True)
+    assert len(skipping) == 0 and [i for i, _ in skipping.skipped] == [0, 1]  # the row group holds both frames

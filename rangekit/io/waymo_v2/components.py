@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from ...errors import InputError
 from ...fingerprints import InputSpan
+from ..waymo.frame import FrameDecodeError
 from .layout import EXPECTED, component_path
 
 CONTEXT = "key.segment_context_name"
@@ -108,7 +109,7 @@ class ComponentFile:
                              f"is not there (a v2 split folder holds {EXPECTED} with one <context_name>.parquet each)",
                              self.path)
         try:
-            self.file = pq.ParquetFile(self.path)
+            self.file = pq.ParquetFile(self.path, page_checksum_verification=True)  # where pages carry CRCs
         except (pa.ArrowException, OSError) as exc:
             raise InputError(f"not a readable parquet file ({exc})", self.path) from None
         self._check_schema()
@@ -149,18 +150,20 @@ class ComponentFile:
                 rows.setdefault(key, []).append(RowLocation(group, row))
         return rows
 
-    def _read_group(self, group: int, columns: Sequence[str]) -> pa.Table:
+    def _read_group(self, group: int, columns: Sequence[str], record: str | None = None) -> pa.Table:
         try:
             return self.file.read_row_group(group, columns=list(columns))
         except (pa.ArrowException, OSError) as exc:
-            raise InputError(f"row group {group} does not read ({exc})", self.path) from None
+            raise InputError(f"row group {group} does not read ({exc})", self.path, record) from None
 
-    def table(self, group: int, columns: tuple[str, ...]) -> pa.Table:
-        """Columns ``columns`` of row group ``group``; the last one read is kept for the next call."""
+    def table(self, group: int, columns: tuple[str, ...], record: str | None = None) -> pa.Table:
+        """Columns ``columns`` of row group ``group``; the last one read is kept for the next call. A row group
+        that does not read (a corrupt page, a page CRC that does not match) is an ``InputError`` naming
+        ``record`` (the frame that needed it)."""
         key = (group, columns)
         if self._cached is None or self._cached[0] != key:
             self._cached = None  # let the old table go before reading the next
-            self._cached = (key, self._read_group(group, columns))
+            self._cached = (key, self._read_group(group, columns, record))
         return self._cached[1]
 
     def groups_of(self, timestamp: int) -> list[int]:
@@ -194,8 +197,8 @@ def _type_name(kind: pa.DataType) -> str:
 
 
 def list_values(column: pa.ChunkedArray, row: int, what: str) -> np.ndarray | None:
-    """Row ``row`` of a list column as a read-only numpy view (None for a null row); a ``ValueError`` naming
-    ``what`` when it holds nulls."""
+    """Row ``row`` of a list column as a read-only numpy view (None for a null row); a ``FrameDecodeError``
+    naming ``what`` when it holds nulls."""
     for chunk in column.chunks:
         if row < len(chunk):
             scalar = chunk[row]
@@ -203,17 +206,17 @@ def list_values(column: pa.ChunkedArray, row: int, what: str) -> np.ndarray | No
                 return None
             values = scalar.values
             if values.null_count:
-                raise ValueError(f"{what} holds {values.null_count} null values")
+                raise FrameDecodeError(f"{what} holds {values.null_count} null values")
             return values.to_numpy(zero_copy_only=True)
         row -= len(chunk)
     raise IndexError(row)
 
 
 def scalar_values(column: pa.ChunkedArray, rows: Sequence[int], what: str, null: float | int | None = None) -> np.ndarray:
-    """Rows ``rows`` of a primitive column as numpy; nulls become ``null``, or (``null=None``) a ``ValueError``."""
+    """Rows ``rows`` of a primitive column as numpy; nulls become ``null``, or (``null=None``) a ``FrameDecodeError``."""
     taken = column.take(pa.array(rows, type=pa.int64())) if len(rows) else column.slice(0, 0)
     if taken.null_count:
         if null is None:
-            raise ValueError(f"{what} is null in {taken.null_count} rows")
+            raise FrameDecodeError(f"{what} is null in {taken.null_count} rows")
         taken = pc.fill_null(taken, null)
     return taken.to_numpy()

@@ -137,7 +137,7 @@ class WaymoV2Segment(ImageScheduler):
                     if len(locations) > 1:
                         raise FrameDecodeError(f"{len(locations)} rows for the {LASER_NAMES[laser_id]} laser")
                     calibrations[LASER_NAMES[laser_id]] = self._calibration(file, LASER_NAMES[laser_id], locations[0])
-            except (FrameDecodeError, ValueError) as exc:
+            except FrameDecodeError as exc:
                 raise InputError(str(exc), file.path) from None
             self._calibrations = calibrations
         return self._calibrations
@@ -174,20 +174,20 @@ class WaymoV2Segment(ImageScheduler):
 
     def _matrix(self, file: ComponentFile, location, prefix: str, columns: tuple[str, ...], channels: int,
                 what: str, index: int) -> np.ndarray:
-        table = file.table(location.group, columns)
+        table = file.table(location.group, columns, self.where(index))
         try:
             values = list_values(table.column(f"{prefix}.values"), location.row, what)
             dims = list_values(table.column(f"{prefix}.shape"), location.row, f"{what} shape")
             if values is None or dims is None:
                 raise FrameDecodeError(f"{what} is null ({'values' if values is None else 'shape'})")
             return shaped_matrix(values, dims, channels, what)
-        except (FrameDecodeError, ValueError) as exc:
+        except FrameDecodeError as exc:
             raise InputError(str(exc), file.path, self.where(index)) from None
 
     def _pose(self, index: int) -> np.ndarray:
         file = self.files[VEHICLE_POSE.name]
         location = self._single_row(file, (self.timestamps[index],), index, "vehicle pose")
-        table = file.table(location.group, (WORLD_FROM_VEHICLE,))
+        table = file.table(location.group, (WORLD_FROM_VEHICLE,), self.where(index))
         values = list_values(table.column(WORLD_FROM_VEHICLE), location.row, "frame pose")
         if values is None:
             raise InputError("frame pose is null", file.path, self.where(index))
@@ -206,11 +206,11 @@ class WaymoV2Segment(ImageScheduler):
         try:
             for group in sorted({loc.group for loc in locations}):
                 rows = [loc.row for loc in locations if loc.group == group]
-                table = file.table(group, columns)
+                table = file.table(group, columns, self.where(index))
                 for c in columns:
                     optional = "difficulty" in c or "speed" in c or "top_lidar" in c  # proto defaults where unset
                     parts[c].append(scalar_values(table.column(c), rows, c, null=0 if optional else None))
-        except ValueError as exc:
+        except FrameDecodeError as exc:
             raise InputError(str(exc), file.path, self.where(index)) from None
         column = {c: np.concatenate(v) if v else np.zeros(0) for c, v in parts.items()}
         ids = column["key.laser_object_id"]
