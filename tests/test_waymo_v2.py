@@ -207,3 +207,14 @@ def test_the_folder_above_the_split_folders_is_refused_naming_them(tmp_path, v2_
     assert result.exit_code == 2 and "Traceback" not in text
     assert "not a Waymo v2 split folder" in text and "it holds the split folders training: pass one of them" in text
     assert not (tmp_path / "out").exists()
+
+
+def test_a_pickled_v2_segment_decodes_the_same_frames(both, v2_split):
+    """Data loaders pickle datasets into their workers: the copy opens the files again."""
+    import pickle
+
+    v2_frames, _, _ = both
+    segment = open_segment(v2_split.parent)
+    segment[0]  # threads, cached row groups and slabs exist now
+    copy = pickle.loads(pickle.dumps(segment))
+    assert np.array_equal(copy[1].points, v2_frames[1].points)

@@ -103,6 +103,7 @@ class ComponentFile:
     def __init__(self, split_folder: Path, component: Component, context_name: str):
         self.component = component
         self.context_name = context_name
+        self.split_folder = Path(split_folder)
         self.path = component_path(split_folder, component.name, context_name)
         if not self.path.is_file():
             raise InputError(f"missing component file: the {component.name} component of context {context_name} "
@@ -116,6 +117,9 @@ class ComponentFile:
         self.rows = self._index()
         self._groups: dict[int, list[int]] | None = None
         self._cached: tuple[tuple[int, tuple[str, ...]], pa.Table] | None = None
+
+    def __reduce__(self):
+        return ComponentFile, (self.split_folder, self.component, self.context_name)  # a copy opens the file again
 
     def _check_schema(self) -> None:
         schema = self.file.schema_arrow
