@@ -7,7 +7,9 @@ pays v2's row-group reads and v1's record reads once, and both fill fresh
 output memory. Passes alternate between the readers; the best of
 ``--repeat`` is printed, in ms/frame, for full frames (5 lasers x 2
 returns + TOP pose) and TOP only, with the ratio v2 / v1 (the issue's
-target: at most 1.3x). Asserts nothing.
+target: at most 1.3x), and beside it the CPU time of all the process's
+threads (pyarrow decodes on threads of its own), which other load on the
+machine disturbs less than wall time. Asserts nothing.
 
     python bench/bench_waymo_v2.py [--v1 SEGMENT] [--v2 SPLIT_FOLDER] [--repeat 5]
 """
@@ -27,15 +29,16 @@ from rangekit.io.waymo_v2 import WaymoV2Segment  # noqa: E402
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-def pass_ms(open_reader, frames: int) -> float:
-    """ms per frame of decoding every frame of a freshly opened reader (the opening not timed)."""
+def pass_ms(open_reader, frames: int) -> tuple[float, float]:
+    """(wall, CPU of all the process's threads) ms per frame of decoding every frame of a freshly opened reader
+    (the opening not timed)."""
     reader = open_reader()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for i in range(frames):
         reader.decode(i)
-    elapsed = time.perf_counter() - start
+    elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
     reader.close()
-    return elapsed / frames * 1e3
+    return elapsed / frames * 1e3, cpu / frames * 1e3
 
 
 def main() -> None:
@@ -57,7 +60,7 @@ def main() -> None:
     }
     for open_reader in readers.values():  # warm-up: page cache, imports, angle tables
         pass_ms(open_reader, frames)
-    results: dict[str, list[float]] = {name: [] for name in readers}
+    results: dict[str, list[tuple[float, float]]] = {name: [] for name in readers}
     opening: list[float] = []
     for _ in range(args.repeat):
         for name, open_reader in readers.items():
@@ -65,14 +68,17 @@ def main() -> None:
         start = time.perf_counter()
         WaymoV2Segment(args.v2).close()
         opening.append((time.perf_counter() - start) * 1e3)
-    ms = {name: min(values) for name, values in results.items()}
+    ms = {name: min(wall for wall, _ in values) for name, values in results.items()}
+    cpu = {name: min(used for _, used in values) for name, values in results.items()}
 
     print(f"rangekit: {Path(rangekit.__file__).parent}")
     print(f"v1: {args.v1}\nv2: {args.v2}  ({frames} frames in each; os.cpu_count() = {os.cpu_count()})")
     print(f"best of {args.repeat}, each pass a freshly opened reader decoding every frame")
     for kind in ("full", "TOP", "full, 1 thread"):
         v1, v2 = ms[f"v1 {kind}"], ms[f"v2 {kind}"]
-        print(f"{kind:15s} v1 {v1:7.1f} ms/frame   v2 {v2:7.1f} ms/frame   v2 / v1 = {v2 / v1:.2f}x  (target <= 1.3x)")
+        print(f"{kind:15s} v1 {v1:7.1f} ms/frame   v2 {v2:7.1f} ms/frame   v2 / v1 = {v2 / v1:.2f}x  (target <= 1.3x)"
+              f"   CPU: v1 {cpu[f'v1 {kind}']:6.1f}, v2 {cpu[f'v2 {kind}']:6.1f} ms/frame, "
+              f"{cpu[f'v2 {kind}'] / cpu[f'v1 {kind}']:.2f}x")
     print(f"v2 opening (footers and key columns of the five component files): {min(opening):.1f} ms per context")
 
 
