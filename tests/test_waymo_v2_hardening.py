@@ -10,6 +10,7 @@ import shutil
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -275,3 +276,28 @@ def test_a_page_whose_crc_does_not_match_is_named_for_the_frames_that_need_it(sp
     assert "CRC checksum verification failed" in caught.value.reason
     skipping = open_segment(split, skip_bad=True)
     assert len(skipping) == 0 and [i for i, _ in skipping.skipped] == [0, 1]  # the row group holds both frames
+
+
+def test_a_split_folder_converts_every_context_in_name_order(split, tmp_path):
+    """A second context (the same frames under another name) converts after the first; one shard per context here."""
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+    from rangekit.errors import ConfigError
+    from rangekit.shards import ShardDataset
+
+    other = "0_other_context"  # sorts first
+    for name in ("lidar", "lidar_pose", "lidar_calibration", "lidar_box", "vehicle_pose"):
+        table = pq.read_table(component(split, name))
+        index = table.schema.get_field_index("key.segment_context_name")
+        renamed = table.set_column(index, table.schema.field(index), pa.array([other] * table.num_rows, pa.string()))
+        pq.write_table(renamed, split / name / f"{other}.parquet")
+    result = convert(ConvertConfig("waymo", [str(split)], frames_per_shard=2), tmp_path / "out", RunOptions(workers=1))
+    frames = result.manifest.frames
+    assert [f.frame_id for f in frames] == [f"{c}_{t}" for c in (other, CONTEXT) for t in TIMESTAMPS]
+    shards = ShardDataset(tmp_path / "out")
+    for i in (0, 1):
+        first, second = shards.sample(i), shards.sample(i + 2)
+        assert (first.meta["source"], second.meta["source"]) == (other, CONTEXT)
+        for name, value in second.tensors.items():
+            np.testing.assert_array_equal(first.tensors[name], value, err_msg=name)
+    with pytest.raises(ConfigError, match="either Waymo .tfrecord segments or v2 split folders, not both"):
+        ConvertConfig("waymo", [str(split), str(require_shared("waymo/segment.tfrecord"))])

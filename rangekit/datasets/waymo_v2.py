@@ -42,6 +42,12 @@ def is_v2(inputs: Sequence[str | Path]) -> bool:
     return bool(folders) and all(folders)
 
 
+def check_options(config: "ConvertConfig") -> None:
+    """The v1 adapter's option checks, and inputs of one form (all segments or all split folders)."""
+    is_v2(config.inputs)
+    waymo.ADAPTER.check_options(config)
+
+
 def default_split(inputs: Sequence[Path]) -> str:
     """The split a conversion names: a v2 split folder's own name (``training``), a v1 segment's folder name."""
     first = Path(inputs[0]).resolve()
@@ -143,6 +149,7 @@ ADAPTER = dataclasses.replace(
     waymo.ADAPTER,
     description="a Waymo .tfrecord segment or v2 split folder",
     detect=detect,
+    check_options=check_options,
     source=source,
     reader=reader,
     default_split=default_split,
