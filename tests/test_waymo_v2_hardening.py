@@ -14,6 +14,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from conftest import require_shared
 from rangekit.errors import InputError
@@ -301,3 +303,24 @@ def test_a_split_folder_converts_every_context_in_name_order(split, tmp_path):
             np.testing.assert_array_equal(first.tensors[name], value, err_msg=name)
     with pytest.raises(ConfigError, match="either Waymo .tfrecord segments or v2 split folders, not both"):
         ConvertConfig("waymo", [str(split), str(require_shared("waymo/segment.tfrecord"))])
+
+
+@settings(derandomize=True, max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(which=st.sampled_from(["lidar_box", "vehicle_pose", "lidar_calibration"]),
+       flips=st.lists(st.tuples(st.floats(0, 1, exclude_max=True), st.integers(0, 7)), min_size=1, max_size=3))
+def test_flipped_bits_in_a_component_give_an_input_error_or_the_frames(split, which, flips):
+    """Whatever a flipped bit does to a small component file, reading gives frames or an ``InputError``."""
+    path = component(split, which)
+    original = path.read_bytes()
+    damaged = bytearray(original)
+    for where_in_file, bit in flips:
+        damaged[int(where_in_file * len(damaged))] ^= 1 << bit
+    path.write_bytes(bytes(damaged))
+    try:
+        segment = open_segment(split, lasers=("FRONT",), returns=(1,), workers=1)
+        for index in range(len(segment)):
+            segment[index]
+    except InputError as exc:
+        assert exc.path is not None  # names a file (the damaged one, or the one a damaged key points at)
+    finally:
+        path.write_bytes(original)
