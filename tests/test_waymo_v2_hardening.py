@@ -324,3 +324,22 @@ def test_flipped_bits_in_a_component_give_an_input_error_or_the_frames(split, wh
         assert exc.path is not None  # names a file (the damaged one, or the one a damaged key points at)
     finally:
         path.write_bytes(original)
+
+
+def test_null_pose_values_and_box_fields_are_named(split):
+    """Nulls inside the frame pose, or in a box field with no proto default, are errors of that frame."""
+    def null_pose_value(table: pa.Table) -> pa.Table:
+        column = "[VehiclePoseComponent].world_from_vehicle.transform"
+        values = table.column(column).to_pylist()
+        values[1][3] = None
+        index = table.schema.get_field_index(column)
+        return table.set_column(index, table.schema.field(index), pa.array(values, type=table.schema.field(index).type))
+
+    rewrite(component(split, "vehicle_pose"), null_pose_value)
+    rewrite(component(split, "lidar_box"), lambda t: with_cell(t, "[LiDARBoxComponent].box.heading", 3, None))
+    segment = open_segment(split, skip_bad=True)
+    assert len(segment) == 0
+    assert segment.skipped == [
+        (0, where(split, "lidar_box", 0) + "[LiDARBoxComponent].box.heading is null in 1 rows"),
+        (1, where(split, "vehicle_pose", 1) + "frame pose holds 1 null values"),
+    ]

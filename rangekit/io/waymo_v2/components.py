@@ -77,6 +77,9 @@ BOX_COLUMNS: dict[str, pa.DataType] = {
     f"{BOX}.difficulty_level.detection": pa.int8(),
     f"{BOX}.difficulty_level.tracking": pa.int8(),
 }
+UNSET_AS_ZERO = frozenset(f"{BOX}.{name}" for name in ("num_top_lidar_points_in_box", "speed.x", "speed.y",
+                                                        "difficulty_level.detection", "difficulty_level.tracking"))
+"""Box columns whose nulls read as 0, as the unset proto fields they come from do in v1; nulls elsewhere are errors."""
 LIDAR_BOX = Component("lidar_box", (TIMESTAMP,), BOX_COLUMNS)
 VEHICLE_POSE = Component("vehicle_pose", (TIMESTAMP,), {WORLD_FROM_VEHICLE: pa.list_(pa.float64(), 16)})
 

@@ -33,6 +33,7 @@ from .components import (
     LIDAR_POSE,
     POSE_COLUMN,
     RETURN_COLUMNS,
+    UNSET_AS_ZERO,
     VEHICLE_POSE,
     WORLD_FROM_VEHICLE,
     ComponentFile,
@@ -188,7 +189,10 @@ class WaymoV2Segment(ImageScheduler):
         file = self.files[VEHICLE_POSE.name]
         location = self._single_row(file, (self.timestamps[index],), index, "vehicle pose")
         table = file.table(location.group, (WORLD_FROM_VEHICLE,), self.where(index))
-        values = list_values(table.column(WORLD_FROM_VEHICLE), location.row, "frame pose")
+        try:
+            values = list_values(table.column(WORLD_FROM_VEHICLE), location.row, "frame pose")
+        except FrameDecodeError as exc:
+            raise InputError(str(exc), file.path, self.where(index)) from None
         if values is None:
             raise InputError("frame pose is null", file.path, self.where(index))
         pose = values.reshape(4, 4).copy()
@@ -208,8 +212,7 @@ class WaymoV2Segment(ImageScheduler):
                 rows = [loc.row for loc in locations if loc.group == group]
                 table = file.table(group, columns, self.where(index))
                 for c in columns:
-                    optional = "difficulty" in c or "speed" in c or "top_lidar" in c  # proto defaults where unset
-                    parts[c].append(scalar_values(table.column(c), rows, c, null=0 if optional else None))
+                    parts[c].append(scalar_values(table.column(c), rows, c, null=0 if c in UNSET_AS_ZERO else None))
         except FrameDecodeError as exc:
             raise InputError(str(exc), file.path, self.where(index)) from None
         column = {c: np.concatenate(v) if v else np.zeros(0) for c, v in parts.items()}
