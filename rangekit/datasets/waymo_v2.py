@@ -17,7 +17,7 @@ import dataclasses
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
-from ..errors import ConfigError, InputError
+from ..errors import ConfigError
 from ..fingerprints import InputSpan
 from ..io.waymo_v2.layout import is_split_folder, split_contexts, split_folders
 from . import waymo

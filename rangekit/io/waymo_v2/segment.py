@@ -26,7 +26,6 @@ from ..waymo.images import PixelPoses, check_pose_shape, checked_pixel_poses, ch
 from ..waymo.segment import RETURNS, ImageScheduler, WaymoFrame, frame_boxes
 from .components import (
     BOX,
-    CALIBRATION,
     LIDAR,
     LIDAR_BOX,
     LIDAR_CALIBRATION,
