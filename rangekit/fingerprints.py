@@ -13,6 +13,7 @@ when converting (about 4 % of a frame's conversion), 3 us per file to check.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from stat import S_ISREG
@@ -46,15 +47,29 @@ def _span_sha256(span: InputSpan) -> str:
     return digest.hexdigest()
 
 
-def fingerprint(span: InputSpan) -> dict[str, Any]:
+@functools.lru_cache(maxsize=32)
+def _shared_span_sha256(span: InputSpan, size: int, mtime_ns: int, inode: int) -> str:
+    """``_span_sha256`` once per span and file state in this process: for spans that several frames share."""
+    return _span_sha256(span)
+
+
+def fingerprint(span: InputSpan, shared: bool = False) -> dict[str, Any]:
     """``{path, offset, length, size, mtime_ns, sha256}`` of the span now (``missing`` when the file is not there,
-    ``irregular`` when it is no regular file: a device or FIFO is never read)."""
+    ``irregular`` when it is no regular file: a device or FIFO is never read).
+
+    ``shared``: the span may be one that other frames read too (a Waymo v2 row group holds several
+    frames); a span hashed before in this process, its file's size, mtime and inode unchanged, gives that
+    hash again (the trust ``unchanged`` puts in size and mtime) instead of hashing its bytes once a frame.
+    """
     entry: dict[str, Any] = {"path": span.path, "offset": span.offset, "length": span.length}
     try:
         stat = os.stat(span.path)
         if not S_ISREG(stat.st_mode):
             return {**entry, "irregular": True}
-        sha = _span_sha256(span)
+        if shared:
+            sha = _shared_span_sha256(span, stat.st_size, stat.st_mtime_ns, stat.st_ino)
+        else:
+            sha = _span_sha256(span)
     except FileNotFoundError:
         return {**entry, "missing": True}
     return {**entry, "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha256": sha}

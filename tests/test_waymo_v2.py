@@ -218,3 +218,25 @@ def test_a_pickled_v2_segment_decodes_the_same_frames(both, v2_split):
     segment[0]  # threads, cached row groups and slabs exist now
     copy = pickle.loads(pickle.dumps(segment))
     assert np.array_equal(copy[1].points, v2_frames[1].points)
+
+
+def test_a_row_group_that_frames_share_is_hashed_once_per_conversion(tmp_path, v2_split, monkeypatch):
+    """Both frames lie in one row group of each file: converting them hashes it once; verifying hashes it again."""
+    from rangekit import fingerprints
+    from rangekit.convert import ConvertConfig, RunOptions, convert
+    from rangekit.fingerprints import changed_inputs
+    from rangekit.shards.manifest import Manifest
+
+    fingerprints._shared_span_sha256.cache_clear()
+    hashed = []
+    original = fingerprints._span_sha256
+    monkeypatch.setattr(fingerprints, "_span_sha256", lambda span: hashed.append(span) or original(span))
+    convert(ConvertConfig("waymo", [str(v2_split.parent)]), tmp_path, RunOptions(workers=1))
+    manifest = Manifest.load(tmp_path)
+    frame_spans = [(i["path"], i["offset"], i["length"]) for f in manifest.frames for i in f.inputs]
+    assert len(frame_spans) == 10 and len(set(frame_spans)) == 5  # the two frames read the same five spans
+    lidar = [s for s in hashed if Path(s.path).parent.name == "lidar"]
+    assert len(lidar) == 1
+    hashed.clear()
+    assert changed_inputs(manifest) == []
+    assert len([s for s in hashed if Path(s.path).parent.name == "lidar"]) == 2  # verify trusts no earlier hash

@@ -124,7 +124,7 @@ def _fingerprints(source, index: int, missing_ok: bool = False) -> list[dict]:
     out = []
     for span in source.frame_inputs(index):
         try:
-            out.append(fingerprint(span))
+            out.append(fingerprint(span, shared=True))  # frames sharing a span hash it once
         except OSError as exc:
             if not missing_ok:
                 raise InputError(f"cannot read: {exc.strerror or exc}", span.path, source.frame_id(index)) from None
