@@ -16,7 +16,7 @@ from typing import Any
 
 from .layout import COMPONENT_FOLDERS, is_split_folder, split_contexts, split_folders
 
-_LAZY = {"WaymoV2Segment": "segment", "WaymoV2Split": "segment", "ComponentFile": "components"}
+_LAZY = {"WaymoV2Segment": "segment", "WaymoV2Split": "split", "ComponentFile": "components"}
 
 
 def __getattr__(name: str) -> Any:
