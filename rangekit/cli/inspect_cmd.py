@@ -28,8 +28,8 @@ def bag_topics_table(bag) -> Table:
 @reports_errors
 def inspect_command(
     inputs: list[str] = typer.Argument(..., metavar="PATH", help="A KITTI object root (holding training/velodyne) "
-                                       "or split folder, a Waymo .tfrecord segment, point-cloud files or folders, or a "
-                                       "ROS 2 bag (.mcap). Detected, or named first: kitti, waymo, points, rosbag."),
+                                       "or split folder, a Waymo .tfrecord segment or v2 split folder, point-cloud files or "
+                                       "folders, or a ROS 2 bag (.mcap). Detected, or named first: kitti, waymo, points, rosbag."),
     split: str = typer.Option("training", help="KITTI: the split folder under PATH."),
     limit: int = typer.Option(0, help="Read at most this many frames (0: all)."),
     columns: str = COLUMNS,

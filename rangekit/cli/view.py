@@ -17,8 +17,8 @@ def view_frame(
     source: Path = typer.Argument(
         ...,
         help="A shards folder (manifest.json), a KITTI object root (training/velodyne/*.bin), "
-        "a KITTI .bin scan, a Waymo .tfrecord segment, a point-cloud file (.npy, .pcd, .ply; a .bin with "
-        "--columns) or folder of them, or a ROS 2 bag (.mcap, with --topic).",
+        "a KITTI .bin scan, a Waymo .tfrecord segment or a Waymo v2 split folder (frames numbered through its contexts), "
+        "a point-cloud file (.npy, .pcd, .ply; a .bin with --columns) or folder of them, or a ROS 2 bag (.mcap, with --topic).",
     ),
     index: int = typer.Option(0, "--index", "-i", help="Frame to show, 0-based, in the source's frame order."),
     save: Path | None = typer.Option(

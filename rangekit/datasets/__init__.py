@@ -11,11 +11,12 @@ from pathlib import Path
 from ..calibration.hough import HoughAccumulator
 from ..errors import ConfigError, InputError
 from ..sensor import LaserIntrinsics
-from . import kitti, point_source, points, rosbag, waymo
+from . import kitti, point_source, points, rosbag, waymo, waymo_v2
 from .base import DatasetAdapter, SampleOptions, estimate_from_scans, frame_stats
 
-ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo.ADAPTER, points.ADAPTER,
-                                                                          rosbag.ADAPTER)}
+# waymo_v2.ADAPTER is the waymo adapter taking v2 split folders too (the same dataset, name and shard bytes)
+ADAPTERS: dict[str, DatasetAdapter] = {adapter.name: adapter for adapter in (kitti.ADAPTER, waymo_v2.ADAPTER,
+                                                                          points.ADAPTER, rosbag.ADAPTER)}
 
 
 def names() -> list[str]:
@@ -84,4 +85,5 @@ __all__ = [
     "points",
     "rosbag",
     "waymo",
+    "waymo_v2",
 ]
