@@ -35,6 +35,9 @@ _LUT_MIN_DISTANCE = 0.5
 _LUT_S_BINS = 256
 _LUT_Q_STEP = 2.5e-4
 """Lookup-table cell size along z / d (about 0.25 mrad)."""
+_LUT_Q_LIMIT = 2.0
+"""The table spans z / d within +-this (63 degrees); steeper points are solved exactly (beams reaching down to
+-90 degrees, as Waymo's short-range lidars', would need a table of millions of cells)."""
 
 
 @dataclass
@@ -327,8 +330,8 @@ class RowTable:
         s_edges = np.linspace(0.0, s_max, s_bins + 1)
         line_q = tan_i[None, :] + intr.height[None, :] * s_edges[:, None]  # (S+1, L)
         margin = 0.02
-        q0 = float(line_q.min()) - margin
-        q1 = float(line_q.max()) + margin
+        q0 = max(float(line_q.min()) - margin, -_LUT_Q_LIMIT)
+        q1 = min(float(line_q.max()) + margin, _LUT_Q_LIMIT)
         n_q = int(math.ceil((q1 - q0) / q_step))
         q_edges = q0 + np.arange(n_q + 1) * q_step
         corner = _nearest_line(line_q, q_edges)  # (S+1, Q+1)

@@ -138,7 +138,7 @@ def test_waymo_options_fail_when_the_config_is_built(waymo_dir):
     from rangekit.errors import ConfigError
 
     segment = [str(waymo_dir / "segment.tfrecord")]
-    for options, words in (({"width": 2048}, "native 2650 columns"), ({"intrinsics": str(TRUE_INTRINSICS)}, "calibration"),
+    for options, words in (({"width": "LEFT=2048"}, "unknown lidar"), ({"intrinsics": str(TRUE_INTRINSICS)}, "calibration"),
                            ({"num_lasers": 64}, "raw KITTI scans"), ({"drop_nonfinite": True}, "raw KITTI scans")):
         with pytest.raises(ConfigError, match=words):
             ConvertConfig("waymo", segment, **options)

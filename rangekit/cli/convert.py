@@ -158,7 +158,8 @@ def convert_command(
     split: str = typer.Option("", help="KITTI: the split folder under the root (default training); Waymo: the split "
                               "named in the manifest (default: the segments' folder name)."),
     width: str = typer.Option("", help="Columns of the full 360 degree sweep, or 'native' (default: the dataset's: "
-                              "KITTI 2048, Waymo native, the TOP lidar's own 2650)."),
+                              "KITTI 2048, Waymo native, the TOP lidar's own 2650). Waymo: N is the TOP lidar's "
+                              "width, LIDAR=N,... (e.g. TOP=2048,FRONT=512) each lidar's; others stay native."),
     fov: str = FOV,
     intrinsics: str = typer.Option("auto", help="KITTI: LaserIntrinsics JSON file, or 'auto' to estimate from the "
                                    "first frames."),

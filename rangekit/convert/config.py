@@ -31,7 +31,8 @@ class ConvertConfig:
     """Everything that decides a conversion's output (stored whole in the manifest).
 
     ``width``: columns of the full sweep, or ``"native"`` (the sensor's own
-    shots per revolution; None: the dataset's default, KITTI 2048, Waymo native); ``fov``: ``"full"`` (360 degrees), ``"front90"``
+    shots per revolution; None: the dataset's default, KITTI 2048, Waymo native; Waymo also takes
+    ``"LIDAR=N,..."`` per lidar, see ``rangekit.datasets.waymo_width.parse_widths``); ``fov``: ``"full"`` (360 degrees), ``"front90"``
     (the 90 degrees straight ahead) or ``"frontNN"`` (NN degrees); ``intrinsics``: a ``LaserIntrinsics``
     JSON file, or ``"auto"`` to estimate them from the first
     ``intrinsics_frames`` frames; ``dtype``: storage dtype of per-pixel float
@@ -78,7 +79,7 @@ class ConvertConfig:
             raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
         self.quality_gates()  # refuses bad thresholds now, not in the first task
         adapter = datasets.get(self.dataset)
-        self.width = parse_width(adapter.default_width if self.width is None else self.width)
+        self.width = (adapter.width_parser or parse_width)(adapter.default_width if self.width is None else self.width)
         if not isinstance(self.fov, str):
             raise ConfigError(f"fov must be a name ({', '.join(FOVS)}, or frontNN for NN degrees ahead), got {self.fov!r}")
         fov_columns(self.fov, 360)  # a ConfigError for any crop assemble does not take

@@ -56,7 +56,9 @@ class DatasetAdapter:
     called as ``source(config, sensor, threads)``; ``default_split(inputs)``
     the split a conversion names when none is given; ``difficulty_names``
     the words for its difficulty levels; ``view(path, index, request)`` one
-    frame of an input as the viewer shows it (:class:`ViewFrame`).
+    frame of an input as the viewer shows it (:class:`ViewFrame`);
+    ``width_parser`` reads its width option where it takes more than
+    :func:`parse_width` does (None: ``parse_width``).
     """
 
     name: str
@@ -72,6 +74,7 @@ class DatasetAdapter:
     view: Callable[[Path, int, "ViewRequest"], "ViewFrame"]
     has_scans: bool = True
     default_width: int | str = 2048
+    width_parser: Callable[[int | str], int | str] | None = None
 
     def sample_options(self, class_map: ClassMap | None = None, split: str = "", width: int | str | None = None,
                        fov: str | None = None, layers: int | None = None) -> SampleOptions:

@@ -24,6 +24,7 @@ from ..sample import Sample
 from ..class_map import IGNORE, ClassMap
 from ..targets import build_sample
 from .base import DatasetAdapter, SampleOptions, ViewFrame, ViewRequest, check_index, frame_stats
+from .waymo_width import parse_widths, reassemble, width_of
 
 if TYPE_CHECKING:
     from ..convert.config import ConvertConfig
@@ -51,10 +52,7 @@ def detect(path: Path) -> bool:
 
 
 def check_options(config: "ConvertConfig") -> None:
-    """Waymo range images come at the lidar's native width, with their own calibration and beams."""
-    if config.width not in ("native", TOP_COLUMNS):
-        raise ConfigError(f"Waymo range images come at the lidar's native {TOP_COLUMNS} columns; "
-                          f"use --width native (got {config.width})")
+    """Waymo segments carry their own calibration and beams: the options for raw KITTI scans are refused."""
     if config.intrinsics != "auto":
         raise ConfigError("Waymo segments carry their own lidar calibration: intrinsics files are for KITTI scans")
     if config.num_lasers is not None or config.drop_nonfinite:
@@ -65,30 +63,41 @@ def check_options(config: "ConvertConfig") -> None:
 def frame_sample(frame: WaymoFrame, options: SampleOptions, laser: str = LASER) -> tuple[Sample, dict[str, int]]:
     """Frame -> (training Sample, stats): ``laser``'s returns 1 (image) and 2 (layer), cropped to the fov.
 
+    At another width than the lidar's own (``options.width``, see
+    :func:`~rangekit.datasets.waymo_width.parse_widths`) both returns' points
+    are re-assembled (:func:`~rangekit.datasets.waymo_width.reassemble`):
+    collisions in extra layers by range, capped at ``options.layers``.
     The stats count the points of both returns: ``input``, ``layer0``,
-    ``extra_layers``, ``outside_crop``, ``layers``, and ``boxes/<class>``.
-    A ``ConfigError`` when ``options.width`` is neither ``"native"`` nor the
-    image's own width.
+    ``extra_layers``, ``outside_crop``, ``layers`` (re-assembled: the
+    assembly's keys), and ``boxes/<class>``.
     """
     first = frame.range_images[(laser, 1)]
     second = frame.range_images.get((laser, 2))
-    if options.width not in ("native", first.width):
-        raise ConfigError(f"Waymo range images come at the lidar's native {first.width} columns; "
-                          f"use --width native (got {options.width})")
-    image = RangeImage(first.tensor, first.mask, first.point_index, fields=dict(first.fields),
-                       layers=[] if second is None or not second.mask.any() else [second])
-    offset, width = fov_columns(options.fov, first.width)
-    cropped = crop_columns(image, offset, width) if width < first.width else image
-    layer0 = int(cropped.mask.sum())
-    extra = int(sum(int(layer.mask.sum()) for layer in cropped.layers))
-    total = int(first.mask.sum()) + (0 if second is None else int(second.mask.sum()))
-    cropped.stats = {"input": total, "layer0": layer0, "extra_layers": extra, "outside_crop": total - layer0 - extra,
-                     "layers": 1 + len(cropped.layers)}
+    returns = [first] if second is None or not second.mask.any() else [first, second]
+    columns = width_of(options.width, laser)
+    if columns not in ("native", first.width):
+        cropped = reassemble(returns, frame.calibrations[laser], int(columns), options.fov, options.layers)
+    else:
+        cropped = native_sample_image(returns, options.fov)
     meta = {"frame_id": frame.frame_id, "dataset": NAME, "split": options.split, "source": Path(frame.source).name,
             "record": frame.record, "context_name": frame.context_name,
             "timestamp_micros": int(frame.timestamp_micros), "pose": np.asarray(frame.pose, dtype=float).tolist()}
     sample = build_sample(cropped, frame.boxes, options.class_map, meta, difficulty)
     return sample, frame_stats(cropped, frame.boxes.class_names)
+
+
+def native_sample_image(returns: list[RangeImage], fov) -> RangeImage:
+    """A lidar's returns as WOD gives them: return 1 the image, return 2 (when it holds points) its layer, cropped."""
+    first = returns[0]
+    image = RangeImage(first.tensor, first.mask, first.point_index, fields=dict(first.fields), layers=returns[1:])
+    offset, width = fov_columns(fov, first.width)
+    cropped = crop_columns(image, offset, width) if width < first.width else image
+    layer0 = int(cropped.mask.sum())
+    extra = int(sum(int(layer.mask.sum()) for layer in cropped.layers))
+    total = int(sum(int(image.mask.sum()) for image in returns))
+    cropped.stats = {"input": total, "layer0": layer0, "extra_layers": extra, "outside_crop": total - layer0 - extra,
+                     "layers": 1 + len(cropped.layers)}
+    return cropped
 
 
 def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
@@ -222,4 +231,5 @@ ADAPTER = DatasetAdapter(
     view=view,
     has_scans=False,
     default_width="native",
+    width_parser=parse_widths,
 )
