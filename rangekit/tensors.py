@@ -98,3 +98,35 @@ def names_where(kind: str | None = None, storage: str | None = None, float16: bo
     """The names of :data:`TENSORS` of ``kind`` / ``storage`` / ``float16`` (None: any), in table order."""
     return tuple(info.name for info in TENSORS if (kind is None or info.kind == kind)
                  and (storage is None or info.storage == storage) and (float16 is None or info.float16 == float16))
+
+
+SHARED_NAMES: tuple[str, ...] = (BOXES, BOX_CLASS, BOX_DIFFICULTY)
+"""The frame's box list: one for all of a sample's images. Every other tensor belongs to one image."""
+
+
+def tagged(name: str, tag: str | None) -> str:
+    """The name of tensor ``name`` of the image tagged ``tag`` (a lidar's name; None: the main image's own name).
+
+    The tag follows the first part of the name: ``range_image/FRONT``,
+    ``target/FRONT/class``, ``layers/FRONT/points``, ``field/FRONT/no_label_zone``.
+    """
+    if tag is None or name in SHARED_NAMES:
+        return name
+    head, sep, rest = name.partition("/")
+    return f"{head}/{tag}/{rest}" if sep else f"{head}/{tag}"
+
+
+def image_tags(names) -> list[str | None]:
+    """The images of a sample with tensors ``names``: None for the main one (``mask``), then each ``mask/<tag>``."""
+    names = list(names)
+    tags = sorted(name.split("/")[1] for name in names if name.startswith(MASK + "/") and name.count("/") == 1)
+    return ([None] if MASK in names else []) + tags
+
+
+def untagged(name: str, tags) -> tuple[str, str | None]:
+    """(the main image's name of tensor ``name``, its tag), for a sample with images ``tags``; (name, None) if untagged."""
+    head, sep, rest = name.partition("/")
+    tag, _, tail = rest.partition("/")
+    if sep and tag in tags and tag is not None:
+        return (f"{head}/{tail}" if tail else head), tag
+    return name, None

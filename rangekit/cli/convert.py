@@ -161,6 +161,9 @@ def convert_command(
                               "KITTI 2048, Waymo native, the TOP lidar's own 2650). Waymo: N is the TOP lidar's "
                               "width, LIDAR=N,... (e.g. TOP=2048,FRONT=512) each lidar's; others stay native."),
     fov: str = FOV,
+    lidars: str = typer.Option("", help="Waymo: the lidars to convert, comma-separated among TOP, FRONT, SIDE_LEFT, "
+                               "SIDE_RIGHT, REAR, TOP among them (default TOP): each its own image and targets in "
+                               "the sample (docs/format.md)."),
     intrinsics: str = typer.Option("auto", help="KITTI: LaserIntrinsics JSON file, or 'auto' to estimate from the "
                                    "first frames."),
     intrinsics_frames: int = typer.Option(10, help="KITTI: frames to estimate the intrinsics from (with --intrinsics auto)."),
@@ -192,5 +195,5 @@ def convert_command(
                            layers=layers or None, skip_bad=skip_bad, limit=limit,
                            num_lasers=expected_lasers(num_lasers, sensor), gates=gate_overrides(gate),
                            accept_low_quality=accept_low_quality, compression=compression,
-                           drop_nonfinite=drop_nonfinite)
+                           drop_nonfinite=drop_nonfinite, lidars=lidars or None)
     _run(config, out, RunOptions(engine=engine, workers=workers, address=address, overwrite=overwrite))

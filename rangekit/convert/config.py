@@ -48,7 +48,9 @@ class ConvertConfig:
     ``compression``: each shard chunk's compression (``zstd``, ``lz4`` or
     ``none``); ``drop_nonfinite``: drop a KITTI scan's non-finite points and
     points beyond ``rangekit.point_checks.MAX_RANGE_M`` (counted) instead of
-    refusing the frame. Input paths are stored absolute and resolved, so two
+    refusing the frame; ``lidars``: the lidars to convert, each its own image in the
+    sample (Waymo: names among TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR, TOP among them;
+    None: TOP alone). Input paths are stored absolute and resolved, so two
     spellings of one folder are one config.
     """
 
@@ -70,6 +72,7 @@ class ConvertConfig:
     accept_low_quality: bool = False
     compression: str = "zstd"
     drop_nonfinite: bool = False
+    lidars: list[str] | None = None
 
     def __post_init__(self) -> None:
         self.inputs = [str(Path(p).expanduser().resolve()) for p in self.inputs]
@@ -93,6 +96,8 @@ class ConvertConfig:
             raise ConfigError(f"intrinsics_frames must be positive, got {self.intrinsics_frames}")
         if not self.inputs:
             raise ConfigError("no inputs given")
+        if self.lidars is not None and not adapter.lidars:
+            raise ConfigError(f"lidars picks among a dataset's several lidars; {self.dataset} has one sensor")
         adapter.check_options(self)
 
     def target_class_map(self) -> ClassMap:

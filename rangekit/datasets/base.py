@@ -58,7 +58,8 @@ class DatasetAdapter:
     the words for its difficulty levels; ``view(path, index, request)`` one
     frame of an input as the viewer shows it (:class:`ViewFrame`);
     ``width_parser`` reads its width option where it takes more than
-    :func:`parse_width` does (None: ``parse_width``).
+    :func:`parse_width` does (None: ``parse_width``); ``lidars`` the
+    sensors a conversion may pick (``ConvertConfig.lidars``; empty: one sensor).
     """
 
     name: str
@@ -75,6 +76,7 @@ class DatasetAdapter:
     has_scans: bool = True
     default_width: int | str = 2048
     width_parser: Callable[[int | str], int | str] | None = None
+    lidars: tuple[str, ...] = ()
 
     def sample_options(self, class_map: ClassMap | None = None, split: str = "", width: int | str | None = None,
                        fov: str | None = None, layers: int | None = None) -> SampleOptions:

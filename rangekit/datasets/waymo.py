@@ -18,7 +18,9 @@ from ..boxes import Boxes
 from ..errors import ConfigError, InputError
 from ..fingerprints import InputSpan
 from ..io.waymo import WaymoFrame, WaymoSegment
+from ..io.waymo.frame import LASER_IDS
 from ..io.waymo.segment import waymo_difficulty
+from ..multi_image import join_images
 from ..range_image import RangeImage
 from ..sample import Sample
 from ..class_map import IGNORE, ClassMap
@@ -51,8 +53,45 @@ def detect(path: Path) -> bool:
     return path.is_file() and (path.suffix.lower() == ".tfrecord" or path.name.endswith(".tfrecord.gz"))
 
 
+def parse_lidars(lidars) -> tuple[str, ...] | None:
+    """``--lidars``: names (a list, or one comma-separated text) in laser order, TOP among them; None for TOP alone.
+
+    A ``ConfigError`` for an unknown name, a name given twice, or a list
+    without TOP (its image is the sample's main one).
+    """
+    if lidars is None:
+        return None
+    names = [n.strip().upper() for n in (lidars.split(",") if isinstance(lidars, str) else lidars)]
+    unknown = [n for n in names if n not in LASER_IDS]
+    if unknown:
+        raise ConfigError(f"unknown lidar(s) {', '.join(map(repr, unknown))}: the lidars are {', '.join(LASER_IDS)}")
+    if len(set(names)) < len(names):
+        raise ConfigError(f"lidars {','.join(names)} names a lidar twice")
+    if LASER not in names:
+        raise ConfigError(f"lidars {','.join(names)} lack {LASER}: the TOP lidar's image is the sample's main one "
+                          "(the others are tagged with their names, see docs/format.md)")
+    ordered = tuple(sorted(names, key=LASER_IDS.__getitem__))
+    return None if ordered == (LASER,) else ordered
+
+
+def lidars_of(config: "ConvertConfig") -> tuple[str, ...]:
+    """The lidars a conversion turns into images: ``config.lidars``, by default the TOP lidar alone."""
+    return (LASER,) if config.lidars is None else tuple(config.lidars)
+
+
 def check_options(config: "ConvertConfig") -> None:
-    """Waymo segments carry their own calibration and beams: the options for raw KITTI scans are refused."""
+    """Waymo segments carry their own calibration and beams: the options for raw KITTI scans are refused.
+
+    ``config.lidars`` is put in its one spelling (see :func:`parse_lidars`);
+    a ``width`` naming a lidar not converted is refused.
+    """
+    lidars = parse_lidars(config.lidars)
+    config.lidars = None if lidars is None else list(lidars)
+    if isinstance(config.width, str) and "=" in config.width:
+        unused = [pair.split("=")[0] for pair in config.width.split(",") if pair.split("=")[0] not in lidars_of(config)]
+        if unused:
+            raise ConfigError(f"width {config.width} sets the {', '.join(unused)} lidar's width, but --lidars "
+                              f"converts {','.join(lidars_of(config))}")
     if config.intrinsics != "auto":
         raise ConfigError("Waymo segments carry their own lidar calibration: intrinsics files are for KITTI scans")
     if config.num_lasers is not None or config.drop_nonfinite:
@@ -84,6 +123,26 @@ def frame_sample(frame: WaymoFrame, options: SampleOptions, laser: str = LASER) 
             "timestamp_micros": int(frame.timestamp_micros), "pose": np.asarray(frame.pose, dtype=float).tolist()}
     sample = build_sample(cropped, frame.boxes, options.class_map, meta, difficulty)
     return sample, frame_stats(cropped, frame.boxes.class_names)
+
+
+def lidars_sample(frame: WaymoFrame, options: SampleOptions, lidars: tuple[str, ...] = (LASER,)) -> tuple[Sample, dict[str, int]]:
+    """Frame -> (Sample, stats) of several lidars: each one's :func:`frame_sample`, joined (``rangekit.multi_image``).
+
+    TOP's image keeps the plain names; each other lidar's tensors are tagged
+    with its name (``range_image/FRONT``, ``target/FRONT/class``) and its
+    geometry is in ``meta["lidars"]``; the box list is TOP's. Its stats are
+    TOP's and ``<LIDAR>/<key>`` for the others. TOP alone is :func:`frame_sample`.
+    """
+    if tuple(lidars) == (LASER,):
+        return frame_sample(frame, options)
+    parts, stats = {}, {}
+    for laser in lidars:
+        sample, laser_stats = frame_sample(frame, options, laser)
+        tag = None if laser == LASER else laser
+        parts[tag] = sample
+        stats.update(laser_stats if tag is None else
+                     {f"{laser}/{key}": value for key, value in laser_stats.items() if not key.startswith("boxes/")})
+    return join_images(parts), dict(sorted(stats.items()))
 
 
 def native_sample_image(returns: list[RangeImage], fov) -> RangeImage:
@@ -126,7 +185,7 @@ def _calibration_dict(calibration) -> dict[str, Any]:
 
 
 class WaymoSource:
-    """Waymo segments (``config.inputs``, in the order given) for conversion: the TOP lidar's range images.
+    """Waymo segments (``config.inputs``, in the order given) for conversion: the range images of ``config.lidars``.
 
     Frames are numbered through the segments in order, records in file order.
     """
@@ -135,6 +194,7 @@ class WaymoSource:
 
     def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
         self.config = config
+        self.lidars = lidars_of(config)
         self.threads = threads
         self.split = config.split
         self.options = config.sample_options(self.split)
@@ -150,7 +210,7 @@ class WaymoSource:
     def segment(self, s: int) -> WaymoSegment:
         """The ``WaymoSegment`` of input ``s``, opened on first use."""
         if s not in self._segments:
-            self._segments[s] = WaymoSegment(self.config.inputs[s], skip_bad=self.config.skip_bad, lasers=(self.laser,),
+            self._segments[s] = WaymoSegment(self.config.inputs[s], skip_bad=self.config.skip_bad, lasers=self.lidars,
                                              workers=self.threads or None)
         return self._segments[s]
 
@@ -209,12 +269,15 @@ class WaymoSource:
                 entry["calibrations"] = {name: _calibration_dict(c) for name, c in sorted(calibrations.items())}
                 spans += [self.record_span(s, r) for r in range(used + 1)]
             out.append(entry)
-        return {"laser": self.laser, "segments": out}, spans
+        described = {"laser": self.laser, "segments": out}
+        if self.lidars != (self.laser,):
+            described["lidars"] = list(self.lidars)
+        return described, spans
 
     def sample(self, index: int, sensor: dict[str, Any]) -> tuple[Sample, dict[str, int]]:
-        """Frame ``index`` decoded and made a training sample by :func:`frame_sample`."""
+        """Frame ``index`` decoded and made a training sample by :func:`lidars_sample`."""
         s, r = self.frames[index]
-        return frame_sample(self.segment(s).decode(r), self.options, self.laser)
+        return lidars_sample(self.segment(s).decode(r), self.options, self.lidars)
 
 
 ADAPTER = DatasetAdapter(
@@ -232,4 +295,5 @@ ADAPTER = DatasetAdapter(
     has_scans=False,
     default_width="native",
     width_parser=parse_widths,
+    lidars=tuple(LASER_IDS),
 )

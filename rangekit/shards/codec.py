@@ -19,6 +19,7 @@ import struct
 import numpy as np
 
 from .. import tensors
+from ..tensors import image_tags, tagged, untagged
 from ..errors import ConfigError, InputError
 from ..sample import Sample
 
@@ -41,15 +42,14 @@ HALF_PRECISION_LISTS = (*tensors.names_where(kind="points", float16=True),
 """Float lists that ``dtype="float16"`` stores as float16, like the per-pixel floats they stand for."""
 
 
-def is_per_pixel(name: str, array: np.ndarray, image_shape: tuple[int, int] | None) -> bool:
-    """True when tensor ``name``'s last two axes are the (H, W) of the frame's image."""
-    return (image_shape is not None and array.ndim >= 2 and tuple(array.shape[-2:]) == tuple(image_shape)
-            and not name.startswith(POINT_LIST_PREFIX))
+def is_per_pixel(name: str, array: np.ndarray, image_shapes) -> bool:
+    """True when tensor ``name``'s last two axes are the (H, W) of one of the frame's images (``image_shapes``)."""
+    return (array.ndim >= 2 and tuple(array.shape[-2:]) in image_shapes and not name.startswith(POINT_LIST_PREFIX))
 
 
-def image_shape_of(sample: Sample) -> tuple[int, int] | None:
-    """(H, W) of the sample's image, taken from its ``mask`` tensor (or None without one)."""
-    return tuple(sample.tensors["mask"].shape[-2:]) if "mask" in sample.tensors else None
+def image_shape_of(sample: Sample) -> set[tuple[int, int]]:
+    """The (H, W) of each of the sample's images (``mask`` and every ``mask/<lidar>``; none without a mask)."""
+    return {tuple(sample.tensors[tagged("mask", tag)].shape[-2:]) for tag in image_tags(sample.tensors)}
 
 
 def _foreground(instance: np.ndarray) -> np.ndarray:
@@ -64,11 +64,23 @@ def pack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     ``ValueError`` when a box target is non-zero off the foreground, where
     the stored form could not give it back.
     """
-    names = [name for name in FOREGROUND_TARGETS if name in tensors]
-    if INSTANCE not in tensors or not names:
-        return tensors
-    foreground = _foreground(np.asarray(tensors[INSTANCE]))
     out = dict(tensors)
+    for tag in _tags(tensors):
+        _pack_image(out, tensors.get(tagged(INSTANCE, tag)),
+                    [name for name in (tagged(n, tag) for n in FOREGROUND_TARGETS) if name in out])
+    return out
+
+
+def _tags(named) -> list[str | None]:
+    """The images of a frame (:func:`rangekit.tensors.image_tags`); the main one also without a mask."""
+    return image_tags(named) or [None]
+
+
+def _pack_image(out: dict[str, np.ndarray], instance: np.ndarray | None, names: list[str]) -> None:
+    """One image's box targets ``names`` in ``out`` replaced by their foreground values (see :func:`pack_foreground`)."""
+    if instance is None or not names:
+        return
+    foreground = _foreground(np.asarray(instance))
     for name in names:
         dense = np.asarray(out.pop(name))
         flat = dense.reshape(dense.shape[0], -1)
@@ -78,7 +90,6 @@ def pack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
             raise ConfigError(f"tensor {name!r} is non-zero on pixels without a box ({INSTANCE} < 0); "
                              "it cannot be stored foreground-only")
         out[FOREGROUND_PREFIX + name] = values
-    return out
 
 
 def unpack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -86,14 +97,20 @@ def unpack_foreground(tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     packed = [name for name in tensors if name.startswith(FOREGROUND_PREFIX)]
     if not packed:
         return tensors
-    instance = tensors[INSTANCE]
-    foreground = _foreground(instance)
+    tags = _tags(tensors)
+    foregrounds: dict[str | None, np.ndarray] = {}
     out = {}
     for name, values in tensors.items():
         if name in packed:
+            target = name.removeprefix(FOREGROUND_PREFIX)
+            tag = untagged(target, tags)[1]
+            instance = tensors[tagged(INSTANCE, tag)]
+            if tag not in foregrounds:
+                foregrounds[tag] = _foreground(instance)
+            foreground = foregrounds[tag]
             dense = np.zeros((values.shape[1], instance.size), dtype=values.dtype)
             dense[:, foreground] = values.T
-            out[name.removeprefix(FOREGROUND_PREFIX)] = dense.reshape(values.shape[1], *instance.shape)
+            out[target] = dense.reshape(values.shape[1], *instance.shape)
         else:
             out[name] = values
     return out
@@ -110,13 +127,21 @@ def cast_for_storage(sample: Sample, dtype: str) -> dict[str, np.ndarray]:
     if dtype not in STORE_DTYPES:
         raise ConfigError(f"dtype must be one of {STORE_DTYPES}, got {dtype!r}")
     shape = image_shape_of(sample)
+    tags = _tags(sample.tensors)
     out = {}
     for name, array in pack_foreground(sample.tensors).items():
         array = np.asarray(array)
-        if dtype == "float16" and array.dtype == np.float32 and (is_per_pixel(name, array, shape) or name in HALF_PRECISION_LISTS):
+        if dtype == "float16" and array.dtype == np.float32 and (is_per_pixel(name, array, shape)
+                                                                 or _half_precision_list(name, tags)):
             array = array.astype(np.float16)
         out[name] = _contiguous(array)
     return out
+
+
+def _half_precision_list(name: str, tags) -> bool:
+    """Whether ``name`` is one of :data:`HALF_PRECISION_LISTS`, of any of the frame's images ``tags``."""
+    prefix = FOREGROUND_PREFIX if name.startswith(FOREGROUND_PREFIX) else ""
+    return prefix + untagged(name.removeprefix(prefix), tags)[0] in HALF_PRECISION_LISTS
 
 
 _CODES = {"bool": "BOOL", "uint8": "U8", "int8": "I8", "int16": "I16", "uint16": "U16", "float16": "F16",
@@ -255,25 +280,32 @@ def check_against_spec(tensors: dict[str, np.ndarray], spec: dict[str, dict], wh
                              f"{want['dtype']} {want['shape']}", where)
 
 
-def _check_image(tensors: dict[str, np.ndarray], where: str) -> None:
-    """Per-pixel tensors agree on (H, W) with ``mask``; foreground targets hold one row per box pixel."""
-    if "mask" in tensors:
-        mask = tensors["mask"]
-        if mask.ndim != 2:
-            raise InputError(f"mask has shape {list(mask.shape)}, expected (H, W)", where)
-        for name in ("range_image", "point_index", INSTANCE):
-            if name in tensors and tuple(tensors[name].shape[-2:]) != mask.shape:
-                raise InputError(f"tensor {name!r} of shape {list(tensors[name].shape)} does not match the mask's "
-                                 f"image {list(mask.shape)}", where)
-    packed = [name for name in tensors if name.startswith(FOREGROUND_PREFIX)]
-    if packed:
-        if INSTANCE not in tensors or tensors[INSTANCE].dtype.kind != "i":
-            raise InputError(f"foreground tensors {packed} need the integer {INSTANCE!r} to expand", where)
-        count = int(np.count_nonzero(tensors[INSTANCE] >= 0))
-        for name in packed:
-            if tensors[name].ndim != 2 or tensors[name].shape[0] != count:
-                raise InputError(f"tensor {name!r} has shape {list(tensors[name].shape)}, expected ({count}, C): "
-                                 f"one row per pixel with {INSTANCE} >= 0", where)
+def _check_image(named: dict[str, np.ndarray], where: str) -> None:
+    """Per-pixel tensors agree on (H, W) with their image's mask; foreground targets hold one row per box pixel."""
+    tags = _tags(named)
+    for tag in tags:
+        mask_name = tagged("mask", tag)
+        if mask_name in named:
+            mask = named[mask_name]
+            if mask.ndim != 2:
+                raise InputError(f"{mask_name} has shape {list(mask.shape)}, expected (H, W)", where)
+            for name in (tagged(n, tag) for n in ("range_image", "point_index", INSTANCE)):
+                if name in named and tuple(named[name].shape[-2:]) != mask.shape:
+                    raise InputError(f"tensor {name!r} of shape {list(named[name].shape)} does not match the mask's "
+                                     f"image {list(mask.shape)}", where)
+    packed: dict[str | None, list[str]] = {}
+    for name in named:
+        if name.startswith(FOREGROUND_PREFIX):
+            packed.setdefault(untagged(name.removeprefix(FOREGROUND_PREFIX), tags)[1], []).append(name)
+    for tag, names in packed.items():
+        instance = tagged(INSTANCE, tag)
+        if instance not in named or named[instance].dtype.kind != "i":
+            raise InputError(f"foreground tensors {names} need the integer {instance!r} to expand", where)
+        count = int(np.count_nonzero(named[instance] >= 0))
+        for name in names:
+            if named[name].ndim != 2 or named[name].shape[0] != count:
+                raise InputError(f"tensor {name!r} has shape {list(named[name].shape)}, expected ({count}, C): "
+                                 f"one row per pixel with {instance} >= 0", where)
 
 
 def decode_sample(blob: bytes | memoryview, where: str = "<blob>", spec: dict[str, dict] | None = None) -> Sample:
