@@ -10,6 +10,9 @@ and boxes stay consistent with each other (docs/augment.md):
   wrap-around; a crop keeps its pixels and its window moves by k columns
   within the full sweep.
 
+A sample with one image per lidar moves every image by the same rotation
+(:func:`transform`, :func:`shift_step`).
+
 Pure numpy; tensors a transform leaves unchanged are shared with the input
 Sample, not copied. :class:`AugmentPolicy` draws flips and shifts from a
 seedable generator for data loaders.
@@ -26,6 +29,7 @@ from . import targets as T
 from . import tensors
 from .conventions import CHANNEL_INDEX, TWO_PI
 from .errors import ConfigError
+from .multi_image import join_images, split_images
 from .sample import Sample
 
 _X, _Y, _AZ = CHANNEL_INDEX["x"], CHANNEL_INDEX["y"], CHANNEL_INDEX["azimuth"]
@@ -131,7 +135,47 @@ def shift(sample: Sample, columns: int) -> Sample:
 
 
 def transform(sample: Sample, flip: bool, columns: int) -> Sample:
-    """``shift(flip(sample), columns)`` (or just the shift) in one pass over the tensors."""
+    """``shift(flip(sample), columns)`` (or just the shift) in one pass over the tensors.
+
+    A sample with several images (one per lidar, ``rangekit.multi_image``)
+    moves each by the same rotation: ``columns`` counts the main image's
+    columns, and must be a whole number of every image's columns
+    (:func:`shift_step`); a flip mirrors each image within its own sweep.
+    The box list moves once.
+    """
+    parts = split_images(sample)
+    if len(parts) == 1:
+        return _transform_image(sample, flip, columns)
+    full_width = _geometry(parts[None])[0]
+    k = int(columns) % full_width
+    step = shift_step(sample)
+    if k % step:
+        raise ConfigError(f"augment: a shift of {columns} columns of {full_width} is not a whole number of columns of "
+                          f"every lidar's image (widths {_widths(parts)}); shift by multiples of {step}")
+    angle = shift_angle(k, full_width)
+    moved = {tag: _transform_image(part, flip, k * _geometry(part)[0] // full_width, angle)
+             for tag, part in parts.items()}
+    return join_images(moved)
+
+
+def _widths(parts: dict[str | None, Sample]) -> list[int]:
+    return [_geometry(part)[0] for part in parts.values()]
+
+
+def shift_step(sample: Sample) -> int:
+    """The smallest shift (columns of the main image) that moves every image of ``sample`` by whole columns.
+
+    1 for a one-image sample; e.g. 53 for Waymo's TOP (2650 columns) with the
+    600-column lidars (7.2 degrees, 12 of their columns).
+    """
+    parts = split_images(sample)
+    widths = _widths(parts)
+    full_width = _geometry(parts[None])[0] if None in parts else widths[0]
+    return math.lcm(*(full_width // math.gcd(full_width, width) for width in widths))
+
+
+def _transform_image(sample: Sample, flip: bool, columns: int, angle: float | None = None) -> Sample:
+    """:func:`transform` of a one-image sample; ``angle`` (radians) the rotation when the caller fixes it."""
     _check_names(sample)
     full_width, offset, width = _geometry(sample)
     k = int(columns) % full_width
@@ -146,7 +190,7 @@ def transform(sample: Sample, flip: bool, columns: int) -> Sample:
         offset = (offset + k) % full_width
     if not flip and k == 0:
         return Sample(dict(sample.tensors), _new_meta(sample, offset, width, full_width, step))
-    angle = shift_angle(k, full_width)
+    angle = shift_angle(k, full_width) if angle is None else angle
     foreground = None
     out: dict[str, np.ndarray] = {}
     if T.LAYERS_POINTS in sample.tensors:
@@ -316,7 +360,8 @@ class AugmentPolicy:
 
     Each call flips with probability ``flip_probability`` and shifts by a
     whole number of columns drawn uniformly from [-max_shift, max_shift]
-    (``max_shift=None``: any column of the full sweep; 0: no shift).
+    (``max_shift=None``: any column of the full sweep; 0: no shift), in
+    multiples of the sample's :func:`shift_step` (1 for one image).
     ``policy(sample)`` draws from the policy's own stream; ``policy(sample,
     index=i)`` draws from (seed, i) alone, so a sample gets the same
     augmentation whatever worker or order it is loaded in.
@@ -339,18 +384,18 @@ class AugmentPolicy:
         self.seed = seed
         self._rng = np.random.default_rng(seed)
 
-    def draw(self, full_width: int, index: int | None = None) -> tuple[bool, int]:
-        """(flip?, shift in columns) for one sample of a ``full_width`` sweep."""
+    def draw(self, full_width: int, index: int | None = None, step: int = 1) -> tuple[bool, int]:
+        """(flip?, shift in columns) for one sample of a ``full_width`` sweep; shifts in multiples of ``step``."""
         rng = self._rng if index is None else np.random.default_rng([self.seed, int(index)])
         flipped = bool(rng.random() < self.flip_probability)
         if self.max_shift is None:
-            columns = int(rng.integers(0, full_width))
+            columns = int(rng.integers(0, full_width // step)) * step
         else:
-            columns = int(rng.integers(-self.max_shift, self.max_shift + 1))
+            columns = int(rng.integers(-(self.max_shift // step), self.max_shift // step + 1)) * step
         return flipped, columns
 
     def __call__(self, sample: Sample, index: int | None = None) -> Sample:
-        flipped, columns = self.draw(int(sample.meta["full_width"]), index)
+        flipped, columns = self.draw(int(sample.meta["full_width"]), index, shift_step(sample))
         if not flipped and columns % int(sample.meta["full_width"]) == 0:
             return sample
         return transform(sample, flip=flipped, columns=columns)

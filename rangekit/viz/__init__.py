@@ -20,6 +20,8 @@ paths, so a recording can be checked by path:
 ``estimator/residual_rms``  BarChart, mrad per laser row
 ``estimator/accumulator``   Image of the Hough votes, log(1 + votes), rows = heights, columns = slopes;
                             ``estimator/accumulator/lasers`` Points2D at each laser's (slope, height)
+``lidars/<lidar>/range/...`` a further lidar's channels and mask (a sample with one image per lidar), with
+                            ``lidars/<lidar>/layers/<k>/...`` and ``lidars/<lidar>/labels/{class,instance}``
 ``summary``                 TextDocument (markdown): source, counts, sensor
 
 Image coordinates are pixel (u, v) = (column, row); 3D coordinates are the

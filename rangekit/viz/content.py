@@ -11,6 +11,7 @@ from ..range_image import LayerPoints, RangeImage
 from ..sample import Sample
 from ..sensor import LaserIntrinsics
 from ..class_map import ClassMap
+from ..multi_image import split_images
 from ..tensors import BOX_CLASS, BOXES, LAYER_NAMES, MASK, POINT_INDEX, RANGE_IMAGE, TARGET_CLASS, TARGET_INSTANCE
 
 
@@ -44,7 +45,9 @@ class ViewContent:
     ``full_width`` columns of the full sweep (for the horizontal resolution);
     ``title`` names the source and ``notes`` further lines of the summary;
     ``sample`` the Sample shown, when it came from one (exactly what a
-    shard of the same frame and options holds).
+    shard of the same frame and options holds); ``lidars`` the further
+    images of a sample with one per lidar, by lidar name (their points are
+    in ``points`` too).
     """
 
     points: np.ndarray
@@ -66,6 +69,7 @@ class ViewContent:
     title: str = ""
     notes: dict[str, str] = field(default_factory=dict)
     sample: Sample | None = None
+    lidars: dict[str, "ViewContent"] = field(default_factory=dict)
 
 
 def _xyz(tensor: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -106,6 +110,9 @@ def content_from_sample(
     ``class_names`` (training id -> name) defaults to the sample's own
     ``meta["class_map"]``.
     """
+    parts = split_images(sample)
+    if len(parts) > 1:
+        return _multi_image_content(parts, sample, class_names, with_targets, title)
     t = sample.tensors
     if RANGE_IMAGE not in t or MASK not in t:
         raise InputError(f"sample has no range_image / mask tensors (has: {', '.join(sorted(t))})", record=sample.meta.get("frame_id"))
@@ -150,3 +157,14 @@ def content_from_sample(
         title=title,
         sample=sample,
     )
+
+
+def _multi_image_content(parts: dict, sample: Sample, class_names, with_targets: bool, title: str) -> ViewContent:
+    """The main image's content, each further lidar's in ``lidars``, and every lidar's points in 3D."""
+    main = content_from_sample(parts[None], class_names, with_targets, title)
+    main.lidars = {tag: content_from_sample(part, class_names, with_targets, f"{title} {tag}")
+                   for tag, part in parts.items() if tag is not None}
+    main.points = np.concatenate([main.points, *(c.points for c in main.lidars.values())], axis=0)
+    main.rows = np.concatenate([main.rows, *(c.rows for c in main.lidars.values())])
+    main.sample = sample
+    return main

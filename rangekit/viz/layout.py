@@ -29,6 +29,10 @@ def blueprint(content: ViewContent, target_paths: list[str], rcd_drawn: bool) ->
     panels = [rrb.Tabs(*channels, name="channels")] if channels else []
     if labels:
         panels.append(rrb.Tabs(*labels, name="labels and layers"))
+    lidar_views = [rrb.Spatial2DView(origin=f"lidars/{tag}/{what}", contents=[f"+ $origin/{part}"], name=f"{tag} {part}")
+                   for tag in content.lidars for what, part in (("range", "range"), ("labels", "class"))]
+    if lidar_views:
+        panels.append(rrb.Tabs(*lidar_views, name="other lidars"))
     if target_paths:
         panels.append(rrb.Tabs(*[rrb.Spatial2DView(origin=p, name=p.removeprefix("targets/")) for p in target_paths], name="targets"))
     views3d = [rrb.Spatial3DView(origin="world", name="3D points and boxes")]

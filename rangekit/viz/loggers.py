@@ -111,12 +111,13 @@ def instance_display(instance: np.ndarray) -> np.ndarray:
     return np.where(inst < 0, 0, inst + 1).astype(np.uint16)
 
 
-def log_labels(rec: rr.RecordingStream, class_image: np.ndarray | None, instance_image: np.ndarray | None) -> None:
+def log_labels(rec: rr.RecordingStream, class_image: np.ndarray | None, instance_image: np.ndarray | None,
+               path: str = "labels") -> None:
     """Log the per-pixel class and instance targets as segmentation images."""
     if class_image is not None:
-        rec.log("labels/class", rr.SegmentationImage(class_display(class_image)), static=True)
+        rec.log(f"{path}/class", rr.SegmentationImage(class_display(class_image)), static=True)
     if instance_image is not None:
-        rec.log("labels/instance", rr.SegmentationImage(instance_display(instance_image)), static=True)
+        rec.log(f"{path}/instance", rr.SegmentationImage(instance_display(instance_image)), static=True)
 
 
 def log_targets(rec: rr.RecordingStream, targets: dict[str, np.ndarray], shape: tuple[int, int]) -> list[str]:
@@ -277,9 +278,10 @@ def summary_markdown(content: ViewContent) -> str:
     lines.append(f"- points: {len(content.points)}")
     names, counts = np.unique(np.asarray(content.box_names, dtype=str), return_counts=True)
     lines.append(f"- boxes: {len(content.boxes)}" + (" (" + ", ".join(f"{n} {c}" for n, c in zip(names, counts)) + ")" if len(names) else ""))
-    if content.mask is not None:
-        h, w = content.mask.shape
-        lines.append(f"- range image: {h} x {w}, {int(content.mask.sum())} pixels with a return, {len(content.layers)} extra layers")
+    for name, shown in (("range image", content), *((f"{tag} range image", c) for tag, c in content.lidars.items())):
+        if shown.mask is not None:
+            h, w = shown.mask.shape
+            lines.append(f"- {name}: {h} x {w}, {int(shown.mask.sum())} pixels with a return, {len(shown.layers)} extra layers")
     if content.intrinsics is not None:
         lines.append(f"- sensor: {content.intrinsics!r}")
     lines += [f"- {key}: {value}" for key, value in content.notes.items()]
@@ -304,6 +306,10 @@ def log_content(rec: rr.RecordingStream, content: ViewContent, overlay: RcdOverl
             rcd_drawn = len(log_rcd(rec, content.tensor, content.mask, overlay, content.full_width, content.intrinsics)) > 0
         target_paths = log_targets(rec, content.targets, content.mask.shape)
     log_labels(rec, content.class_image, content.instance_image)
+    for tag, lidar in content.lidars.items():
+        log_channels(rec, lidar.tensor, lidar.mask, path=f"lidars/{tag}/range")
+        log_layers(rec, lidar.layers, path=f"lidars/{tag}/layers")
+        log_labels(rec, lidar.class_image, lidar.instance_image, path=f"lidars/{tag}/labels")
     if content.intrinsics is not None:
         log_estimate(rec, content.points, content.intrinsics, content.point_index)
         if content.accumulator is not None:
