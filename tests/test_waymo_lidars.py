@@ -6,6 +6,8 @@ range > 0, row-major (see tests/test_waymo_conformance.py).
 """
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -176,3 +178,18 @@ def test_bad_lidar_choices_are_refused_when_the_config_is_built(segment, options
 def test_kitti_has_no_lidars_to_pick(kitti_root):
     with pytest.raises(ConfigError, match="one sensor"):
         ConvertConfig("kitti", [str(kitti_root)], lidars=["TOP"])
+
+
+def test_viewer_of_the_raw_segment_shows_the_shards_sample(five, segment):
+    """`rangekit view frame SEGMENT --lidars ...` makes exactly the sample the conversion stored."""
+    from rangekit.viz import ViewOptions
+
+    viewed = open_view(segment, 0, ViewOptions(lidars=",".join(ALL))).sample
+    stored = ShardDataset(five).sample(0)
+    assert sorted(viewed.tensors) == sorted(stored.tensors)
+    for name, value in stored.tensors.items():
+        assert viewed.tensors[name].dtype == value.dtype, name
+        np.testing.assert_array_equal(viewed.tensors[name], value, err_msg=name)
+    assert viewed.meta == stored.meta
+    with pytest.raises(ConfigError, match="one sensor"):
+        open_view(Path(__file__).resolve().parents[1] / "fixtures" / "kitti", 0, ViewOptions(lidars="TOP,FRONT"))

@@ -35,12 +35,14 @@ def view_frame(
     targets: bool = typer.Option(False, "--targets/--no-targets", help="Also log every per-pixel box target as an image."),
     color_by: str = typer.Option("row", "--color-by", help="Colour the 3D points by laser 'row' or by 'range'."),
     width: str = typer.Option("", help="Raw data: columns of the full 360 degree sweep, or 'native' (default: the "
-                              "dataset's, as `rangekit convert`: KITTI 2048, Waymo native)."),
+                              "dataset's, as `rangekit convert`: KITTI 2048, Waymo native; Waymo also LIDAR=N,...)."),
     fov: str | None = typer.Option(None, help="Raw data: horizontal crop, e.g. front90 (default: full sweep)."),
     layers: int = typer.Option(0, help="Raw data: keep at most this many collision layers per pixel (0: all)."),
     intrinsics: Path | None = typer.Option(
         None, help="Raw KITTI only: laser intrinsics JSON from `rangekit calibrate` (default: estimate from the frame)."
     ),
+    lidars: str = typer.Option("", help="Raw Waymo only: the lidars to make images of, as `rangekit convert --lidars` "
+                               "(default TOP); a shards folder shows the lidars it holds."),
 ) -> None:
     """Show one frame: 3D points and boxes beside the range image, masks, labels, layers and RCD fields."""
     from rangekit import datasets, rcd, viz  # the viewer (Rerun) loads only for this command
@@ -54,7 +56,7 @@ def view_frame(
     if rcd_pixels is not None and len(pixels) == 0:
         overlay = None
     options = ViewOptions(width=width or None, fov=fov, intrinsics=intrinsics, with_targets=targets, color_by=color_by,
-                          layers=layers or None)
+                          layers=layers or None, lidars=lidars or None)
     kind = source_kind(source)
     if save is None and connect is None:
         viz.require_display()

@@ -90,7 +90,8 @@ class ViewRequest:
     """How the viewer wants a raw frame: as ``rangekit convert`` would make it (see :class:`SampleOptions`).
 
     None: the dataset's default. ``intrinsics``: a LaserIntrinsics JSON file
-    for raw scans (None: estimate from the frame itself).
+    for raw scans (None: estimate from the frame itself); ``lidars``: the
+    lidars to make images of, as ``ConvertConfig.lidars`` (None: the default).
     """
 
     width: int | str | None = None
@@ -98,6 +99,7 @@ class ViewRequest:
     layers: int | None = None
     split: str | None = None
     intrinsics: Path | None = None
+    lidars: str | Sequence[str] | None = None
 
 
 @dataclass

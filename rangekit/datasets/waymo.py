@@ -160,15 +160,18 @@ def native_sample_image(returns: list[RangeImage], fov) -> RangeImage:
 
 
 def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
-    """Frame ``index`` of a segment: the TOP lidar's sample as conversion makes it, every laser's points in 3D."""
+    """Frame ``index`` of a segment: the sample of ``request.lidars`` (default TOP) as conversion makes it, every
+    laser's points in 3D."""
+    lidars = parse_lidars(request.lidars) or (LASER,)
     segment = WaymoSegment(path)
     check_index(index, len(segment), path)
     frame = segment[index]
-    if (LASER, 1) not in frame.range_images:
-        raise InputError(f"frame has no {LASER} lidar range image", path, f"frame {index}")
+    missing = [name for name in lidars if (name, 1) not in frame.range_images]
+    if missing:
+        raise InputError(f"frame has no {', '.join(missing)} lidar range image", path, f"frame {index}")
     split = request.split if request.split is not None else ADAPTER.default_split([path])
     options = ADAPTER.sample_options(split=split, width=request.width, fov=request.fov, layers=request.layers)
-    sample, _ = frame_sample(frame, options)
+    sample, _ = lidars_sample(frame, options, lidars)
     lasers = ", ".join(f"{n}/{r}" for n, r in sorted(frame.range_images))
     return ViewFrame(sample, frame.points[:, :3], None, None, frame.boxes.class_names, f"{path}[{index}]",
                      {"frame id": frame.frame_id, "lasers": lasers})  # five lasers: rows None, coloured by range

@@ -33,7 +33,8 @@ class ViewOptions:
     ``"front90"``, ...), ``layers`` cap on collision layers (None: all), ``split`` named in the metadata
     (None: the KITTI split, or a Waymo segment's folder name), ``intrinsics`` a JSON file from
     ``rangekit calibrate`` (None: estimate from the frame), ``with_targets`` log every ``target/*`` tensor,
-    ``color_by`` ``"row"`` (laser row) or ``"range"`` for the 3D points."""
+    ``color_by`` ``"row"`` (laser row) or ``"range"`` for the 3D points; ``lidars`` the lidars of a
+    Waymo segment to make images of (None: TOP), as ``rangekit convert --lidars``."""
 
     width: int | str | None = None
     fov: str | None = None
@@ -42,12 +43,13 @@ class ViewOptions:
     color_by: str = "row"
     layers: int | None = None
     split: str | None = None
+    lidars: str | list[str] | None = None
 
     def __post_init__(self) -> None:
         if self.color_by not in ("row", "range"):
             raise ConfigError(f"points are coloured by 'row' or 'range', not {self.color_by!r}")
-        if self.width is not None:
-            self.width = parse_width(self.width)
+        if self.width is not None and not (isinstance(self.width, str) and "=" in self.width):
+            self.width = parse_width(self.width)  # LIDAR=N pairs: the dataset's adapter reads them
         if self.layers is not None and self.layers <= 0:
             raise ConfigError(f"layers must be positive or None, got {self.layers}")
 
@@ -94,7 +96,12 @@ def open_view(source: str | Path, index: int = 0, options: ViewOptions | None = 
 
 def _raw_view(adapter: DatasetAdapter, path: Path, index: int, options: ViewOptions) -> ViewContent:
     """A raw frame through its dataset adapter: the sample conversion would store, beside the frame itself."""
-    request = ViewRequest(options.width, options.fov, options.layers, options.split, options.intrinsics)
+    if options.lidars is not None and not adapter.lidars:
+        raise ConfigError(f"--lidars picks among a dataset's several lidars; {adapter.name} has one sensor")
+    width = options.width if adapter.width_parser is None or options.width is None else adapter.width_parser(options.width)
+    if isinstance(width, str) and width != "native" and adapter.width_parser is None:
+        raise ConfigError(f"width must be a positive number of columns or 'native', got {width!r}")
+    request = ViewRequest(width, options.fov, options.layers, options.split, options.intrinsics, options.lidars)
     frame = adapter.view(path, index, request)
     content = content_from_sample(frame.sample, with_targets=options.with_targets, title=frame.title)
     content.points = frame.points
