@@ -321,6 +321,12 @@ class RowTable:
     s_scale: float
     q0: float
     q_scale: float
+    level: bool = False
+    """Every laser at height 0 (then the lines do not depend on 1/d)."""
+    below: tuple[int, int] | None = None
+    above: tuple[int, int] | None = None
+    """Rows (lo, hi) to solve among for points beyond the table's lower / upper z/d edge, where the table stops
+    at +-_LUT_Q_LIMIT short of some lasers: those lasers and one more row each side. None: every row."""
 
     @classmethod
     def build(cls, intr: LaserIntrinsics, s_bins: int = _LUT_S_BINS, q_step: float = _LUT_Q_STEP) -> "RowTable":
@@ -339,7 +345,12 @@ class RowTable:
         lo = np.minimum(np.minimum(c00, c01), np.minimum(c10, c11))
         hi = np.maximum(np.maximum(c00, c01), np.maximum(c10, c11))
         label = np.where(lo == hi, lo, -1)
+        clipped_below = float(line_q.min()) - margin < -_LUT_Q_LIMIT
+        clipped_above = float(line_q.max()) + margin > _LUT_Q_LIMIT
         return cls(
+            level=not np.any(intr.height),
+            below=_rows_around(line_q.min(axis=0) < q0 + margin) if clipped_below else None,
+            above=_rows_around(line_q.max(axis=0) > q1 - margin) if clipped_above else None,
             label=label.astype(np.int16),
             lo=lo.astype(np.int16),
             hi=hi.astype(np.int16),
@@ -353,6 +364,8 @@ class RowTable:
         with np.errstate(invalid="ignore"):  # inf / nan -> garbage, marked outside below
             si = (inv_d * self.s_scale).astype(np.int32)
             qi = ((q - self.q0) * self.q_scale).astype(np.int32)
+        if self.level:  # every laser at height 0: the row depends on z / d alone, near points use the table too
+            np.minimum(si, n_s - 1, out=si, where=np.isfinite(inv_d))
         inside = (si >= 0) & (si < n_s) & (qi >= 0) & (qi < n_q)
         flat = si * n_q + qi
         flat[~inside] = 0
@@ -360,14 +373,19 @@ class RowTable:
         row[~inside] = -2
         todo = np.flatnonzero(row < 0)
         if len(todo):
-            row[todo] = self._solve(todo, flat, inside, inv_d, z, intr)
+            row[todo] = self._solve(todo, flat, inside, inv_d, z, intr, si, qi)
         return row
 
-    def _solve(self, todo, flat, inside, inv_d, z, intr: LaserIntrinsics) -> np.ndarray:
+    def _solve(self, todo, flat, inside, inv_d, z, intr: LaserIntrinsics, si, qi) -> np.ndarray:
         """Exact least-error rows for the points in ambiguous cells or outside the table."""
         cells = flat[todo]
         lo = np.where(inside[todo], np.take(self.lo.reshape(-1), cells), 0).astype(np.int64)
         hi = np.where(inside[todo], np.take(self.hi.reshape(-1), cells), intr.num_lasers - 1).astype(np.int64)
+        n_s, n_q = self.label.shape
+        within_s = (si[todo] >= 0) & (si[todo] < n_s) & ~inside[todo]
+        for bounds, beyond in ((self.below, qi[todo] < 0), (self.above, qi[todo] >= n_q)):
+            if bounds is not None:
+                lo[within_s & beyond], hi[within_s & beyond] = bounds
         with np.errstate(divide="ignore", invalid="ignore"):
             d = np.where(np.isfinite(inv_d[todo]), 1.0 / inv_d[todo].astype(np.float64), 0.0)
         zz = z[todo].astype(np.float64)
@@ -387,6 +405,12 @@ class RowTable:
         out = np.empty(len(todo), dtype=np.int32)
         out[order] = best
         return out
+
+
+def _rows_around(lasers: np.ndarray) -> tuple[int, int]:
+    """(first - 1, last + 1) of the rows where ``lasers`` is True, within the rows."""
+    rows = np.flatnonzero(lasers)
+    return max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 1, len(lasers) - 1)
 
 
 def _nearest_line(line_q: np.ndarray, q_edges: np.ndarray) -> np.ndarray:

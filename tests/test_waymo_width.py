@@ -117,7 +117,8 @@ def test_width_spellings_are_one_config(segment):
     assert parse_widths("TOP=2048") == 2048 and parse_widths("2048") == 2048
     assert parse_widths("front=512, TOP=2048") == "TOP=2048,FRONT=512"
     assert parse_widths("TOP=native,REAR=native") == "native"
-    same = [ConvertConfig("waymo", [str(segment)], width=w).to_dict() for w in ("FRONT=512,TOP=2048", "TOP=2048,FRONT=512")]
+    same = [ConvertConfig("waymo", [str(segment)], width=w, lidars="TOP,FRONT").to_dict()
+            for w in ("FRONT=512,TOP=2048", "TOP=2048,FRONT=512")]
     assert same[0] == same[1] and same[0]["width"] == "TOP=2048,FRONT=512"
     assert width_of("TOP=2048,FRONT=512", "FRONT") == 512 and width_of("TOP=2048,FRONT=512", "REAR") == "native"
     assert width_of(2048, "TOP") == 2048 and width_of(2048, "SIDE_LEFT") == "native"
@@ -130,3 +131,23 @@ def test_width_spellings_are_one_config(segment):
 def test_bad_waymo_widths_are_refused_when_the_config_is_built(segment, width, words):
     with pytest.raises(ConfigError, match=words):
         ConvertConfig("waymo", [str(segment)], width=width)
+
+
+def test_rows_of_beams_reaching_straight_down_are_the_nearest_beam():
+    """The short-range lidars' 200 uniform beams span +30 to -90 degrees: points beyond the row table's 63 degrees,
+    and points nearer than its 0.5 m, still get their beam (within 0.4 beam spacings of it)."""
+    from rangekit.sensor import LaserIntrinsics
+
+    inclination = np.linspace(np.radians(29.7), np.radians(-89.7), 200)
+    intrinsics = LaserIntrinsics(inclination, np.zeros(200), azimuth_steps=600)
+    rng = np.random.default_rng(5)
+    beam = rng.integers(0, 200, 20_000)
+    spacing = inclination[0] - inclination[1]
+    seen = inclination[beam] + rng.uniform(-0.4, 0.4, beam.size) * spacing
+    distance = rng.uniform(0.2, 30.0, seen.size)
+    azimuth = rng.uniform(-np.pi, np.pi, seen.size)
+    points = np.stack([distance * np.cos(seen) * np.cos(azimuth), distance * np.cos(seen) * np.sin(azimuth),
+                       distance * np.sin(seen)], axis=1).astype(np.float32)
+    p = points.astype(np.float64)
+    assert np.array_equal(intrinsics.rows(points), beam)
+    assert (np.abs(np.tan(seen)) > 2).sum() > 3000 and (np.hypot(p[:, 0], p[:, 1]) < 0.5).sum() > 100
