@@ -2,9 +2,11 @@
 
 Waymo frames come as the lidars' own range images: the sample is the
 chosen laser's first return (the sensor's native columns, vehicle frame)
-with the second return as its extra layer, cropped to the field of view.
+with the second return as its extra layer, cropped to the field of view;
+at another width both returns are re-assembled (``waymo_width``).
 :func:`frame_sample` is the one frame -> Sample step of conversion, the
-viewer and the library (``WaymoFrame.sample``).
+viewer and the library (``WaymoFrame.sample``); :func:`lidars_sample` joins
+several lidars' samples into one (``--lidars``, ``rangekit.multi_image``).
 """
 from __future__ import annotations
 
@@ -79,6 +81,15 @@ def lidars_of(config: "ConvertConfig") -> tuple[str, ...]:
     return (LASER,) if config.lidars is None else tuple(config.lidars)
 
 
+def check_widths(width: int | str, lidars: tuple[str, ...]) -> None:
+    """A ``ConfigError`` when a canonical ``LIDAR=N,...`` width sets a lidar that is not among ``lidars``."""
+    if isinstance(width, str) and "=" in width:
+        unused = [pair.split("=")[0] for pair in width.split(",") if pair.split("=")[0] not in lidars]
+        if unused:
+            raise ConfigError(f"width {width} sets the {', '.join(unused)} lidar's width, but --lidars "
+                              f"converts {','.join(lidars)}")
+
+
 def check_options(config: "ConvertConfig") -> None:
     """Waymo segments carry their own calibration and beams: the options for raw KITTI scans are refused.
 
@@ -87,11 +98,7 @@ def check_options(config: "ConvertConfig") -> None:
     """
     lidars = parse_lidars(config.lidars)
     config.lidars = None if lidars is None else list(lidars)
-    if isinstance(config.width, str) and "=" in config.width:
-        unused = [pair.split("=")[0] for pair in config.width.split(",") if pair.split("=")[0] not in lidars_of(config)]
-        if unused:
-            raise ConfigError(f"width {config.width} sets the {', '.join(unused)} lidar's width, but --lidars "
-                              f"converts {','.join(lidars_of(config))}")
+    check_widths(config.width, lidars_of(config))
     if config.intrinsics != "auto":
         raise ConfigError("Waymo segments carry their own lidar calibration: intrinsics files are for KITTI scans")
     if config.num_lasers is not None or config.drop_nonfinite:
@@ -153,7 +160,7 @@ def native_sample_image(returns: list[RangeImage], fov) -> RangeImage:
     cropped = crop_columns(image, offset, width) if width < first.width else image
     layer0 = int(cropped.mask.sum())
     extra = int(sum(int(layer.mask.sum()) for layer in cropped.layers))
-    total = int(sum(int(image.mask.sum()) for image in returns))
+    total = int(sum(int(ret.mask.sum()) for ret in returns))
     cropped.stats = {"input": total, "layer0": layer0, "extra_layers": extra, "outside_crop": total - layer0 - extra,
                      "layers": 1 + len(cropped.layers)}
     return cropped
@@ -163,6 +170,7 @@ def view(path: Path, index: int, request: ViewRequest) -> ViewFrame:
     """Frame ``index`` of a segment: the sample of ``request.lidars`` (default TOP) as conversion makes it, every
     laser's points in 3D."""
     lidars = parse_lidars(request.lidars) or (LASER,)
+    check_widths(request.width, lidars)
     segment = WaymoSegment(path)
     check_index(index, len(segment), path)
     frame = segment[index]
