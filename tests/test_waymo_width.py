@@ -76,6 +76,22 @@ def test_top_at_2048_gives_back_every_native_point_bit_exact(tmp_path, segment, 
     assert counted == sum(len(native_rows(f, "TOP", XYZ)) for f in frames)
 
 
+def test_unproject_of_the_image_at_2048_is_every_native_point(frames):
+    """``RangeImage.unproject`` of the re-assembled TOP image (all layers): the native returns' x, y, z, bit for bit."""
+    from rangekit.datasets.waymo_width import reassemble
+
+    for frame in frames:
+        returns = [frame.range_images[("TOP", 1)], frame.range_images[("TOP", 2)]]
+        image = reassemble(returns, frame.calibrations["TOP"], 2048)
+        native = np.concatenate([ret.unproject()[:, XYZ] for ret in returns])
+        got = image.unproject()[:, XYZ]
+        assert len(got) == len(native) == int(sum(ret.mask.sum() for ret in returns))
+        assert np.array_equal(as_multiset(got), as_multiset(native))
+        index = image.unproject_index()  # each point once: return 1's numbered first, then return 2's
+        assert np.array_equal(np.sort(index), np.arange(len(native)))
+        assert np.array_equal(got, native[index])
+
+
 @pytest.mark.parametrize("laser", [name for name in LASER_NAMES.values() if name != "TOP"])
 def test_other_lidars_at_their_own_width_give_back_every_point(frames, laser):
     """FRONT, SIDE_LEFT, SIDE_RIGHT, REAR (600 columns) at 512 and 1024: x, y, z bit for bit, every point."""
