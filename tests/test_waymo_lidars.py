@@ -193,3 +193,18 @@ def test_viewer_of_the_raw_segment_shows_the_shards_sample(five, segment):
     assert viewed.meta == stored.meta
     with pytest.raises(ConfigError, match="one sensor"):
         open_view(Path(__file__).resolve().parents[1] / "fixtures" / "kitti", 0, ViewOptions(lidars="TOP,FRONT"))
+
+
+def test_float16_shards_cast_and_expand_every_lidars_tensors(five, segment, tmp_path):
+    """--dtype float16 casts each lidar's per-pixel floats and point lists; its box targets expand through its own
+    instance image, equal to the float32 shards' values cast."""
+    convert(ConvertConfig("waymo", [str(segment)], lidars="TOP,FRONT", dtype="float16", limit=1), tmp_path,
+            RunOptions(workers=1))
+    half, full = ShardDataset(tmp_path).sample(0), ShardDataset(five).sample(0)
+    for tag in (None, "FRONT"):
+        for name in ("range_image", "layers/points", "target/box", "target/box_relative"):
+            stored = half[tagged(name, tag)]
+            assert stored.dtype == np.float16, tagged(name, tag)
+            assert np.array_equal(stored, full[tagged(name, tag)].astype(np.float16)), tagged(name, tag)
+        assert np.array_equal(half[tagged("target/instance", tag)], full[tagged("target/instance", tag)])
+    assert half["boxes"].dtype == np.float32
