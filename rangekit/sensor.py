@@ -35,6 +35,9 @@ _LUT_MIN_DISTANCE = 0.5
 _LUT_S_BINS = 256
 _LUT_Q_STEP = 2.5e-4
 """Lookup-table cell size along z / d (about 0.25 mrad)."""
+_LUT_Q_LIMIT = 2.0
+"""The table spans z / d within +-this (63 degrees); steeper points are solved exactly (beams reaching down to
+-90 degrees, as Waymo's short-range lidars', would need a table of millions of cells)."""
 
 
 @dataclass
@@ -327,6 +330,12 @@ class RowTable:
     s_scale: float
     q0: float
     q_scale: float
+    level: bool = False
+    """Every laser at height 0 (then the lines do not depend on 1/d)."""
+    below: tuple[int, int] | None = None
+    above: tuple[int, int] | None = None
+    """Rows (lo, hi) to solve among for points beyond the table's lower / upper z/d edge, where the table stops
+    at +-_LUT_Q_LIMIT short of some lasers: those lasers and one more row each side. None: every row."""
 
     @classmethod
     def build(cls, intr: LaserIntrinsics, s_bins: int = _LUT_S_BINS, q_step: float = _LUT_Q_STEP) -> "RowTable":
@@ -336,8 +345,8 @@ class RowTable:
         s_edges = np.linspace(0.0, s_max, s_bins + 1)
         line_q = tan_i[None, :] + intr.height[None, :] * s_edges[:, None]  # (S+1, L)
         margin = 0.02
-        q0 = float(line_q.min()) - margin
-        q1 = float(line_q.max()) + margin
+        q0 = max(float(line_q.min()) - margin, -_LUT_Q_LIMIT)
+        q1 = min(float(line_q.max()) + margin, _LUT_Q_LIMIT)
         n_q = int(math.ceil((q1 - q0) / q_step))
         q_edges = q0 + np.arange(n_q + 1) * q_step
         corner = _nearest_line(line_q, q_edges)  # (S+1, Q+1)
@@ -345,7 +354,12 @@ class RowTable:
         lo = np.minimum(np.minimum(c00, c01), np.minimum(c10, c11))
         hi = np.maximum(np.maximum(c00, c01), np.maximum(c10, c11))
         label = np.where(lo == hi, lo, -1)
+        clipped_below = float(line_q.min()) - margin < -_LUT_Q_LIMIT
+        clipped_above = float(line_q.max()) + margin > _LUT_Q_LIMIT
         return cls(
+            level=not np.any(intr.height),
+            below=_rows_around(line_q.min(axis=0) < q0 + margin) if clipped_below else None,
+            above=_rows_around(line_q.max(axis=0) > q1 - margin) if clipped_above else None,
             label=label.astype(np.int16),
             lo=lo.astype(np.int16),
             hi=hi.astype(np.int16),
@@ -359,6 +373,8 @@ class RowTable:
         with np.errstate(invalid="ignore"):  # inf / nan -> garbage, marked outside below
             si = (inv_d * self.s_scale).astype(np.int32)
             qi = ((q - self.q0) * self.q_scale).astype(np.int32)
+        if self.level:  # every laser at height 0: the row depends on z / d alone, near points use the table too
+            np.minimum(si, n_s - 1, out=si, where=np.isfinite(inv_d))
         inside = (si >= 0) & (si < n_s) & (qi >= 0) & (qi < n_q)
         flat = si * n_q + qi
         flat[~inside] = 0
@@ -366,14 +382,19 @@ class RowTable:
         row[~inside] = -2
         todo = np.flatnonzero(row < 0)
         if len(todo):
-            row[todo] = self._solve(todo, flat, inside, inv_d, z, intr)
+            row[todo] = self._solve(todo, flat, inside, inv_d, z, intr, si, qi)
         return row
 
-    def _solve(self, todo, flat, inside, inv_d, z, intr: LaserIntrinsics) -> np.ndarray:
+    def _solve(self, todo, flat, inside, inv_d, z, intr: LaserIntrinsics, si, qi) -> np.ndarray:
         """Exact least-error rows for the points in ambiguous cells or outside the table."""
         cells = flat[todo]
         lo = np.where(inside[todo], np.take(self.lo.reshape(-1), cells), 0).astype(np.int64)
         hi = np.where(inside[todo], np.take(self.hi.reshape(-1), cells), intr.num_lasers - 1).astype(np.int64)
+        n_s, n_q = self.label.shape
+        within_s = (si[todo] >= 0) & (si[todo] < n_s) & ~inside[todo]
+        for bounds, beyond in ((self.below, qi[todo] < 0), (self.above, qi[todo] >= n_q)):
+            if bounds is not None:
+                lo[within_s & beyond], hi[within_s & beyond] = bounds
         with np.errstate(divide="ignore", invalid="ignore"):
             d = np.where(np.isfinite(inv_d[todo]), 1.0 / inv_d[todo].astype(np.float64), 0.0)
         zz = z[todo].astype(np.float64)
@@ -393,6 +414,12 @@ class RowTable:
         out = np.empty(len(todo), dtype=np.int32)
         out[order] = best
         return out
+
+
+def _rows_around(lasers: np.ndarray) -> tuple[int, int]:
+    """(first - 1, last + 1) of the rows where ``lasers`` is True, within the rows."""
+    rows = np.flatnonzero(lasers)
+    return max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 1, len(lasers) - 1)
 
 
 def _nearest_line(line_q: np.ndarray, q_edges: np.ndarray) -> np.ndarray:

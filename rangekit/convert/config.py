@@ -31,7 +31,8 @@ class ConvertConfig:
     """Everything that decides a conversion's output (stored whole in the manifest).
 
     ``width``: columns of the full sweep, or ``"native"`` (the sensor's own
-    shots per revolution; None: the dataset's default, KITTI 2048, Waymo native); ``fov``: ``"full"`` (360 degrees), ``"front90"``
+    shots per revolution; None: the dataset's default, KITTI 2048, Waymo native; Waymo also takes
+    ``"LIDAR=N,..."`` per lidar, see ``rangekit.datasets.waymo_width.parse_widths``); ``fov``: ``"full"`` (360 degrees), ``"front90"``
     (the 90 degrees straight ahead) or ``"frontNN"`` (NN degrees); ``intrinsics``: a ``LaserIntrinsics``
     JSON file, or ``"auto"`` to estimate them from the first
     ``intrinsics_frames`` frames; ``dtype``: storage dtype of per-pixel float
@@ -47,7 +48,9 @@ class ConvertConfig:
     ``compression``: each shard chunk's compression (``zstd``, ``lz4`` or
     ``none``); ``drop_nonfinite``: drop a KITTI scan's non-finite points and
     points beyond ``rangekit.point_checks.MAX_RANGE_M`` (counted) instead of
-    refusing the frame; ``input_options``: the dataset's own input options
+    refusing the frame; ``lidars``: the lidars to convert, each its own image in the
+    sample (Waymo: names among TOP, FRONT, SIDE_LEFT, SIDE_RIGHT, REAR, TOP among them;
+    None: TOP alone); ``input_options``: the dataset's own input options
     (points: ``columns``, ``point_dtype``, ``labels``, ``calib``; checked and
     completed by its adapter; None for datasets that take none, and then left
     out of the stored config). Input paths are stored absolute and resolved, so two
@@ -72,6 +75,7 @@ class ConvertConfig:
     accept_low_quality: bool = False
     compression: str = "zstd"
     drop_nonfinite: bool = False
+    lidars: list[str] | None = None
     input_options: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
@@ -82,7 +86,7 @@ class ConvertConfig:
             raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {self.compression!r}")
         self.quality_gates()  # refuses bad thresholds now, not in the first task
         adapter = datasets.get(self.dataset)
-        self.width = parse_width(adapter.default_width if self.width is None else self.width)
+        self.width = (adapter.width_parser or parse_width)(adapter.default_width if self.width is None else self.width)
         if not isinstance(self.fov, str):
             raise ConfigError(f"fov must be a name ({', '.join(FOVS)}, or frontNN for NN degrees ahead), got {self.fov!r}")
         fov_columns(self.fov, 360)  # a ConfigError for any crop assemble does not take
@@ -96,6 +100,8 @@ class ConvertConfig:
             raise ConfigError(f"intrinsics_frames must be positive, got {self.intrinsics_frames}")
         if not self.inputs:
             raise ConfigError("no inputs given")
+        if self.lidars is not None and not adapter.lidars:
+            raise ConfigError(f"lidars picks among a dataset's several lidars; {self.dataset} has one sensor")
         self.input_options = adapter.input_options(self.input_options)
         adapter.check_options(self)
 

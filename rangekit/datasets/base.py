@@ -64,7 +64,10 @@ class DatasetAdapter:
     called as ``source(config, sensor, threads)``; ``default_split(inputs)``
     the split a conversion names when none is given; ``difficulty_names``
     the words for its difficulty levels; ``view(path, index, request)`` one
-    frame of an input as the viewer shows it (:class:`ViewFrame`).
+    frame of an input as the viewer shows it (:class:`ViewFrame`);
+    ``width_parser`` reads its width option where it takes more than
+    :func:`parse_width` does (None: ``parse_width``); ``lidars`` the
+    sensors a conversion may pick (``ConvertConfig.lidars``; empty: one sensor).
     ``input_options(given)`` checks and completes the dataset's own input
     options (a point-cloud layout, a bag topic: the conversion config's
     ``input_options``; the default takes none); ``open_scans(inputs,
@@ -85,6 +88,8 @@ class DatasetAdapter:
     view: Callable[[Path, int, "ViewRequest"], "ViewFrame"]
     has_scans: bool = True
     default_width: int | str = 2048
+    width_parser: Callable[[int | str], int | str] | None = None
+    lidars: tuple[str, ...] = ()
     open_scans: Callable[[Sequence[Path], Mapping[str, Any] | None, bool], Any] | None = None
     input_options: Callable[[Mapping[str, Any] | None], dict[str, Any] | None] = no_input_options
 
@@ -100,8 +105,9 @@ class ViewRequest:
     """How the viewer wants a raw frame: as ``rangekit convert`` would make it (see :class:`SampleOptions`).
 
     None: the dataset's default. ``intrinsics``: a LaserIntrinsics JSON file
-    for raw scans (None: estimate from the frame itself); ``input_options``:
-    the dataset's input options (see ``DatasetAdapter.input_options``).
+    for raw scans (None: estimate from the frame itself); ``lidars``: the
+    lidars to make images of, as ``ConvertConfig.lidars`` (None: the default);
+    ``input_options``: the dataset's input options (see ``DatasetAdapter.input_options``).
     """
 
     width: int | str | None = None
@@ -109,6 +115,7 @@ class ViewRequest:
     layers: int | None = None
     split: str | None = None
     intrinsics: Path | None = None
+    lidars: str | Sequence[str] | None = None
     input_options: Mapping[str, Any] | None = None
 
 

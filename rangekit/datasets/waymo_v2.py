@@ -65,6 +65,7 @@ class WaymoV2Source(waymo.WaymoSource):
 
     def __init__(self, config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
         self.config = config
+        self.lidars = waymo.lidars_of(config)
         self.threads = threads
         self.split = config.split
         self.options = config.sample_options(self.split)
@@ -85,7 +86,7 @@ class WaymoV2Source(waymo.WaymoSource):
             from ..io.waymo_v2 import WaymoV2Segment  # pyarrow loads only for v2 input
 
             folder, name = self.contexts[c]
-            self._segments[c] = WaymoV2Segment(folder, name, skip_bad=self.config.skip_bad, lasers=(self.laser,),
+            self._segments[c] = WaymoV2Segment(folder, name, skip_bad=self.config.skip_bad, lasers=self.lidars,
                                                workers=self.threads or None)
         return self._segments[c]
 
