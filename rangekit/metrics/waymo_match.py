@@ -26,7 +26,9 @@ def match_events(pred: Side, gt: Side):
     Shards: 0..3 object type (type - 1); 4..15 range (4 + 3 (type - 1) + bucket),
     where a pair counts only if prediction and box fall in the same bucket.
     """
-    p, g, iou = same_group_overlaps(pred.box, gt.box, pred.frame * 8 + pred.kind, gt.frame * 8 + gt.kind, iou_3d)
+    frame_rank = np.unique(np.r_[pred.frame, gt.frame], return_inverse=True)[1].reshape(-1)  # any int64 ids, no overflow
+    pred_group, gt_group = frame_rank[: len(pred.frame)] * 8 + pred.kind, frame_rank[len(pred.frame):] * 8 + gt.kind
+    p, g, iou = same_group_overlaps(pred.box, gt.box, pred_group, gt_group, iou_3d)
     iou = iou.astype(np.float32)
     tiny = (pred.box[p, 3:6] <= MIN_BOX_DIM).any(axis=1) | (gt.box[g, 3:6] <= MIN_BOX_DIM).any(axis=1)
     threshold = np.array([0.0, *(IOU_THRESHOLDS[t] for t in (1, 2, 3, 4))], dtype=np.float32)[pred.kind[p]]
