@@ -19,3 +19,20 @@ def test_frames_far_apart_in_id_never_match():
     gt = np.array([GT_CAR])
     result = waymo_detection(gt, [1], [0.9], np.array([2**61], np.int64), gt, [1], np.array([0], np.int64), [1])
     assert result[VEH_L1] == {"AP": 0.0, "APH": 0.0}
+
+
+def test_equal_iou_goes_to_the_first_prediction_as_the_official_hungarian():
+    # Two predictions of the same box, one turned by pi: the same 3D IoU (0.780902 quantised) with the label.
+    # The official Hungarian (hungarian.cc) gives a tie to the first prediction of the frame, whatever the scores:
+    # at cut-offs <= 0.45 both survive and the first (score 0.455, right heading) matches: TP 1 with heading
+    # accuracy 1, FP 1; at 0.46 .. 0.90 only the turned one: TP 1, heading accuracy 0. Best precision at
+    # recall 1: AP max(0.5, 1) = 1, APH max(0.5, 0) = 0.5.
+    gt = np.array([GT_CAR])
+    ahead = [12.2, 3.1, 0.05, 4.5, 1.9, 1.6, 0.0]
+    turned = [12.2, 3.1, 0.05, 4.5, 1.9, 1.6, np.pi]
+    result = waymo_detection(np.array([ahead, turned]), [1, 1], [0.455, 0.905], [0, 0], gt, [1], [0], [1])
+    assert result[VEH_L1]["AP"] == pytest.approx(1.0, abs=1e-6)
+    assert result[VEH_L1]["APH"] == pytest.approx(0.5, abs=1e-6)
+    # Listed the other way round, the turned one is first and takes the tie: APH 0 at every cut-off.
+    result = waymo_detection(np.array([turned, ahead]), [1, 1], [0.905, 0.455], [0, 0], gt, [1], [0], [1])
+    assert result[VEH_L1]["APH"] == pytest.approx(0.0, abs=1e-6)

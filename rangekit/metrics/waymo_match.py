@@ -105,7 +105,8 @@ def _box_stars(shard, p, g, weight, passed) -> tuple:
     """One box, several predictions: the best prediction surviving each cut-off matches it.
 
     In the order of cut-offs passed (most first), a prediction takes over from the previous best
-    only with a strictly larger weight, and holds until the next one that does survives.
+    only with a strictly larger weight, or an equal weight and a lower row (the official Hungarian
+    gives a tie to the first prediction), and holds until the next one that does survives.
     """
     if not len(p):
         return shard, p, g, passed, passed
@@ -113,7 +114,9 @@ def _box_stars(shard, p, g, weight, passed) -> tuple:
     p, g, weight, passed, shard = p[order], g[order], weight[order], passed[order], shard[order]
     new_box = np.r_[True, g[1:] != g[:-1]]
     _, box_index = np.unique(g, return_inverse=True)
-    key = box_index * (int(weight.max()) + 1) + weight
+    preference = np.empty(len(p), dtype=np.int64)  # larger weight first, then lower row
+    preference[np.lexsort((-p, weight))] = np.arange(len(p))
+    key = box_index * len(p) + preference
     running = np.maximum.accumulate(key)
     record = new_box | (key > np.r_[-1, running[:-1]])
     rows = np.flatnonzero(record)
