@@ -237,7 +237,7 @@ def test_prediction_order_does_not_change_results(seed):
     [
         (dict(pred_box=np.zeros((1, 5))), InputError, "pred_box must be"),
         (dict(pred_score=np.array([np.nan])), InputError, "finite scores"),
-        (dict(gt_box=np.array([[0, 0, 0, 4, -1, 1, 0]])), InputError, "non-positive size"),
+        (dict(gt_box=np.array([[0, 0, 0, 4, -1, 1, 0]])), InputError, "negative size"),
         (dict(pred_bbox=np.array([[10, 0, 5, 50.0]])), InputError, "right <= left"),
         (dict(gt_bbox=None), ConfigError, "needs the ground truth's difficulty"),
         (dict(gt_frame=np.array([0.5])), InputError, "integer frame ids"),

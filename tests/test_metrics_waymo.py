@@ -227,8 +227,8 @@ def test_prediction_order_does_not_change_results(seed):
     "change, message",
     [
         (dict(pred_box=np.zeros((1, 6))), "pred_box must be (K, 7)"),
-        (dict(pred_box=np.array([[0, 0, 0, 4, 2, np.nan, 0]])), "non-finite value or non-positive size"),
-        (dict(pred_box=np.array([[0, 0, 0, 4, 0, 1.5, 0]])), "non-positive size"),
+        (dict(pred_box=np.array([[0, 0, 0, 4, 2, np.nan, 0]])), "non-finite value or negative size"),
+        (dict(pred_box=np.array([[0, 0, 0, 4, -0.1, 1.5, 0]])), "negative size"),
         (dict(pred_type=np.array([7])), "type outside 0..4"),
         (dict(pred_score=np.array([np.inf])), "non-finite score"),
         (dict(pred_frame=np.array([0.5])), "integer frame ids"),

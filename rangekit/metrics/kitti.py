@@ -94,9 +94,9 @@ def _read_side(side: str, box, names, frame, bbox) -> dict:
         box = box.reshape(0, 7)
     if box.ndim != 2 or box.shape[1] != 7:
         raise InputError(f"{side}_box must be (K, 7) x, y, z, length, width, height, heading; got shape {box.shape}")
-    bad = ~np.isfinite(box).all(axis=1) | ~(box[:, 3:6] > 0).all(axis=1)
+    bad = ~np.isfinite(box).all(axis=1) | (box[:, 3:6] < 0).any(axis=1)  # size 0 (a flat decoded box) overlaps nothing
     if bad.any():
-        raise InputError(f"{int(bad.sum())} boxes with a non-finite value or non-positive size (first: row {int(np.argmax(bad))})", record=f"{side}_box")
+        raise InputError(f"{int(bad.sum())} boxes with a non-finite value or negative size (first: row {int(np.argmax(bad))})", record=f"{side}_box")
     n = len(box)
     names = np.char.lower(np.asarray(names, dtype=str).reshape(-1))
     frame = np.asarray(frame).reshape(-1)

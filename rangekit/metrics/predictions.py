@@ -76,9 +76,9 @@ def _read_frame(path: Path, frame_id: str) -> FramePredictions:
         raise InputError(f"scores has {len(scores)} and classes {len(classes)} entries, boxes has {k} rows", path, frame_id)
     if k and not np.issubdtype(classes.dtype, np.integer):
         raise InputError(f"classes must be integer training ids, got dtype {classes.dtype}", path, frame_id)
-    bad = ~np.isfinite(boxes).all(axis=1) | ~(boxes[:, 3:6] > 0).all(axis=1) | ~np.isfinite(scores.astype(np.float64))
+    bad = ~np.isfinite(boxes).all(axis=1) | (boxes[:, 3:6] < 0).any(axis=1) | ~np.isfinite(scores.astype(np.float64))
     if bad.any():
-        raise InputError(f"{int(bad.sum())} detections with a non-finite value or non-positive size (first: row {int(np.argmax(bad))})", path, frame_id)
+        raise InputError(f"{int(bad.sum())} detections with a non-finite value or negative size (first: row {int(np.argmax(bad))})", path, frame_id)
     bbox = arrays.get("bbox")
     if bbox is not None:
         bbox = np.asarray(bbox, dtype=np.float64).reshape(-1, 4) if np.size(bbox) else np.zeros((0, 4))

@@ -62,8 +62,8 @@ def _read_side(side: str, box, kind, frame, extra) -> Side:
         label = extra_name if name == "extra" else name
         if len(value) != n:
             raise InputError(f"{side}_{label} has {len(value)} entries, {side}_box has {n} rows")
-    _first_bad(side + "_box", ~np.isfinite(box).all(axis=1) | ~(box[:, 3:6] > 0).all(axis=1),
-               "non-finite value or non-positive size")
+    _first_bad(side + "_box", ~np.isfinite(box).all(axis=1) | (box[:, 3:6] < 0).any(axis=1),
+               "non-finite value or negative size")
     if not np.issubdtype(arrays["type"].dtype, np.integer) and n:
         _first_bad(side + "_type", arrays["type"] != np.round(arrays["type"]), "not an integer type")
     kinds = arrays["type"].astype(np.int64)
