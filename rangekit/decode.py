@@ -46,8 +46,12 @@ def pixel_boxes(range_image: np.ndarray, box_relative: np.ndarray) -> np.ndarray
     return _pixel_boxes(range_image, box_relative).astype(np.float32)
 
 
-def _pixel_boxes(range_image: np.ndarray, box_relative: np.ndarray) -> np.ndarray:
-    """(7, ...) float64 boxes of pixels given as (8, ...) channels and (7, ...) regressions."""
+def _pixel_boxes(range_image: np.ndarray, box_relative: np.ndarray, zero_background: bool = True) -> np.ndarray:
+    """(7, ...) float64 boxes of pixels given as (8, ...) channels and (7, ...) regressions.
+
+    ``zero_background``: a pixel regressing sizes (0, 0, 0) gives the all-zero box, as ``target/box``
+    (for :func:`detect`, False: a network's size 0 keeps its regressed centre and heading).
+    """
     azimuth = range_image[CHANNEL_INDEX["azimuth"]].astype(np.float64)
     c, s = np.cos(azimuth), np.sin(azimuth)
     dx, dy = box_relative[0].astype(np.float64), box_relative[1].astype(np.float64)
@@ -57,7 +61,8 @@ def _pixel_boxes(range_image: np.ndarray, box_relative: np.ndarray) -> np.ndarra
     boxes[2] = range_image[CHANNEL_INDEX["z"]] + box_relative[2].astype(np.float64)
     boxes[3:6] = box_relative[3:6]
     boxes[6] = wrap_angle(box_relative[6].astype(np.float64) + azimuth)
-    boxes[:, ~(box_relative[3:6] != 0).any(axis=0)] = 0.0
+    if zero_background:
+        boxes[:, ~(box_relative[3:6] != 0).any(axis=0)] = 0.0
     return boxes
 
 
@@ -166,7 +171,7 @@ def detect(
     foreground = mask & (best_score >= score_threshold) & (best_score > 0)
     rows, cols = np.nonzero(foreground)
     probabilities = class_scores[:, rows, cols].astype(np.float64).T  # (n, C)
-    boxes = _pixel_boxes(range_image[:, rows, cols], regression[:, rows, cols]).T  # (n, 7)
+    boxes = _pixel_boxes(range_image[:, rows, cols], regression[:, rows, cols], zero_background=False).T  # (n, 7)
     np.maximum(boxes[:, 3:6], 0.0, out=boxes[:, 3:6])
     if method == "nms":
         pixel_class = best[rows, cols]
