@@ -71,3 +71,11 @@ def test_flat_detections_are_false_positives_for_kitti():
                              gt_difficulty=[0], recall_sampling="curve")
     assert result["Car/bev/easy/R40"] == pytest.approx(0.5)
     assert result["Car/3d/easy/R11"] == pytest.approx(0.5)
+
+
+def test_huge_boxes_overlap_nothing_as_in_the_official_iou():
+    # iou.cc: ComputeIoU returns 0 when any extent of either box is >= 1e6 m, so even a prediction equal to
+    # such a box is a FP and the box a FN: AP 0.
+    huge = np.array([[12.0, 3.0, 0.0, 2.0e6, 1.9, 1.6, 0.0]])
+    result = waymo_detection(huge, [1], [0.9], [0], huge, [1], [0], [1])
+    assert result[VEH_L1] == {"AP": 0.0, "APH": 0.0}

@@ -18,6 +18,8 @@ from .waymo_config import IOU_THRESHOLDS, Side, cutoffs_passed
 
 MIN_BOX_DIM = 1e-2
 """The official 3D IoU is 0 when any extent of either box is at most 1 cm."""
+MAX_BOX_DIM = 1e6
+"""... or at least 1,000 km (``kMaxBoxDim`` of the official iou.cc)."""
 
 
 def match_events(pred: Side, gt: Side):
@@ -30,9 +32,10 @@ def match_events(pred: Side, gt: Side):
     pred_group, gt_group = frame_rank[: len(pred.frame)] * 8 + pred.kind, frame_rank[len(pred.frame):] * 8 + gt.kind
     p, g, iou = same_group_overlaps(pred.box, gt.box, pred_group, gt_group, iou_3d)
     iou = iou.astype(np.float32)
-    tiny = (pred.box[p, 3:6] <= MIN_BOX_DIM).any(axis=1) | (gt.box[g, 3:6] <= MIN_BOX_DIM).any(axis=1)
+    sizes = (pred.box[p, 3:6], gt.box[g, 3:6])
+    degenerate = np.logical_or.reduce([((s <= MIN_BOX_DIM) | (s >= MAX_BOX_DIM)).any(axis=1) for s in sizes])
     threshold = np.array([0.0, *(IOU_THRESHOLDS[t] for t in (1, 2, 3, 4))], dtype=np.float32)[pred.kind[p]]
-    keep = (iou >= threshold) & ~tiny & (pred.kind[p] > 0)
+    keep = (iou >= threshold) & ~degenerate & (pred.kind[p] > 0)
     p, g, weight = p[keep], g[keep], quantised_weight(iou[keep])
     passed = cutoffs_passed(pred.extra[p])
     type_shard = pred.kind[p] - 1
