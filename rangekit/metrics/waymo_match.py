@@ -18,6 +18,8 @@ from .waymo_config import IOU_THRESHOLDS, Side, cutoffs_passed
 
 MIN_BOX_DIM = 1e-2
 """The official 3D IoU is 0 when any extent of either box is at most 1 cm."""
+MAX_BOX_DIM = 1e6
+"""... or at least 1,000 km (``kMaxBoxDim`` of the official iou.cc)."""
 
 
 def match_events(pred: Side, gt: Side):
@@ -26,11 +28,14 @@ def match_events(pred: Side, gt: Side):
     Shards: 0..3 object type (type - 1); 4..15 range (4 + 3 (type - 1) + bucket),
     where a pair counts only if prediction and box fall in the same bucket.
     """
-    p, g, iou = same_group_overlaps(pred.box, gt.box, pred.frame * 8 + pred.kind, gt.frame * 8 + gt.kind, iou_3d)
+    frame_rank = np.unique(np.r_[pred.frame, gt.frame], return_inverse=True)[1].reshape(-1)  # any int64 ids, no overflow
+    pred_group, gt_group = frame_rank[: len(pred.frame)] * 8 + pred.kind, frame_rank[len(pred.frame):] * 8 + gt.kind
+    p, g, iou = same_group_overlaps(pred.box, gt.box, pred_group, gt_group, iou_3d)
     iou = iou.astype(np.float32)
-    tiny = (pred.box[p, 3:6] <= MIN_BOX_DIM).any(axis=1) | (gt.box[g, 3:6] <= MIN_BOX_DIM).any(axis=1)
+    sizes = (pred.box[p, 3:6], gt.box[g, 3:6])
+    degenerate = np.logical_or.reduce([((s <= MIN_BOX_DIM) | (s >= MAX_BOX_DIM)).any(axis=1) for s in sizes])
     threshold = np.array([0.0, *(IOU_THRESHOLDS[t] for t in (1, 2, 3, 4))], dtype=np.float32)[pred.kind[p]]
-    keep = (iou >= threshold) & ~tiny & (pred.kind[p] > 0)
+    keep = (iou >= threshold) & ~degenerate & (pred.kind[p] > 0)
     p, g, weight = p[keep], g[keep], quantised_weight(iou[keep])
     passed = cutoffs_passed(pred.extra[p])
     type_shard = pred.kind[p] - 1
@@ -103,7 +108,8 @@ def _box_stars(shard, p, g, weight, passed) -> tuple:
     """One box, several predictions: the best prediction surviving each cut-off matches it.
 
     In the order of cut-offs passed (most first), a prediction takes over from the previous best
-    only with a strictly larger weight, and holds until the next one that does survives.
+    only with a strictly larger weight, or an equal weight and a lower row (the official Hungarian
+    gives a tie to the first prediction), and holds until the next one that does survives.
     """
     if not len(p):
         return shard, p, g, passed, passed
@@ -111,7 +117,9 @@ def _box_stars(shard, p, g, weight, passed) -> tuple:
     p, g, weight, passed, shard = p[order], g[order], weight[order], passed[order], shard[order]
     new_box = np.r_[True, g[1:] != g[:-1]]
     _, box_index = np.unique(g, return_inverse=True)
-    key = box_index * (int(weight.max()) + 1) + weight
+    preference = np.empty(len(p), dtype=np.int64)  # larger weight first, then lower row
+    preference[np.lexsort((-p, weight))] = np.arange(len(p))
+    key = box_index * len(p) + preference
     running = np.maximum.accumulate(key)
     record = new_box | (key > np.r_[-1, running[:-1]])
     rows = np.flatnonzero(record)
