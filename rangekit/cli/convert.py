@@ -81,7 +81,13 @@ def gate_overrides(assignments: list[str] | None) -> dict | None:
 
 
 def report_sensor(sensor: dict, gate_failures: list[dict]) -> None:
-    """Print the estimate's warnings, its flagged lasers and any gate it fails (accepted low quality)."""
+    """Print the estimate's warnings, its flagged lasers and any gate it fails (accepted low quality); name the
+    unlabelled contexts (a Waymo v2 split without lidar_box/)."""
+    for segment in sensor.get("segments", []):
+        if segment.get("labels") is False:
+            err_console.print(f"[yellow]note[/]: {plain(str(Path(segment['path']).parent))} has no lidar_box/ folder: "
+                              f"the frames of context {plain(segment['context_name'])} are unlabelled (no boxes, "
+                              "background targets), as in WOD's testing split")
     if "intrinsics" not in sensor:
         return
     intrinsics = LaserIntrinsics.from_dict(sensor["intrinsics"])

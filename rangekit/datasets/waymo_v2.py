@@ -109,19 +109,23 @@ class WaymoV2Source(waymo.WaymoSource):
         return self.segment(c).frame_spans(r)
 
     def sensor_layout(self, tried: int) -> list[list]:
-        """(context, frame count) of each context: a context added, removed or grown changes it."""
-        return [[str(folder / name), len(self.segment(c).timestamps)] for c, (folder, name) in enumerate(self.contexts)]
+        """(context, frame count) of each context, and "unlabelled" for a context without ``lidar_box``: a context
+        added, removed or grown, or boxes added to an unlabelled split, change it."""
+        return [[str(folder / name), len(self.segment(c).timestamps),
+                 *([] if self.segment(c).labelled else ["unlabelled"])] for c, (folder, name) in enumerate(self.contexts)]
 
     def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
         """``{"laser", "segments": [{path, frames, context_name, calibrations}]}`` as ``WaymoSource`` describes
-        segments (``path``: the split folder joined with the context name), and the calibration files read."""
+        segments (``path``: the split folder joined with the context name; ``"labels": False`` for a context of a
+        split without ``lidar_box``, WOD's testing split), and the calibration files read."""
         out, spans = [], []
         for c, (folder, name) in enumerate(self.contexts):
             segment = self.segment(c)
             calibrations = segment.calibrations()
             out.append({"path": str(segment.path), "frames": len(segment.timestamps), "context_name": name,
                         "calibrations": {laser: waymo._calibration_dict(calibration)
-                                         for laser, calibration in sorted(calibrations.items())}})
+                                         for laser, calibration in sorted(calibrations.items())},
+                        **({} if segment.labelled else {"labels": False})})
             spans.append(InputSpan(str(segment.files["lidar_calibration"].path)))
         return {"laser": self.laser, "segments": out}, spans
 

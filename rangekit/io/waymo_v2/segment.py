@@ -82,6 +82,11 @@ class WaymoV2Segment(ImageScheduler):
     skipped and listed in ``skipped`` as (index, message), as
     ``WaymoSegment`` does. Problems of a whole file (missing, not parquet, a
     column of another type than the official schema's) fail on opening.
+
+    A split folder without a ``lidar_box/`` folder at all (WOD's testing
+    split, which ships no labels) reads as unlabelled: every frame has no
+    boxes and ``labelled`` is False. A ``lidar_box/`` folder without the
+    context's file is a missing component file, as for the others.
     """
 
     def __init__(
@@ -106,7 +111,9 @@ class WaymoV2Segment(ImageScheduler):
         self.context_name = context_name
         self.path = self.folder / context_name
         self.skip_bad = skip_bad
-        needed = [c for c in (*PER_FRAME, LIDAR_CALIBRATION) if c is not LIDAR_POSE or "TOP" in self.lasers]
+        self.labelled = (self.folder / LIDAR_BOX.name).is_dir()
+        needed = [c for c in (*PER_FRAME, LIDAR_CALIBRATION) if (c is not LIDAR_POSE or "TOP" in self.lasers)
+                  and (c is not LIDAR_BOX or self.labelled)]
         self.files = {c.name: ComponentFile(self.folder, c, context_name) for c in needed}
         self.timestamps = sorted({key[0] for c in PER_FRAME if c.name in self.files for key in self.files[c.name].rows})
         self.skipped: list[tuple[int, str]] = []
@@ -200,9 +207,10 @@ class WaymoV2Segment(ImageScheduler):
         return pose
 
     def _labels(self, index: int) -> dict[str, np.ndarray]:
-        """The frame's box columns (a frame without rows in ``lidar_box`` has no boxes), checked against ``limits``."""
-        file = self.files[LIDAR_BOX.name]
-        locations = file.rows.get((self.timestamps[index],), [])
+        """The frame's box columns (a frame without rows in ``lidar_box``, or of an unlabelled split, has no boxes),
+        checked against ``limits``."""
+        file = self.files.get(LIDAR_BOX.name)
+        locations = file.rows.get((self.timestamps[index],), []) if file is not None else []
         columns = tuple(LIDAR_BOX.columns)
         parts: dict[str, list[np.ndarray]] = {c: [] for c in columns}
         try:
