@@ -117,7 +117,8 @@ class WaymoV2Source(waymo.WaymoSource):
     def sensor(self) -> tuple[dict[str, Any], list[InputSpan]]:
         """``{"laser", "segments": [{path, frames, context_name, calibrations}]}`` as ``WaymoSource`` describes
         segments (``path``: the split folder joined with the context name; ``"labels": False`` for a context of a
-        split without ``lidar_box``, WOD's testing split), and the calibration files read."""
+        split without ``lidar_box``, WOD's testing split; ``lidars`` beside TOP's as ``WaymoSource`` lists them), and
+        the calibration files read."""
         out, spans = [], []
         for c, (folder, name) in enumerate(self.contexts):
             segment = self.segment(c)
@@ -127,7 +128,10 @@ class WaymoV2Source(waymo.WaymoSource):
                                          for laser, calibration in sorted(calibrations.items())},
                         **({} if segment.labelled else {"labels": False})})
             spans.append(InputSpan(str(segment.files["lidar_calibration"].path)))
-        return {"laser": self.laser, "segments": out}, spans
+        described = {"laser": self.laser, "segments": out}
+        if self.lidars != (self.laser,):
+            described["lidars"] = list(self.lidars)
+        return described, spans
 
 
 def source(config: "ConvertConfig", sensor: dict[str, Any] | None = None, threads: int = 0):
