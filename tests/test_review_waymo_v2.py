@@ -145,6 +145,35 @@ def test_rows_in_random_order_give_the_v1_points_and_the_v1_boxes_as_a_set(tmp_p
         assert np.array_equal(got.boxes.class_names[order], expected.boxes.class_names[expected_order])
 
 
+def test_each_lidar_row_group_a_frame_needs_is_decoded_once(tmp_path, v1_frames, monkeypatch):
+    """Rows in random order over 2-row groups: a frame's lasers sit in row groups in no particular order, and
+    reading them laser by laser with one row group kept would decode a group again each time the next laser's row
+    is in another group (a real v2 lidar row group is ~100 MB of values). Each group is decoded once a frame."""
+    from rangekit.io.waymo_v2 import components
+
+    split = copy_split(tmp_path, "training")
+    shuffle = np.random.default_rng(3)
+    rewrite_in_row_groups(split, lambda table: table.take(pa.array(shuffle.permutation(table.num_rows))))
+    decoded: list[int] = []
+    read_group = components.ComponentFile._read_group
+
+    def counting(self, group, columns, record=None):
+        if self.component.name == "lidar" and len(columns) > 3:  # value columns, not the key index
+            decoded.append(group)
+        return read_group(self, group, columns, record)
+
+    monkeypatch.setattr(components.ComponentFile, "_read_group", counting)
+    segment = open_segment(split, workers=1)
+    lidar = pq.read_table(component(split, "lidar"), columns=[FRAME_KEY, "key.laser_name"]).to_pylist()
+    for index, expected in enumerate(v1_frames):
+        groups = [row // 2 for row, key in enumerate(lidar) if key[FRAME_KEY] == TIMESTAMPS[index]]
+        laser_order = [key["key.laser_name"] for key in lidar if key[FRAME_KEY] == TIMESTAMPS[index]]
+        assert laser_order != sorted(laser_order) and len(set(groups)) >= 3  # the lasers are spread and out of order
+        decoded.clear()
+        assert_same_frame(segment[index], expected, boxes=False)
+        assert sorted(decoded) == sorted(set(groups)), (decoded, groups)
+
+
 def test_a_validation_split_of_several_contexts_in_row_groups_converts_to_the_v1_bytes(tmp_path, waymo_dir):
     """A ``validation/`` folder of two contexts, each in interleaved row groups: the split is named validation, the
     contexts convert in name order, and each context's shard is the v1 segment's (a copy named as the context, in a

@@ -246,19 +246,22 @@ class WaymoV2Segment(ImageScheduler):
         calibrations = self.calibrations()
         lidar = self.files[LIDAR.name]
         columns = tuple(f"{RETURN_COLUMNS[ret]}.{part}" for ret in self.returns for part in ("values", "shape"))
-        images = {}
+        locations = {}
         for name in self.lasers:
             if (timestamp, LASER_IDS[name]) not in lidar.rows:
                 has = [LASER_NAMES.get(laser, str(laser)) for ts, laser in lidar.rows if ts == timestamp]
                 if has:
                     raise InputError(f"frame has no {name} laser (has: {', '.join(has)})", lidar.path, self.where(index))
-            location = self._single_row(lidar, (timestamp, LASER_IDS[name]), index, f"{name} laser")
+            locations[name] = self._single_row(lidar, (timestamp, LASER_IDS[name]), index, f"{name} laser")
             if name not in calibrations:
                 raise InputError(f"context has no calibration for the {name} laser",
                                  self.files[LIDAR_CALIBRATION.name].path)
+        read = {}
+        for name in sorted(self.lasers, key=lambda laser: locations[laser].group):  # each row group decoded once
             for ret in self.returns:
-                images[(name, ret)] = self._matrix(lidar, location, RETURN_COLUMNS[ret], columns, 4,
-                                                   f"{name} return {ret} range image", index)
+                read[(name, ret)] = self._matrix(lidar, locations[name], RETURN_COLUMNS[ret], columns, 4,
+                                                 f"{name} return {ret} range image", index)
+        images = {(name, ret): read[(name, ret)] for name in self.lasers for ret in self.returns}
         pixel_pose = None
         if "TOP" in self.lasers:
             poses = self.files[LIDAR_POSE.name]
