@@ -248,6 +248,27 @@ def test_top_below_and_above_its_native_width_keeps_every_point_on_its_beam(fram
         assert stats["extra_layers"] < 0.05 * stats["input"]  # more columns than shots: few collisions left
 
 
+@pytest.mark.parametrize("lidar, width", [("FRONT", 300), ("REAR", 4096)])
+def test_short_range_lidars_at_another_width_keep_every_point_on_its_own_beam(frames, lidar, width):
+    """The short-range lidars' beams reach -90 degrees, beyond the row table's 63: at 300 and 4096 columns every
+    point of both returns (image and layers) sits in its native beam's row."""
+    frame = frames[1]
+    options = ADAPTER.sample_options(split="training", width=parse_widths(f"{lidar}={width}"))
+    sample, _ = frame_sample(frame, options, lidar)
+    rows_of: dict[tuple, set] = {}
+    for ret in (1, 2):
+        native = frame.range_images[(lidar, ret)]
+        for point, row in zip(native.tensor[XYZ][:, native.mask].T.view(np.uint32).tolist(), np.nonzero(native.mask)[0]):
+            rows_of.setdefault(tuple(point), set()).add(int(row))
+    image_rows = np.nonzero(sample["mask"])[0]
+    placed = [*zip(sample["range_image"][XYZ][:, sample["mask"]].T.view(np.uint32).tolist(), image_rows),
+              *zip(sample["layers/points"][:, XYZ].view(np.uint32).tolist(), sample["layers/row"])]
+    assert len(placed) == sum(int(frame.range_images[(lidar, r)].mask.sum()) for r in (1, 2)) > 90_000
+    assert all(int(row) in rows_of[tuple(point)] for point, row in placed)
+    steep = np.abs(sample["range_image"][CHANNELS.index("inclination"), :, 0]) > np.arctan(2.0)
+    assert int(sample["mask"][steep].sum()) > 1000  # points beyond the table's edge were placed too
+
+
 def test_per_lidar_widths_and_a_crop_together(frames):
     """--lidars all five, --width TOP=1024,FRONT=1200,REAR=300 and --fov front90: every lidar cropped to the same 90
     degrees in front of the vehicle, at its own width; the points in the crop are those of the native returns whose
