@@ -332,3 +332,20 @@ def test_v2_with_five_lidars_at_2048_writes_the_v1_shard_bytes(tmp_path, segment
     assert v2["sensor"] == v1["sensor"] and v2["sensor"]["lidars"] == list(ALL)
     sample = ShardDataset(tmp_path / "v2").sample(0)
     assert sample["mask"].shape == (64, 2048) and sample["mask/FRONT"].shape == (200, 600)
+
+
+def test_the_viewer_of_a_v2_split_makes_the_stored_five_lidar_sample(tmp_path):
+    """`rangekit view frame SPLIT --lidars ... --width ...` on a v2 split folder makes exactly the sample its
+    conversion stored, with per-lidar widths."""
+    from rangekit.viz import ViewOptions, open_view
+
+    v2_split = require_shared("waymo_v2/training/lidar").parent
+    width = "TOP=2048,FRONT=512"
+    convert(ConvertConfig("waymo", [str(v2_split)], lidars=list(ALL), width=width, split="training"), tmp_path,
+            RunOptions(workers=1))
+    stored = ShardDataset(tmp_path).sample(1)
+    viewed = open_view(v2_split, 1, ViewOptions(lidars=",".join(ALL), width=width)).sample
+    assert stored["mask/FRONT"].shape == (200, 512) and stored["mask"].shape == (64, 2048)
+    assert sorted(viewed.tensors) == sorted(stored.tensors) and viewed.meta == stored.meta
+    for name, value in stored.tensors.items():
+        np.testing.assert_array_equal(viewed.tensors[name], value, err_msg=name)
