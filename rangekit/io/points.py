@@ -21,6 +21,7 @@ with ``drop_nonfinite``, dropped, as KITTI's reader does.
 """
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -259,7 +260,14 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
         ) from None
     if path.stat().st_size == 0:
         raise InputError("the file is empty (0 bytes)", path)
-    cloud = o3d.t.io.read_point_cloud(str(path))
+    renamed = _pcd_with_unique_fields(path) if path.suffix.lower() == ".pcd" else None
+    if renamed is None:
+        cloud = o3d.t.io.read_point_cloud(str(path))
+    else:
+        with tempfile.TemporaryDirectory() as folder:
+            copy = Path(folder) / "renamed.pcd"
+            copy.write_bytes(renamed)
+            cloud = o3d.t.io.read_point_cloud(str(copy))
     if "positions" not in cloud.point:
         raise InputError(f"open3d read no points: not a {path.suffix[1:].upper()} point cloud, or a damaged one", path)
     columns: dict[str, np.ndarray] = {}
@@ -270,6 +278,37 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
         elif values.ndim == 1 or values.shape[1] == 1:
             columns[key] = values.reshape(-1)
     return columns
+
+
+_PCD_HEADER_BYTES = 1 << 16
+"""The most bytes of a PCD searched for its FIELDS line (a header is a few hundred)."""
+
+
+def _pcd_with_unique_fields(path: Path) -> bytes | None:
+    """The PCD's bytes with repeated field names made unique, or None when no name repeats.
+
+    PCL pads its points with fields all named ``_`` (pcl::PointXYZI: ``x y z _ intensity _``), and open3d
+    corrupts its heap on a repeated name. Each repeat after the first is renamed ``_K`` (K its place in the
+    fields), which no reader takes; a repeated name of a column rangekit reads is an ``InputError``.
+    """
+    with open(path, "rb") as stream:
+        head = stream.read(_PCD_HEADER_BYTES)
+    lines = head.split(b"\n")
+    line = next((k for k, text in enumerate(lines) if text.lstrip().upper().startswith(b"FIELDS")), None)
+    if line is None:
+        return None
+    names = [name.decode("latin-1") for name in lines[line].split()[1:]]
+    if len(set(names)) == len(names):
+        return None
+    repeated = sorted({n for n in names if names.count(n) > 1 and n.lower() in FIELD_ALIASES})
+    if repeated:
+        raise InputError(f"the PCD names field{'s' if len(repeated) > 1 else ''} {', '.join(repeated)} more than once "
+                         "(FIELDS line)", path)
+    unique = [name if name not in names[:k] else f"_{k}" for k, name in enumerate(names)]
+    if len(set(unique)) != len(unique):
+        raise InputError(f"the PCD's field names repeat ({' '.join(names)})", path)
+    lines[line] = " ".join(["FIELDS", *unique]).encode("latin-1")
+    return b"\n".join(lines) + path.read_bytes()[len(head):]
 
 
 def _finite_rows(xyz: np.ndarray) -> np.ndarray:

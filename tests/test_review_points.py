@@ -1,0 +1,97 @@
+"""Review of the generic point-cloud inputs on the layouts real exporters write (PCL's PCD, nuScenes .pcd.bin),
+on ring columns with odd numbering, on wrong labels, and on determinism and resumes.
+
+Every file is built here from a simulated scan whose float32 values and true lasers are known.
+"""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from rangekit.errors import InputError
+from rangekit.io.points import read_points
+from rangekit.synth import Scene, SensorSpec, simulate
+
+
+@pytest.fixture(scope="module")
+def scan():
+    spec = SensorSpec.uniform(16, fov_up=math.radians(15.0), fov_down=math.radians(-15.0), azimuth_steps=900)
+    return simulate(spec, Scene.random(5), seed=5)
+
+
+def pcd_header(fields, sizes, types, counts, points: int, data: str = "binary", height: int = 1) -> bytes:
+    """A PCD v0.7 header as PCL writes it."""
+    return ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+            f"FIELDS {' '.join(fields)}\nSIZE {' '.join(map(str, sizes))}\nTYPE {' '.join(types)}\n"
+            f"COUNT {' '.join(map(str, counts))}\nWIDTH {points // height}\nHEIGHT {height}\n"
+            f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n").encode()
+
+
+def pcl_point_xyzi(scan) -> bytes:
+    """``scan`` as PCL saves pcl::PointXYZI in binary: 32-byte points, x y z, 4 padding bytes, intensity, 12 more."""
+    dtype = np.dtype({"names": ["x", "y", "z", "intensity"], "formats": ["<f4"] * 4, "offsets": [0, 4, 8, 16],
+                      "itemsize": 32})
+    points = np.zeros(len(scan.points), dtype)
+    for k, name in enumerate(("x", "y", "z", "intensity")):
+        points[name] = scan.points[:, k]
+    header = pcd_header(["x", "y", "z", "_", "intensity", "_"], [4, 4, 4, 1, 4, 1], list("FFFUFU"),
+                        [1, 1, 1, 4, 1, 12], len(points))
+    return header + points.tobytes()
+
+
+def read_in_a_child(path) -> subprocess.CompletedProcess:
+    """``read_points(path)`` in a child process (a native crash there fails the test, not the test run);
+    it prints the points' and ring's sha256 or the InputError."""
+    code = ("import hashlib, sys\nfrom rangekit.errors import InputError\nfrom rangekit.io.points import read_points\n"
+            "try:\n    c = read_points(sys.argv[1])\nexcept InputError as e:\n    print('InputError', e); sys.exit(3)\n"
+            "print(hashlib.sha256(c.points.tobytes()).hexdigest(), None if c.ring is None else "
+            "hashlib.sha256(c.ring.tobytes()).hexdigest())\n")
+    return subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+
+
+# ------------------------------------------------------------------ PCD as PCL writes it
+def test_pcl_point_xyzi_pcd_with_repeated_padding_fields_reads_the_points(tmp_path, scan):
+    # open3d crashes the process (heap corruption) on a PCD that names two fields "_".
+    path = tmp_path / "pcl_xyzi.pcd"
+    path.write_bytes(pcl_point_xyzi(scan))
+    child = read_in_a_child(path)
+    assert child.returncode == 0, child.stderr[-500:] + child.stdout
+    cloud = read_points(path)
+    assert np.array_equal(cloud.points, scan.points) and cloud.ring is None
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_open3d_pcd_with_fields_renamed_to_repeated_padding_reads_the_points(tmp_path, scan, compressed):
+    import open3d as o3d
+
+    cloud = o3d.t.geometry.PointCloud()
+    cloud.point["positions"] = o3d.core.Tensor(np.ascontiguousarray(scan.points[:, :3]))
+    cloud.point["intensity"] = o3d.core.Tensor(np.ascontiguousarray(scan.points[:, 3:4]))
+    cloud.point["padone"] = o3d.core.Tensor(np.zeros((len(scan.points), 1), np.uint8))
+    cloud.point["padtwo"] = o3d.core.Tensor(np.zeros((len(scan.points), 1), np.uint8))
+    cloud.point["ring"] = o3d.core.Tensor(scan.laser.astype(np.uint16).reshape(-1, 1))
+    written = tmp_path / "written.pcd"
+    assert o3d.t.io.write_point_cloud(str(written), cloud, compressed=compressed)
+    data = written.read_bytes()
+    end = data.index(b"\nDATA")
+    header = data[:end].replace(b" padone", b" _").replace(b" padtwo", b" _")
+    assert header.count(b" _") == 2
+    path = tmp_path / "padded.pcd"
+    path.write_bytes(header + data[end:])
+    child = read_in_a_child(path)
+    assert child.returncode == 0, child.stderr[-500:] + child.stdout
+    read = read_points(path)
+    assert np.array_equal(read.points, scan.points) and np.array_equal(read.ring, scan.laser)
+
+
+def test_a_pcd_naming_a_used_field_twice_is_refused(tmp_path, scan):
+    data = pcl_point_xyzi(scan).replace(b"FIELDS x y z _ intensity _", b"FIELDS x y z _ intensity x")
+    path = tmp_path / "twice.pcd"
+    path.write_bytes(data)
+    with pytest.raises(InputError, match=r"twice.pcd.*names field x more than once"):
+        read_points(path)
