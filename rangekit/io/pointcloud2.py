@@ -86,7 +86,8 @@ def point_dtype(fields: list[Any], point_step: int, is_bigendian: bool, path: st
 
     ``fields`` are PointField-like objects (``name``, ``offset``,
     ``datatype``, ``count``). An ``InputError`` naming ``path`` and
-    ``record`` for a ``point_step`` that is no point size, a duplicate name,
+    ``record`` for a ``point_step`` that is no point size, a duplicate name
+    of a field rangekit reads (a repeated other name, such as PCL's ``_`` padding, is skipped over),
     an unknown datatype code, a field that runs past ``point_step`` and two
     fields that share bytes.
     """
@@ -96,7 +97,8 @@ def point_dtype(fields: list[Any], point_step: int, is_bigendian: bool, path: st
     names, formats, offsets, spans = [], [], [], []
     for field in fields:
         name, offset, code, count = field.name, int(field.offset), int(field.datatype), int(field.count)
-        if name in names:
+        repeated = name in names
+        if repeated and name in FIELD_ALIASES:
             raise InputError(f"field {name!r} appears twice in fields", path, record)
         if code not in DATATYPES:
             raise InputError(f"field {name!r} has unknown datatype code {code} (PointField knows 1..8: "
@@ -108,10 +110,12 @@ def point_dtype(fields: list[Any], point_step: int, is_bigendian: bool, path: st
         if offset < 0 or count < 0 or offset + size > point_step:
             raise InputError(f"field {name!r} ({DATATYPE_NAMES[code]} x {count} at byte offset {offset}) runs past "
                              f"point_step {point_step}", path, record)
+        spans.append((offset, offset + size, name))
+        if repeated:  # a name rangekit does not read, given twice (PCL's "_" padding): its bytes are skipped over
+            continue
         names.append(name)
         formats.append(kind if count == 1 else (kind, (count,)))
         offsets.append(offset)
-        spans.append((offset, offset + size, name))
     spans.sort()
     for (_, end, first), (start, _, second) in zip(spans, spans[1:]):
         if start < end:
