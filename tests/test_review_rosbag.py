@@ -67,3 +67,18 @@ def test_repeated_padding_fields_named_underscore_are_skipped_over(tmp_path, sca
     bag = write_pointcloud2_bag(tmp_path / "pcl.mcap", [("/points", packed_message(scan, fields, 32, scan_values(scan)),
                                                          1)])
     assert_frame_is_the_scan(bag, scan)
+
+
+# -------------------------------------------------------------- rosbag2 folders
+def test_a_split_rosbag2_folder_s_bags_come_in_their_numbers_order(tmp_path, scan):
+    # rosbag2 splits a recording (--max-bag-size) into NAME_0.mcap, NAME_1.mcap, ..., NAME_10.mcap.
+    folder = tmp_path / "rosbag2_2024_05_01-10_00_00"
+    folder.mkdir()
+    (folder / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n")
+    message = packed_message(scan, [("x", 0, "f4"), ("y", 4, "f4"), ("z", 8, "f4")], 12, scan_values(scan))
+    for k in range(12):
+        write_pointcloud2_bag(folder / f"{folder.name}_{k}.mcap", [("/points", message, (k + 1) * 100_000_000)])
+    frames = BagFrames([folder], "/points")
+    assert [Path(frames.source_path(i)).name for i in range(12)] == [f"{folder.name}_{k}.mcap" for k in range(12)]
+    assert [frames.topics[i].log_time(0) for i in range(12)] == [(k + 1) * 100_000_000 for k in range(12)]
+    frames.close()

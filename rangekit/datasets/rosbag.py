@@ -2,7 +2,7 @@
 
 ``rangekit convert rosbag BAG.mcap --topic /points --out shards/``: the
 inputs are ``.mcap`` bags or rosbag2 folders (``metadata.yaml`` beside the
-bag's ``.mcap`` files, taken in name order); frames are the topic's
+bag's ``.mcap`` files, taken in name order, ``NAME_2`` before ``NAME_10``); frames are the topic's
 messages in log-time order, bag after bag. Each message is decoded by
 :mod:`rangekit.io.pointcloud2` and checked as every point-cloud input is
 (:func:`rangekit.io.points.cloud_from_columns`); from there the generic
@@ -17,6 +17,7 @@ lists them.
 """
 from __future__ import annotations
 
+import re
 from bisect import bisect_right
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
@@ -41,10 +42,17 @@ ROSBAG_OPTIONS: dict[str, Any] = {"topic": None}
 """The rosbag dataset's input options and their defaults (None: the bag's only PointCloud2 topic)."""
 
 
+def _numbered_name(path: Path) -> tuple:
+    """A sort key that orders names by their numbers as numbers: rosbag2 names a split recording's files
+    ``NAME_0.mcap``, ``NAME_1.mcap``, ..., ``NAME_10.mcap``."""
+    return tuple((0, int(part), "") if part.isdigit() else (1, 0, part) for part in re.split(r"(\d+)", path.name))
+
+
 def bag_files(path: Path) -> list[Path]:
-    """The bags of one input: an ``.mcap`` file, or a rosbag2 folder's ``.mcap`` files in name order."""
+    """The bags of one input: an ``.mcap`` file, or a rosbag2 folder's ``.mcap`` files in name order (numbers
+    within the names compared as numbers)."""
     if path.is_dir():
-        found = sorted(p for p in path.iterdir() if p.suffix.lower() == BAG_SUFFIX and p.is_file())
+        found = sorted((p for p in path.iterdir() if p.suffix.lower() == BAG_SUFFIX and p.is_file()), key=_numbered_name)
         if not found:
             raise InputError(f"the folder holds no {BAG_SUFFIX} bag (rangekit reads ROS 2 bags stored with the mcap "
                              "storage plugin)", path)
