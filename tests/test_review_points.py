@@ -95,3 +95,61 @@ def test_a_pcd_naming_a_used_field_twice_is_refused(tmp_path, scan):
     path.write_bytes(data)
     with pytest.raises(InputError, match=r"twice.pcd.*names field x more than once"):
         read_points(path)
+
+
+# ------------------------------------------------------------------ ring columns
+HDL32_STEPS = 1084
+
+
+def hdl32e_spec(min_range: float = 0.3) -> SensorSpec:
+    return SensorSpec.uniform(32, fov_up=math.radians(10.67), fov_down=math.radians(-30.67),
+                              azimuth_steps=HDL32_STEPS, min_range=min_range)
+
+
+def ego_street(seed: int, roof_z: float, half_width: float = 0.95, length: float = 4.6, centre_x: float = 0.0):
+    """A street with the ego car under the sensor (its roof ``roof_z`` m below it), ground 1.84 m below."""
+    import dataclasses
+
+    street = Scene.random(seed, ground_z=-1.84)
+    ego = [centre_x, 0.0, roof_z - 0.5, length, 2 * half_width, 1.0, 0.0]
+    return dataclasses.replace(street, structures=np.vstack([street.structures, ego]),
+                               structure_albedo=np.r_[street.structure_albedo, 0.3])
+
+
+def converted_rows(tmp_path, files, columns="x,y,z,intensity,ring", **config):
+    from rangekit.convert import ConvertConfig, convert
+    from rangekit.shards import ShardDataset
+
+    cfg = ConvertConfig("points", [str(p) for p in files], input_options={"columns": columns}, **config)
+    result = convert(cfg, tmp_path / "out")
+    dataset = ShardDataset(tmp_path / "out")
+    rows = []
+    for k in range(len(files)):
+        sample = dataset.sample(k)
+        index = sample["point_index"]
+        found = np.full(int(index.max()) + 1, -1)
+        found[index[index >= 0]] = np.nonzero(index >= 0)[0]
+        found[sample["layers/point_index"]] = sample["layers/row"]
+        rows.append(found)
+    return result, rows
+
+
+def test_a_ring_wholly_on_the_ego_roof_keeps_its_row(tmp_path):
+    # The lowest laser (-30.67 deg) meets the roof 0.45 m below at 0.76 m in every direction: none of its
+    # returns lies 1 m from the spin axis, where the ring fit's ego filter starts.
+    spec = hdl32e_spec()
+    scans = [simulate(spec, ego_street(seed, -0.45, centre_x=-1.0), seed=seed) for seed in (2, 3)]
+    d = np.hypot(scans[0].points[:, 0], scans[0].points[:, 1])
+    assert (d[scans[0].laser == 31] < 1.0).all() and np.median(d[scans[0].laser == 30]) < 1.0
+    files = []
+    for k, scan in enumerate(scans):
+        files.append(tmp_path / f"sweep{k}.pcd.bin")
+        np.column_stack([scan.points, 31 - scan.laser]).astype("<f4").tofile(files[-1])
+    result, rows = converted_rows(tmp_path, files, num_lasers=32)
+    assert result.manifest.sensor["rings"] == list(range(31, -1, -1))
+    for scan, found in zip(scans, rows):
+        assert np.array_equal(found, scan.laser)
+    error = np.degrees(np.abs(np.asarray(result.manifest.sensor["intrinsics"]["inclination"]) - spec.inclination))
+    # The roof ring's line rests on one distance, 0.76 m: its slope comes from its block's height.
+    assert error[:31].max() < 0.01 and error[31] < 0.2
+    assert "block-height" in result.manifest.sensor["intrinsics"]["diagnostics"]["per_laser"]["flags"][31]

@@ -6,12 +6,14 @@ with numpy structured arrays that share no code with rangekit's decoder, and wri
 """
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from rangekit.datasets.rosbag import BagFrames
+from rangekit.io.rosbag import PointCloudTopic
 from rangekit.errors import InputError
 from rangekit.synth.rosbag_writer import write_pointcloud2_bag
 from rosbag_builder import small_scan
@@ -81,4 +83,109 @@ def test_a_split_rosbag2_folder_s_bags_come_in_their_numbers_order(tmp_path, sca
     frames = BagFrames([folder], "/points")
     assert [Path(frames.source_path(i)).name for i in range(12)] == [f"{folder.name}_{k}.mcap" for k in range(12)]
     assert [frames.topics[i].log_time(0) for i in range(12)] == [(k + 1) * 100_000_000 for k in range(12)]
+    frames.close()
+
+
+XYZ = [("x", 0, "f4"), ("y", 4, "f4"), ("z", 8, "f4")]
+DRIVER_LAYOUTS = {
+    # ROS 2 velodyne_pointcloud: 22-byte points, ring and time unaligned.
+    "velodyne-22": (XYZ + [("intensity", 12, "f4"), ("ring", 16, "u2"), ("time", 18, "f4")], 22),
+    "velodyne-pcl-32": (XYZ + [("intensity", 16, "f4"), ("ring", 20, "u2"), ("time", 24, "f4")], 32),
+    "ouster-48": (XYZ + [("intensity", 16, "f4"), ("t", 20, "u4"), ("reflectivity", 24, "u2"), ("ring", 26, "u2"),
+                         ("ambient", 28, "u2"), ("range", 32, "u4")], 48),
+    "ouster-48-uint8-ring": (XYZ + [("intensity", 16, "f4"), ("t", 20, "u4"), ("reflectivity", 24, "u2"),
+                                    ("ring", 26, "u1"), ("ambient", 28, "u2"), ("range", 32, "u4")], 48),
+    "hesai-float64-timestamp": (XYZ + [("intensity", 12, "f4"), ("timestamp", 16, "f8"), ("ring", 24, "u2")], 32),
+    "int32-ring": (XYZ + [("intensity", 12, "f4"), ("ring", 16, "i4")], 20),
+    "float32-ring": (XYZ + [("intensity", 12, "f4"), ("ring", 16, "f4")], 20),
+    "count-3-normal-before": (XYZ + [("normal", 12, "f4", 3), ("intensity", 24, "f4"), ("ring", 28, "u2")], 32),
+    "count-0-field": (XYZ + [("nothing", 12, "f4", 0), ("intensity", 12, "f4"), ("ring", 16, "u2")], 20),
+}
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+@pytest.mark.parametrize("name", DRIVER_LAYOUTS)
+def test_driver_layouts_decode_to_the_scan_and_its_rings(tmp_path, scan, name, big_endian):
+    fields, point_step = DRIVER_LAYOUTS[name]
+    message = packed_message(scan, fields, point_step, scan_values(scan), big_endian)
+    bag = write_pointcloud2_bag(tmp_path / "drive.mcap", [("/points", message, 1)])
+    assert_frame_is_the_scan(bag, scan)
+
+
+def test_a_ring_of_a_signed_type_below_zero_is_refused(tmp_path, scan):
+    values = dict(scan_values(scan), ring=np.where(np.arange(len(scan.points)) == 5, -1, 15 - scan.laser))
+    message = packed_message(scan, XYZ + [("intensity", 12, "f4"), ("ring", 16, "i4")], 20, values)
+    bag = write_pointcloud2_bag(tmp_path / "drive.mcap", [("/points", message, 1)])
+    with pytest.raises(InputError, match=r"drive.mcap \[/points message 0.*ring values lie outside 0..255 \(first at "
+                                         r"point 5: -1\)"):
+        BagFrames([bag], "/points").read(0)
+
+
+def _cdr_big_endian(message: dict) -> bytes:
+    """A PointCloud2 serialised as big-endian CDR (encapsulation 00 00), alignment from after the header."""
+    out = bytearray(b"\x00\x00\x00\x00")
+
+    def u32(value: int, code: str = ">I") -> None:
+        out.extend(b"\x00" * (-(len(out) - 4) % 4))
+        out.extend(struct.pack(code, value))
+
+    def string(text: str) -> None:
+        u32(len(text) + 1)
+        out.extend(text.encode() + b"\x00")
+
+    u32(message["header"]["stamp"]["sec"], ">i")
+    u32(message["header"]["stamp"]["nanosec"])
+    string(message["header"]["frame_id"])
+    for key in ("height", "width"):
+        u32(message[key])
+    u32(len(message["fields"]))
+    for field in message["fields"]:
+        string(field["name"])
+        u32(field["offset"])
+        out.append(field["datatype"])
+        u32(field["count"])
+    out.append(int(message["is_bigendian"]))
+    for key in ("point_step", "row_step"):
+        u32(message[key])
+    u32(len(message["data"]))
+    out.extend(message["data"])
+    out.append(int(message["is_dense"]))
+    return bytes(out)
+
+
+def test_a_big_endian_cdr_message_on_a_channel_with_qos_metadata_decodes(tmp_path, scan):
+    from mcap.writer import Writer
+
+    from rangekit.synth.rosbag_writer import POINTCLOUD2_DEFINITION
+
+    fields, point_step = DRIVER_LAYOUTS["ouster-48"]
+    message = packed_message(scan, fields, point_step, scan_values(scan), True, stamp_ns=1_700_000_000_000_000_001)
+    qos = ("- history: 3\n  depth: 0\n  reliability: 1\n  durability: 2\n  deadline:\n    sec: 2147483647\n"
+           "    nsec: 4294967295\n  avoid_ros_namespace_conventions: false\n")
+    bag = tmp_path / "be.mcap"
+    with open(bag, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="ros2", library="rosbag2")
+        schema = writer.register_schema("sensor_msgs/msg/PointCloud2", "ros2msg", POINTCLOUD2_DEFINITION.encode())
+        channel = writer.register_channel("/points", "cdr", schema, metadata={"offered_qos_profiles": qos})
+        writer.add_message(channel, 5, _cdr_big_endian(message), 5, 0)
+        writer.finish()
+    assert_frame_is_the_scan(bag, scan)
+    with PointCloudTopic(bag, "/points") as topic:
+        assert topic[0].stamp_ns == 1_700_000_000_000_000_001
+
+
+def test_messages_of_different_sizes_in_log_time_order_whatever_their_stamps(tmp_path):
+    scans = [small_scan(seed) for seed in (0, 1, 2)]
+    assert len({len(s.points) for s in scans}) == 3
+    # Logged in file order 2, 0, 1 by log time; header stamps run backwards.
+    log_times = [3_000, 1_000, 2_000]
+    messages = [("/points", packed_message(s, XYZ + [("ring", 12, "u2")], 14, scan_values(s), stamp_ns=10_000 - t), t)
+                for s, t in zip(scans, log_times)]
+    bag = write_pointcloud2_bag(tmp_path / "drive.mcap", messages)
+    frames = BagFrames([bag], "/points")
+    for index, expected in enumerate((scans[1], scans[2], scans[0])):
+        cloud = frames.read(index).cloud
+        assert np.array_equal(cloud.points[:, :3], expected.points[:, :3])
+        assert np.array_equal(cloud.ring, 15 - expected.laser)
     frames.close()

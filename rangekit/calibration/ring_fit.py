@@ -81,7 +81,7 @@ def fit_rings(clouds: list[tuple[np.ndarray, np.ndarray]], num_lasers: int | Non
     few = np.flatnonzero(count < cfg.min_ring_points)
     if len(few):
         raise EstimationError(f"ring{'s' if len(few) > 1 else ''} {_listed(numbers[few])}: fewer than "
-                              f"{cfg.min_ring_points} points at least {cfg.min_distance} m from the spin axis")
+                              f"{cfg.min_ring_points} points")
     height, slope, inlier, conditioned = _robust_lines(d, z, row_of_point, n_l, cfg)
     order = np.argsort(-slope, kind="stable")  # highest beam first
     rank = np.empty(n_l, dtype=np.int64)
@@ -138,7 +138,11 @@ def ring_order(clouds: list[tuple[np.ndarray, np.ndarray]], min_distance: float 
 
 
 def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The clouds' xyz (float64), ring and frame index end to end, without the returns nearer than min_distance."""
+    """The clouds' xyz (float64), ring and frame index end to end, without the returns nearer than min_distance.
+
+    A ring with fewer than ``min_ring_points`` returns that far (a low laser that sees only the ego car's roof)
+    keeps its near returns: they lie on its cone too, and its points need a row.
+    """
     if cfg.min_distance <= 0 or cfg.min_gate <= 0 or cfg.min_span <= 0 or cfg.min_ring_points < 3:
         raise ConfigError("RingFitConfig: min_distance, min_gate and min_span must be positive, min_ring_points >= 3")
     parts, rings, frames = [], [], []
@@ -149,15 +153,17 @@ def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarr
                              f"{ring.shape}", record=i)
         if not np.isfinite(points[:, :3]).all():
             raise InputError(f"cloud {i}: non-finite coordinates; drop them before fitting", record=i)
-        xyz = points[:, :3].astype(np.float64)
-        far = np.hypot(xyz[:, 0], xyz[:, 1]) >= cfg.min_distance
-        parts.append(xyz[far])
-        rings.append(ring[far].astype(np.int64))
-        frames.append(np.full(int(far.sum()), i, dtype=np.int64))
-    xyz = np.concatenate(parts)
-    if len(xyz) == 0:
+        parts.append(points[:, :3].astype(np.float64))
+        rings.append(ring.astype(np.int64))
+        frames.append(np.full(len(ring), i, dtype=np.int64))
+    xyz, ring, frame = np.concatenate(parts), np.concatenate(rings), np.concatenate(frames)
+    far = np.hypot(xyz[:, 0], xyz[:, 1]) >= cfg.min_distance
+    if not far.any():
         raise EstimationError(f"no point lies at least {cfg.min_distance} m from the spin axis")
-    return xyz, np.concatenate(rings), np.concatenate(frames)
+    numbers, index = np.unique(ring, return_inverse=True)
+    near_ring = np.bincount(index[far], minlength=len(numbers)) < cfg.min_ring_points
+    keep = far | near_ring[index]
+    return xyz[keep], ring[keep], frame[keep]
 
 
 def _robust_lines(d, z, row, n_l: int, cfg: RingFitConfig):
