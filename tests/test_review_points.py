@@ -153,3 +153,64 @@ def test_a_ring_wholly_on_the_ego_roof_keeps_its_row(tmp_path):
     # The roof ring's line rests on one distance, 0.76 m: its slope comes from its block's height.
     assert error[:31].max() < 0.01 and error[31] < 0.2
     assert "block-height" in result.manifest.sensor["intrinsics"]["diagnostics"]["per_laser"]["flags"][31]
+
+
+@pytest.fixture(scope="module")
+def street_scans():
+    spec = hdl32e_spec()
+    return [simulate(spec, Scene.random(seed, ground_z=-1.84), seed=seed) for seed in (3, 4, 5)]
+
+
+def write_ring_bins(folder, scans, keep) -> list:
+    """Each scan as nuScenes' x, y, z, intensity, ring (ring bottom-up), only the points ``keep(k, ring)``."""
+    folder.mkdir(exist_ok=True)
+    files = []
+    for k, scan in enumerate(scans):
+        ring = 31 - scan.laser
+        files.append(folder / f"sweep{k}.pcd.bin")
+        np.column_stack([scan.points, ring])[keep(k, ring)].astype("<f4").tofile(files[-1])
+    return files
+
+
+def test_a_ring_numbering_with_gaps_gives_one_row_per_present_ring(tmp_path, street_scans):
+    from rangekit.errors import EstimationError
+
+    files = write_ring_bins(tmp_path / "in", street_scans, lambda k, ring: ~np.isin(ring, [5, 6]))
+    result, rows = converted_rows(tmp_path, files)
+    present = [r for r in range(31, -1, -1) if r not in (5, 6)]
+    assert result.manifest.sensor["rings"] == present
+    for scan, found in zip(street_scans, rows):
+        ring = (31 - scan.laser)[~np.isin(31 - scan.laser, [5, 6])]
+        assert np.array_equal(found, np.searchsorted(-np.asarray(present), -ring))
+    with pytest.raises(EstimationError, match=r"holds 30 distinct rings \(0, 1, 2, 3, 4, 7, 8.*not the 32 lasers"):
+        converted_rows(tmp_path / "again", files, num_lasers=32)
+
+
+def test_a_ring_seen_in_one_estimation_frame_only_has_its_row_in_all(tmp_path, street_scans):
+    files = write_ring_bins(tmp_path / "in", street_scans, lambda k, ring: (ring != 9) | (k == 1))
+    result, rows = converted_rows(tmp_path, files)
+    assert result.manifest.sensor["rings"] == list(range(31, -1, -1))
+    for k, (scan, found) in enumerate(zip(street_scans, rows)):
+        assert np.array_equal(found, scan.laser[(31 - scan.laser != 9) | (k == 1)])
+
+
+def test_a_ring_first_seen_after_the_estimation_frames_names_the_frame(tmp_path, street_scans):
+    files = write_ring_bins(tmp_path / "in", street_scans, lambda k, ring: (ring != 9) | (k == 2))
+    with pytest.raises(InputError, match=r"sweep2.pcd.bin.*points carry ring 9, which the laser model's frames did "
+                                         r"not hold \(it has 31 rings\)"):
+        converted_rows(tmp_path, files, intrinsics_frames=2)
+
+
+def test_a_sparse_ring_of_30_points_a_frame_keeps_its_rows(tmp_path, street_scans):
+    rng = np.random.default_rng(0)
+
+    def keep(k, ring):
+        mask = ring != 12
+        mask[rng.choice(np.flatnonzero(ring == 12), 30, replace=False)] = True
+        return mask
+
+    files = write_ring_bins(tmp_path / "in", street_scans, keep)
+    result, rows = converted_rows(tmp_path, files, num_lasers=32)
+    for file, found in zip(files, rows):
+        ring = np.fromfile(file, "<f4").reshape(-1, 5)[:, 4]
+        assert np.array_equal(found, 31 - ring)
