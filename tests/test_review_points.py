@@ -214,3 +214,35 @@ def test_a_sparse_ring_of_30_points_a_frame_keeps_its_rows(tmp_path, street_scan
     for file, found in zip(files, rows):
         ring = np.fromfile(file, "<f4").reshape(-1, 5)[:, 4]
         assert np.array_equal(found, 31 - ring)
+
+
+# ------------------------------------------------------------------ labels
+GOOD_BOX = {"class": "Car", "center": [10.0, 2.0, -1.0], "size": [4.0, 2.0, 1.5], "heading": 0.1}
+
+
+def labelled_frames(tmp_path, scan, label_text: str):
+    from rangekit.datasets.point_frames import FileFrames
+
+    (tmp_path / "points").mkdir()
+    (tmp_path / "labels").mkdir()
+    scan.points.astype("<f4").tofile(tmp_path / "points" / "000000.bin")
+    (tmp_path / "labels" / "000000.json").write_text(label_text)
+    return FileFrames([tmp_path / "points"], labels=tmp_path / "labels")
+
+
+@pytest.mark.parametrize("text, problem", [
+    ('{"boxes": [{"class": "Car", "center": [1' + "0" * 400 + ', 0, 0], "size": [4, 2, 1.5], "heading": 0}]}',
+     r"\[box 0\]: center must be 3 finite numbers"),
+    ('{"boxes": [{"class": "Car", "center": [1, 0, 0], "size": [4, 2, 1.5], "heading": 1' + "0" * 400 + '}]}',
+     r"\[box 0\]: heading must be 1 finite number"),
+    ('{"boxes": ' + "[" * 100_000 + "]" * 100_000 + "}", r"invalid JSON: nested too deeply"),
+    (json.dumps({"boxes": [dict(GOOD_BOX, center=[1e300, 0.0, 0.0])]}), r"\[box 0\]: center must lie within"),
+    (json.dumps({"boxes": [dict(GOOD_BOX, size=[4.0, 1e39, 1.5])]}), r"\[box 0\]: size must lie within"),
+    (json.dumps({"boxes": [dict(GOOD_BOX, heading=1e300)]}), r"\[box 0\]: heading must lie within"),
+])
+def test_label_numbers_no_box_has_are_named(tmp_path, scan, text, problem):
+    # A huge integer raised OverflowError, deep nesting RecursionError, and a float64 past float32's range
+    # became an inf in the shard's boxes tensor.
+    frames = labelled_frames(tmp_path, scan, text)
+    with pytest.raises(InputError, match=r"000000.json.*" + problem):
+        frames.read(0)

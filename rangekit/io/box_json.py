@@ -9,7 +9,9 @@
 ``size`` its extents along its own axes (m, positive), ``heading`` the yaw
 of its length axis about +z (rad, counter-clockwise from +x); ``difficulty``
 is optional (a whole number, -1 when absent). Keys other than these are
-ignored. Anything else is an ``InputError`` naming the file and the box.
+ignored. Every number lies within +-:data:`MAX_BOX_VALUE` (metres, or
+radians for the heading). Anything else is an ``InputError`` naming the
+file and the box.
 """
 from __future__ import annotations
 
@@ -21,6 +23,11 @@ import numpy as np
 
 from ..boxes import Boxes
 from ..errors import InputError
+from ..point_checks import MAX_RANGE_M
+
+MAX_BOX_VALUE = MAX_RANGE_M
+"""The largest magnitude of a box's centre, size (m) and heading (rad): farther than a LiDAR measures is no
+label, and float32 (the shards' boxes) keeps a heading to 0.1 mrad up to it."""
 
 
 def read_box_json(path: str | Path) -> Boxes:
@@ -32,6 +39,8 @@ def read_box_json(path: str | Path) -> Boxes:
         raise InputError(f"not UTF-8 text ({exc.reason} at byte {exc.start})", path) from None
     except json.JSONDecodeError as exc:
         raise InputError(f"invalid JSON: {exc.msg}", path, f"line {exc.lineno}") from None
+    except RecursionError:
+        raise InputError("invalid JSON: nested too deeply to be a label file", path) from None
     if not isinstance(data, dict) or not isinstance(data.get("boxes"), list):
         raise InputError('expected an object {"boxes": [...]} (see docs/points.md)', path)
     names, params, difficulty = [], [], []
@@ -61,8 +70,19 @@ def read_box_json(path: str | Path) -> Boxes:
 def _numbers(value, count: int, key: str, path: Path, where: str) -> list[float]:
     """``value`` as ``count`` finite numbers; an ``InputError`` naming the key otherwise."""
     ok = isinstance(value, list) and len(value) == count and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+        isinstance(v, (int, float)) and not isinstance(v, bool) and _finite(v) for v in value)
     if not ok:
         shown = json.dumps(value) if value is not None else "missing"
         raise InputError(f"{key} must be {count} finite number{'s' if count > 1 else ''}, got {shown[:60]}", path, where)
-    return [float(v) for v in value]
+    numbers = [float(v) for v in value]
+    if max(abs(v) for v in numbers) > MAX_BOX_VALUE:
+        raise InputError(f"{key} must lie within +-{MAX_BOX_VALUE:g}, got {json.dumps(numbers)[:60]}", path, where)
+    return numbers
+
+
+def _finite(number: int | float) -> bool:
+    """Whether ``number`` is a finite float (an integer of hundreds of digits is not)."""
+    try:
+        return math.isfinite(float(number))
+    except OverflowError:
+        return False
