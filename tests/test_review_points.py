@@ -246,3 +246,21 @@ def test_label_numbers_no_box_has_are_named(tmp_path, scan, text, problem):
     frames = labelled_frames(tmp_path, scan, text)
     with pytest.raises(InputError, match=r"000000.json.*" + problem):
         frames.read(0)
+
+
+def test_no_return_points_at_the_origin_stay_out_of_a_roof_ring_s_fit(tmp_path):
+    # Ouster-style "no return" points (0, 0, 0) carry their ring too; the roof ring is fitted from its real returns.
+    spec = hdl32e_spec()
+    scans = [simulate(spec, ego_street(seed, -0.45, centre_x=-1.0), seed=seed) for seed in (2, 3)]
+    files = []
+    for k, scan in enumerate(scans):
+        columns = np.column_stack([scan.points, 31 - scan.laser])
+        origin = np.zeros((300, 5))
+        origin[:, 4] = 0  # the lowest laser, bottom-up ring 0
+        files.append(tmp_path / f"sweep{k}.pcd.bin")
+        np.vstack([columns, origin]).astype("<f4").tofile(files[-1])
+    result, rows = converted_rows(tmp_path, files, num_lasers=32)
+    error = np.degrees(np.abs(np.asarray(result.manifest.sensor["intrinsics"]["inclination"]) - spec.inclination))
+    assert error[:31].max() < 0.01 and error[31] < 0.2
+    for scan, found in zip(scans, rows):
+        assert np.array_equal(found[: len(scan.points)], scan.laser)

@@ -141,7 +141,8 @@ def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarr
     """The clouds' xyz (float64), ring and frame index end to end, without the returns nearer than min_distance.
 
     A ring with fewer than ``min_ring_points`` returns that far (a low laser that sees only the ego car's roof)
-    keeps its near returns: they lie on its cone too, and its points need a row.
+    keeps its near returns (not the "no return" points at the origin): they lie on its cone too, and its
+    points need a row.
     """
     if cfg.min_distance <= 0 or cfg.min_gate <= 0 or cfg.min_span <= 0 or cfg.min_ring_points < 3:
         raise ConfigError("RingFitConfig: min_distance, min_gate and min_span must be positive, min_ring_points >= 3")
@@ -157,12 +158,13 @@ def _stack(clouds, cfg: RingFitConfig) -> tuple[np.ndarray, np.ndarray, np.ndarr
         rings.append(ring.astype(np.int64))
         frames.append(np.full(len(ring), i, dtype=np.int64))
     xyz, ring, frame = np.concatenate(parts), np.concatenate(rings), np.concatenate(frames)
-    far = np.hypot(xyz[:, 0], xyz[:, 1]) >= cfg.min_distance
+    d = np.hypot(xyz[:, 0], xyz[:, 1])
+    far = d >= cfg.min_distance
     if not far.any():
         raise EstimationError(f"no point lies at least {cfg.min_distance} m from the spin axis")
     numbers, index = np.unique(ring, return_inverse=True)
     near_ring = np.bincount(index[far], minlength=len(numbers)) < cfg.min_ring_points
-    keep = far | near_ring[index]
+    keep = far | (near_ring[index] & (d > 0))  # d = 0: a "no return" point at the origin (Ouster)
     return xyz[keep], ring[keep], frame[keep]
 
 
