@@ -127,7 +127,7 @@ def converted_rows(tmp_path, files, columns="x,y,z,intensity,ring", **config):
     for k in range(len(files)):
         sample = dataset.sample(k)
         index = sample["point_index"]
-        found = np.full(int(index.max()) + 1, -1)
+        found = np.full(np.fromfile(files[k], "<f4").size // 5, -1)
         found[index[index >= 0]] = np.nonzero(index >= 0)[0]
         found[sample["layers/point_index"]] = sample["layers/row"]
         rows.append(found)
@@ -264,3 +264,21 @@ def test_no_return_points_at_the_origin_stay_out_of_a_roof_ring_s_fit(tmp_path):
     assert error[:31].max() < 0.01 and error[31] < 0.2
     for scan, found in zip(scans, rows):
         assert np.array_equal(found[: len(scan.points)], scan.laser)
+
+
+def test_a_laser_that_sees_only_sky_does_not_fail_its_frame(tmp_path, street_scans):
+    # Ouster drivers publish every shot; one without a return is (0, 0, 0). A top laser that sees only sky in
+    # the frames the laser model is fitted from has no line, and its no-return points need no row.
+    from rangekit.shards import ShardDataset
+
+    scan = street_scans[0]
+    columns = np.column_stack([scan.points, scan.laser]).astype("<f4")
+    columns[scan.laser == 0, :3] = 0
+    path = tmp_path / "sweep.bin"
+    columns.tofile(path)
+    result, rows = converted_rows(tmp_path, [path])
+    assert result.manifest.sensor["rings"] == list(range(1, 32))
+    returned = scan.laser != 0
+    assert np.array_equal(rows[0][returned], scan.laser[returned] - 1)
+    stats = ShardDataset(tmp_path / "out").sample(0).meta["stats"]
+    assert stats["zero_range"] == int((~returned).sum())

@@ -96,13 +96,18 @@ def laser_model(frames: PointFrames, count: int, num_frames: int, num_lasers: in
     return LaserModel(hough.intrinsics, None, hough.accumulator, tried, used)
 
 
-def ring_rows(ring: np.ndarray, rings: list[int] | np.ndarray) -> np.ndarray:
+def ring_rows(ring: np.ndarray, rings: list[int] | np.ndarray, points: np.ndarray | None = None) -> np.ndarray:
     """Each point's row from its ring number, ``rings[row]`` being each row's ring; an ``InputError`` for a ring
-    the laser model did not see."""
+    the laser model did not see. Given the (N, >=3) ``points``, a "no return" point at the origin (Ouster's, of
+    a laser that saw only sky) of such a ring takes row 0: the assembly places no zero-range point."""
     lookup = np.full(MAX_RINGS, -1, dtype=np.int64)
     lookup[np.asarray(rings, dtype=np.int64)] = np.arange(len(rings))
     rows = lookup[ring]
     unseen = rows < 0
+    if unseen.any() and points is not None:
+        no_return = unseen & ~np.asarray(points)[:, :3].any(axis=1)
+        rows[no_return] = 0
+        unseen &= ~no_return
     if unseen.any():
         missing = np.unique(ring[unseen])
         raise InputError(f"{int(unseen.sum())} points carry ring{'s' if len(missing) > 1 else ''} "
@@ -122,7 +127,7 @@ def frame_sample(frame: PointFrame, intrinsics: LaserIntrinsics, rings: list[int
     """
     rows = None
     if rings is not None and frame.cloud.ring is not None:
-        rows = ring_rows(frame.cloud.ring, rings)
+        rows = ring_rows(frame.cloud.ring, rings, frame.cloud.points)
     image = assemble(frame.cloud.points, intrinsics, width=options.width, fov=options.fov, layers=options.layers,
                      rows=rows)
     boxes = frame.boxes if frame.boxes is not None else Boxes.empty()
@@ -240,7 +245,7 @@ def view_point_frame(frames: PointFrames, index: int, request: ViewRequest, adap
 def sample_rows(frame: PointFrame, intrinsics: LaserIntrinsics, rings, width: int) -> np.ndarray:
     """Each point's laser row as :func:`frame_sample` assigns it."""
     if rings is not None and frame.cloud.ring is not None:
-        return ring_rows(frame.cloud.ring, rings)
+        return ring_rows(frame.cloud.ring, rings, frame.cloud.points)
     return intrinsics.assign(frame.cloud.points, width)[0]
 
 
