@@ -282,3 +282,75 @@ def test_a_laser_that_sees_only_sky_does_not_fail_its_frame(tmp_path, street_sca
     assert np.array_equal(rows[0][returned], scan.laser[returned] - 1)
     stats = ShardDataset(tmp_path / "out").sample(0).meta["stats"]
     assert stats["zero_range"] == int((~returned).sum())
+
+
+# ------------------------------------------------------------------ determinism and resumes
+KITTI_CALIB = """P0: 7.215377e+02 0.0 6.095593e+02 0.0 0.0 7.215377e+02 1.728540e+02 0.0 0.0 0.0 1.0 0.0
+P1: 7.215377e+02 0.0 6.095593e+02 -3.875744e+02 0.0 7.215377e+02 1.728540e+02 0.0 0.0 0.0 1.0 0.0
+P2: 7.215377e+02 0.0 6.095593e+02 4.485728e+01 0.0 7.215377e+02 1.728540e+02 2.163791e-01 0.0 0.0 1.0 2.745884e-03
+P3: 7.215377e+02 0.0 6.095593e+02 -3.395242e+02 0.0 7.215377e+02 1.728540e+02 2.199936e+00 0.0 0.0 1.0 2.729905e-03
+R0_rect: 1.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 1.0
+Tr_velo_to_cam: 0.0 -1.0 0.0 0.0 0.0 0.0 -1.0 0.0 1.0 0.0 0.0 {dx}
+Tr_imu_to_velo: 1.0 0.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 0.0 1.0 0.0
+"""
+KITTI_CAR = "Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 16.70 -1.59\n"
+
+
+def test_kitti_labels_with_a_calibration_convert_deterministically_and_a_changed_calibration_redoes_them(tmp_path):
+    import hashlib
+
+    from rangekit.convert import ConvertConfig, convert
+    from rangekit.shards import ShardDataset
+
+    spec = SensorSpec.uniform(16, fov_up=math.radians(15.0), fov_down=math.radians(-15.0), azimuth_steps=900)
+    (tmp_path / "points").mkdir()
+    (tmp_path / "labels").mkdir()
+    for k in range(2):
+        simulate(spec, Scene.random(k), seed=k).points.astype("<f4").tofile(tmp_path / "points" / f"{k:06d}.bin")
+        (tmp_path / "labels" / f"{k:06d}.txt").write_text(KITTI_CAR)
+    calib = tmp_path / "calib.txt"
+    calib.write_text(KITTI_CALIB.format(dx="0.0"))
+    options = {"labels": str(tmp_path / "labels"), "calib": str(calib)}
+
+    def run(out):
+        result = convert(ConvertConfig("points", [str(tmp_path / "points")], input_options=options, frames_per_shard=1),
+                         tmp_path / out)
+        shards = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in (tmp_path / out).glob("shard-*")}
+        return result, shards
+
+    first, first_shards = run("a")
+    second, second_shards = run("b")
+    assert first_shards == second_shards and len(first_shards) == 2
+    # Velodyne x = camera z: the car 16.70 m ahead of the camera, its bottom-centre 1.71 m below it.
+    boxes = ShardDataset(tmp_path / "a").sample(0)["boxes"]
+    assert np.allclose(boxes[0, :3], [16.70, 0.65, -1.71 + 1.65 / 2], atol=1e-5)
+    calib.write_text(KITTI_CALIB.format(dx="-0.5"))
+    resumed, resumed_shards = run("a")
+    assert (resumed.written, resumed.reused) == (2, 0)
+    moved = ShardDataset(tmp_path / "a").sample(0)["boxes"]
+    assert np.allclose(moved[0, :3], [16.70 + 0.5, 0.65, -1.71 + 1.65 / 2], atol=1e-5)
+
+
+def test_cli_errors_on_point_inputs_are_one_line_without_a_traceback(tmp_path, scan):
+    (tmp_path / "points").mkdir()
+    (tmp_path / "labels").mkdir()
+    np.column_stack([scan.points, scan.laser]).astype("<f4").tofile(tmp_path / "points" / "000000.bin")
+    (tmp_path / "labels" / "000000.json").write_text('{"boxes": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    (tmp_path / "pcd").mkdir()
+    (tmp_path / "pcd" / "a.pcd").write_bytes(pcl_point_xyzi(scan).replace(b" intensity _", b" intensity x"))
+    points = str(tmp_path / "points")
+    cases = [
+        (["convert", "points", points, "--columns", "x,y,z,intensity,rong", "--out", str(tmp_path / "o1")],
+         "unknown column name 'rong'"),
+        (["convert", "points", points, "--columns", "x,y,z,intensity,ring", "--labels", str(tmp_path / "labels"),
+          "--out", str(tmp_path / "o2")], "000000.json: invalid JSON: nested too deeply"),
+        (["convert", "points", points, "--columns", "x,y,z,intensity,ring", "--num-lasers", "32", "--out",
+          str(tmp_path / "o3")], "the ring column holds 16 distinct rings"),
+        (["inspect", "points", str(tmp_path / "pcd")], "a.pcd: the PCD names field x more than once"),
+    ]
+    for args, message in cases:
+        run = subprocess.run([sys.executable, "-m", "rangekit.cli.main", *args], capture_output=True, text=True,
+                             timeout=300)
+        output = run.stdout + run.stderr
+        assert run.returncode == 2 and "Traceback" not in output, output
+        assert message in " ".join(output.split()), output

@@ -189,3 +189,30 @@ def test_messages_of_different_sizes_in_log_time_order_whatever_their_stamps(tmp
         assert np.array_equal(cloud.points[:, :3], expected.points[:, :3])
         assert np.array_equal(cloud.ring, 15 - expected.laser)
     frames.close()
+
+
+# -------------------------------------------------------------- the command line
+def test_cli_errors_on_bags_are_one_line_without_a_traceback(tmp_path, scan):
+    import subprocess
+    import sys
+
+    bag = write_pointcloud2_bag(tmp_path / "drive.mcap", [("/points", packed_message(
+        scan, DRIVER_LAYOUTS["ouster-48"][0], 48, scan_values(scan)), 1)])
+    (tmp_path / "cut.mcap").write_bytes(bag.read_bytes()[:5000])
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    cases = [
+        (["convert", "rosbag", str(bag), "--topic", "/nope", "--out", str(tmp_path / "o1")],
+         "no topic '/nope' in the bag; its topics: /points (sensor_msgs/msg/PointCloud2, 1 message)"),
+        (["convert", "rosbag", str(tmp_path / "cut.mcap"), "--out", str(tmp_path / "o2")],
+         "the bag is truncated or was not closed"),
+        (["inspect", "rosbag", str(tmp_path / "empty")], "the folder holds no .mcap bag"),
+        (["convert", "rosbag", str(bag), "--columns", "x,y,z", "--out", str(tmp_path / "o3")],
+         "the rosbag dataset takes no option columns"),
+    ]
+    for args, message in cases:
+        run = subprocess.run([sys.executable, "-m", "rangekit.cli.main", *args], capture_output=True, text=True,
+                             timeout=300)
+        output = run.stdout + run.stderr
+        assert run.returncode == 2 and "Traceback" not in output, output
+        assert message in " ".join(output.split()), output
