@@ -97,6 +97,25 @@ def test_a_pcd_naming_a_used_field_twice_is_refused(tmp_path, scan):
         read_points(path)
 
 
+@pytest.mark.parametrize("header_edit", [(b"SIZE 4 4 4 1 4 1", b"SIZE 4 4 4 3 4 1"),
+                                         (b"TYPE F F F U F U", b"TYPE F F F Q F U"),
+                                         (b"POINTS ", b"POINTS 1000000000000")],
+                         ids=["size-3", "type-Q", "points-1e12"])
+def test_a_pcd_header_open3d_cannot_take_names_the_file(tmp_path, scan, header_edit):
+    # open3d raised RuntimeError ("Unsupported size 3 for data type F", "CPU malloc failed").
+    data = pcl_point_xyzi(scan).replace(b"FIELDS x y z _ intensity _", b"FIELDS x y z _ intensity _pad")
+    old, new = header_edit
+    if old.endswith(b" "):
+        start = data.index(old)
+        data = data[:start] + new + data[data.index(b"\n", start):]
+    else:
+        data = data.replace(old, new)
+    path = tmp_path / "bad.pcd"
+    path.write_bytes(data)
+    with pytest.raises(InputError, match=r"bad.pcd: open3d cannot read it"):
+        read_points(path)
+
+
 # ------------------------------------------------------------------ ring columns
 HDL32_STEPS = 1084
 

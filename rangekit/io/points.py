@@ -21,6 +21,7 @@ with ``drop_nonfinite``, dropped, as KITTI's reader does.
 """
 from __future__ import annotations
 
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -262,12 +263,12 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
         raise InputError("the file is empty (0 bytes)", path)
     renamed = _pcd_with_unique_fields(path) if path.suffix.lower() == ".pcd" else None
     if renamed is None:
-        cloud = o3d.t.io.read_point_cloud(str(path))
+        cloud = _open3d_read(o3d, path, path)
     else:
         with tempfile.TemporaryDirectory() as folder:
             copy = Path(folder) / "renamed.pcd"
             copy.write_bytes(renamed)
-            cloud = o3d.t.io.read_point_cloud(str(copy))
+            cloud = _open3d_read(o3d, copy, path)
     if "positions" not in cloud.point:
         raise InputError(f"open3d read no points: not a {path.suffix[1:].upper()} point cloud, or a damaged one", path)
     columns: dict[str, np.ndarray] = {}
@@ -278,6 +279,16 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
         elif values.ndim == 1 or values.shape[1] == 1:
             columns[key] = values.reshape(-1)
     return columns
+
+
+def _open3d_read(o3d, file: Path, path: Path):
+    """open3d's tensor point cloud of ``file``; an ``InputError`` naming ``path`` for a header open3d refuses
+    (it raises RuntimeError: a field size or type it does not know, more points than memory holds)."""
+    try:
+        return o3d.t.io.read_point_cloud(str(file))
+    except RuntimeError as exc:
+        reason = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).split(": ")[-1].strip()
+        raise InputError(f"open3d cannot read it: {reason}", path) from None
 
 
 _PCD_HEADER_BYTES = 1 << 16
