@@ -216,3 +216,13 @@ def test_cli_errors_on_bags_are_one_line_without_a_traceback(tmp_path, scan):
         output = run.stdout + run.stderr
         assert run.returncode == 2 and "Traceback" not in output, output
         assert message in " ".join(output.split()), output
+
+
+def test_ouster_points_without_intensity_decode_with_intensity_zero(tmp_path, scan):
+    fields = XYZ + [("t", 16, "u4"), ("reflectivity", 20, "u2"), ("ring", 22, "u2"), ("ambient", 24, "u2"),
+                    ("range", 28, "u4")]
+    bag = write_pointcloud2_bag(tmp_path / "os.mcap", [("/points", packed_message(scan, fields, 48,
+                                                                                    scan_values(scan)), 1)])
+    cloud = BagFrames([bag], "/points").read(0).cloud
+    assert np.array_equal(cloud.points[:, :3], scan.points[:, :3]) and not cloud.points[:, 3].any()
+    assert np.array_equal(cloud.ring, 15 - scan.laser)

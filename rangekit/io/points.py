@@ -305,8 +305,9 @@ def _pcd_with_unique_fields(path: Path) -> bytes | None:
     with open(path, "rb") as stream:
         head = stream.read(_PCD_HEADER_BYTES)
     lines = head.split(b"\n")
-    line = next((k for k, text in enumerate(lines) if text.lstrip().upper().startswith(b"FIELDS")), None)
-    if line is None:
+    data = next((k for k, text in enumerate(lines) if text.lstrip().upper().startswith(b"DATA")), 0)
+    line = next((k for k, text in enumerate(lines[:data]) if text.lstrip().upper().startswith(b"FIELDS")), None)
+    if line is None:  # no header (open3d refuses the file), or its FIELDS line past DATA
         return None
     names = [name.decode("latin-1") for name in lines[line].split()[1:]]
     if len(set(names)) == len(names):
