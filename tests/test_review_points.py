@@ -116,6 +116,17 @@ def test_a_pcd_header_open3d_cannot_take_names_the_file(tmp_path, scan, header_e
         read_points(path)
 
 
+def test_an_npy_whose_header_claims_more_than_memory_names_the_file(tmp_path):
+    # numpy's MemoryError ("Unable to allocate 146. TiB") came through.
+    path = tmp_path / "huge.npy"
+    with open(path, "wb") as stream:
+        np.lib.format.write_array_header_1_0(stream, {"descr": "<f4", "fortran_order": False, "shape": (10**13, 4)})
+        stream.write(np.zeros((10, 4), np.float32).tobytes())
+    with pytest.raises(InputError, match=r"huge.npy: not a readable .npy array: its header claims shape "
+                                         r"\(10000000000000, 4\)"):
+        read_points(path)
+
+
 # ------------------------------------------------------------------ ring columns
 HDL32_STEPS = 1084
 

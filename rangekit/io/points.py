@@ -236,6 +236,9 @@ def _read_npy(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
         array = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise InputError(f"not a readable .npy array: {exc}", path) from None
+    except MemoryError:
+        raise InputError(f"not a readable .npy array: its header claims shape {_npy_shape(path)}, more than memory "
+                         f"holds (the file has {path.stat().st_size} bytes)", path) from None
     if array.dtype.names:
         if array.ndim != 1:
             array = array.reshape(-1)
@@ -247,6 +250,14 @@ def _read_npy(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
         raise InputError(f"the array has {array.shape[1]} columns, --columns names {len(layout.columns)} "
                          f"({', '.join(layout.columns)})", path)
     return _named(array, layout)
+
+
+def _npy_shape(path: Path) -> tuple[int, ...]:
+    """The shape a ``.npy`` file's header gives (the header numpy has already read once)."""
+    with open(path, "rb") as stream:
+        version = np.lib.format.read_magic(stream)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        return read_header(stream)[0]
 
 
 def _read_open3d(path: Path) -> dict[str, np.ndarray]:
