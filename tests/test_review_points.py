@@ -127,6 +127,14 @@ def test_an_npy_whose_header_claims_more_than_memory_names_the_file(tmp_path):
         read_points(path)
 
 
+def test_complex_coordinates_are_refused(tmp_path, scan):
+    # They were cast to their real parts with only numpy's ComplexWarning.
+    path = tmp_path / "complex.npy"
+    np.save(path, scan.points.astype(np.complex64))
+    with pytest.raises(InputError, match=r"complex.npy: field x holds complex64, not real numbers"):
+        read_points(path)
+
+
 # ------------------------------------------------------------------ ring columns
 HDL32_STEPS = 1084
 
@@ -312,6 +320,15 @@ def test_a_laser_that_sees_only_sky_does_not_fail_its_frame(tmp_path, street_sca
     assert np.array_equal(rows[0][returned], scan.laser[returned] - 1)
     stats = ShardDataset(tmp_path / "out").sample(0).meta["stats"]
     assert stats["zero_range"] == int((~returned).sum())
+
+
+def test_a_label_path_that_is_a_folder_names_it(tmp_path, scan):
+    # IsADirectoryError came through.
+    frames = labelled_frames(tmp_path, scan, "{}")
+    (tmp_path / "labels" / "000000.json").unlink()
+    (tmp_path / "labels" / "000000.json").mkdir()
+    with pytest.raises(InputError, match=r"000000.json: cannot read the label file: Is a directory"):
+        frames.read(0)
 
 
 # ------------------------------------------------------------------ determinism and resumes

@@ -35,6 +35,8 @@ def read_box_json(path: str | Path) -> Boxes:
     path = Path(path)
     try:
         data = json.loads(path.read_bytes().decode("utf-8"))
+    except OSError as exc:
+        raise InputError(f"cannot read the label file: {exc.strerror}", path) from None
     except UnicodeDecodeError as exc:
         raise InputError(f"not UTF-8 text ({exc.reason} at byte {exc.start})", path) from None
     except json.JSONDecodeError as exc:
