@@ -167,6 +167,8 @@ def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, dro
     for name, values in named.items():
         if not np.issubdtype(values.dtype, np.number):
             raise InputError(f"field {name} holds {values.dtype}, not numbers", where)
+        if np.issubdtype(values.dtype, np.complexfloating):
+            raise InputError(f"field {name} holds {values.dtype}, not real numbers", where)
     points = np.zeros((n, 4), dtype=np.float32)
     with np.errstate(over="ignore"):  # float64 beyond float32's range: judged as given below
         for k, name in enumerate(("x", "y", "z", "intensity")):
