@@ -135,6 +135,55 @@ def test_complex_coordinates_are_refused(tmp_path, scan):
         read_points(path)
 
 
+PCD_HEADER_FUZZ = """\
+import sys, random, numpy as np
+from pathlib import Path
+from rangekit.errors import InputError
+from rangekit.io.points import read_points
+folder = Path(sys.argv[1]); seed = int(sys.argv[2]); cases = int(sys.argv[3])
+rng = random.Random(seed)
+n = 1500
+pts = np.random.default_rng(seed).uniform(-20, 20, (n, 4)).astype("<f4")
+names = ["x", "y", "z", "intensity", "ring", "_", "rgb", "t"]
+for k in range(cases):
+    m = rng.randint(3, 7)
+    fields = [rng.choice(names) for _ in range(m)]
+    if rng.random() < 0.7:
+        fields[:3] = ["x", "y", "z"]
+    sizes = [rng.choice([1, 2, 4, 4, 4, 8]) for _ in range(m)]
+    types = [rng.choice("FFUI") for _ in range(m)]
+    counts = [rng.choice([1, 1, 1, 2, 4, 0]) for _ in range(m)]
+    data = rng.choice(["binary", "ascii", "binary_compressed", "binary"])
+    width = rng.choice([n, n // 2, n * 2, 0])
+    height = rng.choice([1, 1, 3])
+    header = (f"VERSION 0.7\\nFIELDS {' '.join(fields)}\\nSIZE {' '.join(map(str, sizes))}\\nTYPE {' '.join(types)}\\n"
+              f"COUNT {' '.join(map(str, counts))}\\nWIDTH {width}\\nHEIGHT {height}\\nVIEWPOINT 0 0 0 1 0 0 0\\n"
+              f"POINTS {width * height}\\nDATA {data}\\n")
+    body = pts.tobytes()[: rng.choice([len(pts.tobytes()), 1000, 0])]
+    path = folder / f"case{k}.pcd"
+    path.write_bytes(header.encode() + body)
+    print(k, header.replace("\\n", "|"), flush=True)
+    try:
+        read_points(path)
+        print(k, "OK", flush=True)
+    except InputError:
+        print(k, "InputError", flush=True)
+    except Exception as exc:
+        print(k, "OTHER", type(exc).__name__, str(exc)[:200], flush=True)
+"""
+
+
+def test_fuzz_pcd_headers_give_the_points_or_a_clear_error_in_a_child(tmp_path):
+    # Seeded: 50 PCD headers of random fields (x y z, intensity, ring, "_" padding, repeats), sizes, types,
+    # counts, encodings and point counts, read in one child process, since open3d crashes natively on some.
+    child = subprocess.run([sys.executable, "-c", PCD_HEADER_FUZZ, str(tmp_path), "7", "50"], capture_output=True,
+                           text=True, timeout=300)
+    lines = child.stdout.splitlines()
+    assert child.returncode == 0, (lines[-2:], child.stderr[-300:])
+    results = [line.split(" ", 2)[1] for line in lines if line.split(" ", 2)[1] in ("OK", "InputError", "OTHER")]
+    assert len(results) == 50 and "OTHER" not in results, [line for line in lines if "OTHER" in line]
+
+
 # ------------------------------------------------------------------ ring columns
 HDL32_STEPS = 1084
 
