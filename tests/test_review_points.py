@@ -184,6 +184,36 @@ def test_fuzz_pcd_headers_give_the_points_or_a_clear_error_in_a_child(tmp_path):
     assert len(results) == 50 and "OTHER" not in results, [line for line in lines if "OTHER" in line]
 
 
+def ply_bytes(scan, ring_type: str = "", encoding: str = "binary_little_endian") -> bytes:
+    """``scan`` as a PLY of float x, y, z, intensity (and a ``ring_type`` ring): as plyfile writes numpy types."""
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")]
+    kinds = {"ushort": "<u2", "short": "<i2", "uint": "<u4", "uint16": "<u2"}
+    if ring_type:
+        fields.append(("ring", kinds[ring_type]))
+    vertices = np.zeros(len(scan.points), fields)
+    for k, name in enumerate(("x", "y", "z", "intensity")):
+        vertices[name] = scan.points[:, k]
+    if ring_type:
+        vertices["ring"] = scan.laser
+    header = (f"ply\nformat {encoding} 1.0\nelement vertex {len(vertices)}\n"
+              + "".join(f"property {'float' if kind == '<f4' else ring_type} {name}\n" for name, kind in fields)
+              + "end_header\n").encode()
+    if encoding == "ascii":
+        return header + "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in vertices.tolist()).encode()
+    return header + vertices.tobytes()
+
+
+@pytest.mark.parametrize("encoding, keep", [("binary_little_endian", 0.5), ("binary_little_endian", 0.999),
+                                            ("ascii", 0.5)])
+def test_a_truncated_ply_is_refused(tmp_path, scan, encoding, keep):
+    # open3d only warned "Read PLY failed" and gave back every point, the missing ones as zeros or garbage.
+    data = ply_bytes(scan, encoding=encoding)
+    path = tmp_path / "cut.ply"
+    path.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(InputError, match=r"cut.ply: the file is truncated: its header describes 12494 vertex"):
+        read_points(path)
+
+
 # ------------------------------------------------------------------ ring columns
 HDL32_STEPS = 1084
 

@@ -274,6 +274,8 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
         ) from None
     if path.stat().st_size == 0:
         raise InputError("the file is empty (0 bytes)", path)
+    if path.suffix.lower() == ".ply":
+        _require_ply_data(path)
     renamed = _pcd_with_unique_fields(path) if path.suffix.lower() == ".pcd" else None
     if renamed is None:
         cloud = _open3d_read(o3d, path, path)
@@ -302,6 +304,55 @@ def _open3d_read(o3d, file: Path, path: Path):
     except RuntimeError as exc:
         reason = re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).split(": ")[-1].strip()
         raise InputError(f"open3d cannot read it: {reason}", path) from None
+
+
+_PLY_TYPE_BYTES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+                   "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8}
+"""Bytes of each PLY property type."""
+
+
+def _ply_header(path: Path) -> tuple[bytes, str, list[tuple[str, int, int | None]]] | None:
+    """A PLY's header bytes, its format and its elements (name, count, bytes per item or None with a list
+    property); None when there is no header to read (open3d refuses the file)."""
+    with open(path, "rb") as stream:
+        head = stream.read(_PCD_HEADER_BYTES)
+    end = head.find(b"\nend_header")
+    stop = head.find(b"\n", end + 1)
+    if end < 0 or stop < 0:
+        return None
+    fmt, elements = "", []
+    for words in (line.split() for line in head[:stop].decode("latin-1").splitlines()):
+        if words[:1] == ["format"] and len(words) > 1:
+            fmt = words[1]
+        elif words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
+            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["property"] and len(words) > 2 and elements:
+            size = _PLY_TYPE_BYTES.get(words[1])
+            if words[1] == "list" or size is None or elements[-1][2] is None:
+                elements[-1][2] = None
+            else:
+                elements[-1][2] += size
+    return head[: stop + 1], fmt, [tuple(e) for e in elements]
+
+
+def _require_ply_data(path: Path) -> None:
+    """An ``InputError`` when a PLY holds fewer vertices than its header describes (open3d only warns, and
+    gives back the missing ones as zeros or garbage)."""
+    header = _ply_header(path)
+    if header is None:
+        return
+    head, fmt, elements = header
+    vertices = next((count for name, count, _ in elements if name == "vertex"), 0)
+    if fmt.startswith("binary") and all(size is not None for _, _, size in elements):
+        expected = len(head) + sum(count * size for _, count, size in elements)
+        if path.stat().st_size < expected:
+            raise InputError(f"the file is truncated: its header describes {vertices} vertex records, "
+                             f"{expected} bytes in all, the file has {path.stat().st_size}", path)
+    elif fmt == "ascii" and [name for name, _, _ in elements[:1]] == ["vertex"]:
+        rows = sum(1 for line in path.read_bytes()[len(head):].splitlines() if line.strip())
+        if rows < vertices:
+            raise InputError(f"the file is truncated: its header describes {vertices} vertex records, the file "
+                             f"holds {rows} rows", path)
 
 
 _PCD_HEADER_BYTES = 1 << 16
