@@ -214,6 +214,23 @@ def test_a_truncated_ply_is_refused(tmp_path, scan, encoding, keep):
         read_points(path)
 
 
+@pytest.mark.parametrize("ring_type", ["ushort", "uint16"])
+def test_a_ply_ushort_ring_is_read(tmp_path, scan, ring_type):
+    # open3d skips "ushort" (plyfile's name of uint16) with only a warning: the ring column was lost.
+    path = tmp_path / "ring.ply"
+    path.write_bytes(ply_bytes(scan, ring_type))
+    cloud = read_points(path)
+    assert np.array_equal(cloud.points, scan.points) and np.array_equal(cloud.ring, scan.laser)
+
+
+@pytest.mark.parametrize("ring_type", ["short", "uint"])
+def test_a_ply_ring_in_a_type_open3d_skips_is_refused(tmp_path, scan, ring_type):
+    path = tmp_path / "ring.ply"
+    path.write_bytes(ply_bytes(scan, ring_type))
+    with pytest.raises(InputError, match=rf"ring.ply: property ring is {ring_type}, a type open3d does not read"):
+        read_points(path)
+
+
 # ------------------------------------------------------------------ ring columns
 HDL32_STEPS = 1084
 

@@ -276,12 +276,14 @@ def _read_open3d(path: Path) -> dict[str, np.ndarray]:
         raise InputError("the file is empty (0 bytes)", path)
     if path.suffix.lower() == ".ply":
         _require_ply_data(path)
-    renamed = _pcd_with_unique_fields(path) if path.suffix.lower() == ".pcd" else None
+        renamed = _ply_with_sized_types(path)
+    else:
+        renamed = _pcd_with_unique_fields(path) if path.suffix.lower() == ".pcd" else None
     if renamed is None:
         cloud = _open3d_read(o3d, path, path)
     else:
         with tempfile.TemporaryDirectory() as folder:
-            copy = Path(folder) / "renamed.pcd"
+            copy = Path(folder) / f"renamed{path.suffix.lower()}"
             copy.write_bytes(renamed)
             cloud = _open3d_read(o3d, copy, path)
     if "positions" not in cloud.point:
@@ -353,6 +355,33 @@ def _require_ply_data(path: Path) -> None:
         if rows < vertices:
             raise InputError(f"the file is truncated: its header describes {vertices} vertex records, the file "
                              f"holds {rows} rows", path)
+
+
+_PLY_RENAMED_TYPES = {"ushort": "uint16"}
+"""A PLY type name open3d skips (with only a warning) -> the name of the same type it reads."""
+_PLY_UNREAD_TYPES = ("char", "int8", "short", "int16", "uint", "uint32")
+"""PLY types open3d's tensor reader skips under every name (it reads uint8, uint16, int32, float, double)."""
+
+
+def _ply_with_sized_types(path: Path) -> bytes | None:
+    """The PLY's bytes with ``ushort`` (plyfile's name of uint16) renamed ``uint16``, which open3d reads, or None
+    when it has none; an ``InputError`` for a column rangekit reads in a type open3d skips under every name."""
+    header = _ply_header(path)
+    if header is None:
+        return None
+    head = header[0]
+    lines, renamed = head.split(b"\n"), False
+    for k, line in enumerate(lines):
+        words = line.decode("latin-1").split()
+        if words[:1] != ["property"] or len(words) != 3:
+            continue
+        if words[1] in _PLY_UNREAD_TYPES and words[2].lower() in FIELD_ALIASES:
+            raise InputError(f"property {words[2]} is {words[1]}, a type open3d does not read (it reads uchar, "
+                             "ushort, int, float, double); store it as one of those", path)
+        if words[1] in _PLY_RENAMED_TYPES:
+            lines[k] = f"property {_PLY_RENAMED_TYPES[words[1]]} {words[2]}".encode("latin-1")
+            renamed = True
+    return b"\n".join(lines) + path.read_bytes()[len(head):] if renamed else None
 
 
 _PCD_HEADER_BYTES = 1 << 16
