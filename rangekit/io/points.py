@@ -326,8 +326,8 @@ def _ply_header(path: Path) -> tuple[bytes, str, list[tuple[str, int, int | None
     for words in (line.split() for line in head[:stop].decode("latin-1").splitlines()):
         if words[:1] == ["format"] and len(words) > 1:
             fmt = words[1]
-        elif words[:1] == ["element"] and len(words) == 3 and words[2].isdigit():
-            elements.append([words[1], int(words[2]), 0])
+        elif words[:1] == ["element"] and len(words) == 3:  # a count that is no number: open3d refuses the file
+            elements.append([words[1], int(words[2]) if words[2].isdigit() else 0, 0])
         elif words[:1] == ["property"] and len(words) > 2 and elements:
             size = _PLY_TYPE_BYTES.get(words[1])
             if words[1] == "list" or size is None or elements[-1][2] is None:
