@@ -497,3 +497,17 @@ def test_cli_errors_on_point_inputs_are_one_line_without_a_traceback(tmp_path, s
         output = run.stdout + run.stderr
         assert run.returncode == 2 and "Traceback" not in output, output
         assert message in " ".join(output.split()), output
+
+
+def test_kitti_format_labels_far_past_any_lidar_are_refused(tmp_path, scan):
+    # A location of 1e300 m became an inf in the shard's boxes tensor.
+    from rangekit.datasets.point_frames import FileFrames
+
+    (tmp_path / "points").mkdir()
+    (tmp_path / "labels").mkdir()
+    scan.points.astype("<f4").tofile(tmp_path / "points" / "000000.bin")
+    (tmp_path / "labels" / "000000.txt").write_text(KITTI_CAR + KITTI_CAR.replace("16.70", "1e300"))
+    (tmp_path / "calib.txt").write_text(KITTI_CALIB.format(dx="0.0"))
+    frames = FileFrames([tmp_path / "points"], labels=tmp_path / "labels", calib=tmp_path / "calib.txt")
+    with pytest.raises(InputError, match=r"000000.txt \[box 1\]: the box's centre or size lies beyond 1000 m"):
+        frames.read(0)
