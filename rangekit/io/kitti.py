@@ -17,7 +17,7 @@ from ..boxes import Boxes
 from ..errors import InputError
 from ..frame import Frame
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
-from .open3d_files import read_open3d_cloud
+from .open3d_files import read_open3d_columns
 
 KITTI_CLASSES: tuple[str, ...] = (
     "Car",
@@ -164,15 +164,14 @@ def _without_non_measurements(points: np.ndarray, path: Path, drop: bool) -> np.
 
 
 def _read_open3d(path: Path) -> np.ndarray:
-    cloud = read_open3d_cloud(path)
-    if "positions" not in cloud.point:
-        raise InputError("no points could be read (empty or not a point cloud)", path)
-    xyz = cloud.point["positions"].numpy().astype(np.float32)
-    out = np.zeros((len(xyz), 4), dtype=np.float32)
-    out[:, :3] = xyz
+    """A ``.pcd`` / ``.ply`` scan as (N, 4) float32 x, y, z, intensity (0 where the file has none)."""
+    columns = read_open3d_columns(path)
+    out = np.zeros((len(columns["x"]), 4), dtype=np.float32)
+    for k, key in enumerate(("x", "y", "z")):
+        out[:, k] = columns[key]
     for key in ("intensity", "reflectance", "intensities"):
-        if key in cloud.point:
-            out[:, 3] = cloud.point[key].numpy().reshape(-1).astype(np.float32)
+        if key in columns:
+            out[:, 3] = columns[key]
             break
     return out
 

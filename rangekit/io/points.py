@@ -29,18 +29,9 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
+from .fields import FIELD_ALIASES, FIELDS
 from .kitti import MIN_SCAN_POINTS
-from .open3d_files import read_open3d_cloud
-
-FIELDS: tuple[str, ...] = ("x", "y", "z", "intensity", "ring")
-"""The columns rangekit uses: coordinates (m, sensor frame), intensity, and the point's laser ring."""
-
-FIELD_ALIASES: dict[str, str] = {
-    "x": "x", "y": "y", "z": "z",
-    "intensity": "intensity", "intensities": "intensity", "reflectance": "intensity", "i": "intensity",
-    "ring": "ring", "laser": "ring", "laser_id": "ring", "channel": "ring", "beam": "ring",
-}
-"""Field names as inputs spell them (lower case) -> rangekit's column names (:data:`FIELDS`)."""
+from .open3d_files import read_open3d_columns
 
 SKIP = "_"
 """A ``--columns`` name starting with this marks a column to skip (``_time``, ``_``)."""
@@ -135,7 +126,7 @@ def read_points(path: str | Path, layout: PointLayout | None = None, drop_nonfin
     elif suffix == ".npy":
         columns = _read_npy(path, layout)
     elif suffix in (".pcd", ".ply"):
-        columns = _read_open3d(path)
+        columns = read_open3d_columns(path)
     else:
         raise InputError(f"unsupported point-cloud extension {suffix!r} (expected {', '.join(SUFFIXES)})", path)
     hint = (f" when read as {layout.describe()}: check --columns and --point-dtype (float64 values read as "
@@ -166,6 +157,8 @@ def cloud_from_columns(columns: Mapping[str, np.ndarray], where: str | Path, dro
     for name, values in named.items():
         if not np.issubdtype(values.dtype, np.number):
             raise InputError(f"field {name} holds {values.dtype}, not numbers", where)
+        if np.issubdtype(values.dtype, np.complexfloating):
+            raise InputError(f"field {name} holds {values.dtype}, not real numbers", where)
     points = np.zeros((n, 4), dtype=np.float32)
     with np.errstate(over="ignore"):  # float64 beyond float32's range: judged as given below
         for k, name in enumerate(("x", "y", "z", "intensity")):
@@ -235,6 +228,9 @@ def _read_npy(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
         array = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise InputError(f"not a readable .npy array: {exc}", path) from None
+    except MemoryError:
+        raise InputError(f"not a readable .npy array: its header claims shape {_npy_shape(path)}, more than memory "
+                         f"holds (the file has {path.stat().st_size} bytes)", path) from None
     if array.dtype.names:
         if array.ndim != 1:
             array = array.reshape(-1)
@@ -248,19 +244,12 @@ def _read_npy(path: Path, layout: PointLayout) -> dict[str, np.ndarray]:
     return _named(array, layout)
 
 
-def _read_open3d(path: Path) -> dict[str, np.ndarray]:
-    """A PCD's or PLY's fields through open3d's tensor API (ascii, binary and binary_compressed PCD)."""
-    cloud = read_open3d_cloud(path)
-    if "positions" not in cloud.point:
-        raise InputError(f"open3d read no points: not a {path.suffix[1:].upper()} point cloud, or a damaged one", path)
-    columns: dict[str, np.ndarray] = {}
-    for key in cloud.point:
-        values = cloud.point[key].numpy()
-        if key == "positions":
-            columns.update(x=values[:, 0], y=values[:, 1], z=values[:, 2])
-        elif values.ndim == 1 or values.shape[1] == 1:
-            columns[key] = values.reshape(-1)
-    return columns
+def _npy_shape(path: Path) -> tuple[int, ...]:
+    """The shape a ``.npy`` file's header gives (the header numpy has already read once)."""
+    with open(path, "rb") as stream:
+        version = np.lib.format.read_magic(stream)
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        return read_header(stream)[0]
 
 
 def _finite_rows(xyz: np.ndarray) -> np.ndarray:
