@@ -237,6 +237,17 @@ def test_label_with_non_positive_size(tmp_path, calib):
         kitti.read_labels(path, calib)
 
 
+@pytest.mark.parametrize("field, value", [(10, "1e300"), (12, "-2000"), (9, "1e39")])
+def test_label_far_past_any_lidar_names_the_line(tmp_path, calib, field, value):
+    # Finite in float64, but inf (1e300, 1e39) or meaningless (2 km) once a shard stores float32 boxes.
+    fields = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57".split()
+    fields[field] = value
+    path = tmp_path / "label.txt"
+    path.write_text("Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57\n" + " ".join(fields) + "\n")
+    with pytest.raises(InputError, match=r"\[line 2\]: object 1 has a size or location beyond 1000 m"):
+        kitti.read_labels(path, calib)
+
+
 def test_calib_missing_a_matrix(kitti_root, tmp_path):
     text = (kitti_root / "training" / "calib" / "000000.txt").read_text()
     path = tmp_path / "calib.txt"

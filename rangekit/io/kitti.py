@@ -355,6 +355,11 @@ def read_labels(label_path: str | Path, calib: KittiCalib, classes: tuple[str, .
     if bad.any():
         first = int(np.argmax(bad))
         raise InputError(f"object {first} has a non-positive dimension", path, f"line {row_lines[first]}")
+    far = (np.abs(table[:, 7:13]) > MAX_RANGE_M).any(axis=1)
+    if far.any():
+        first = int(np.argmax(far))
+        raise InputError(f"object {first} has a size or location beyond {MAX_RANGE_M:g} m (no lidar measures it)", path,
+                         f"line {row_lines[first]}")
 
     to_velo = calib.rect_to_velo
     # Box centre: KITTI's location is the bottom-face centre; the camera's y axis points down.
