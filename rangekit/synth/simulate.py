@@ -72,6 +72,8 @@ def simulate(spec: SensorSpec, scene: Scene, seed: int = 0) -> SimScan:
     if spec.angular_noise > 0:
         azimuth = azimuth + spec.angular_noise * angle_noise[0]
         inclination = inclination + spec.angular_noise * angle_noise[1]
+    if spec.azimuth_jitter > 0:  # its own stream, so scans without jitter keep their bytes
+        azimuth = azimuth + spec.azimuth_jitter * np.random.default_rng([13, seed]).uniform(-1.0, 1.0, n_rays)
     cos_az, sin_az, cos_inc = np.cos(azimuth), np.sin(azimuth), np.cos(inclination)
     shift = np.repeat(spec.horizontal_offset, steps)
     origin = np.stack([-shift * sin_az, shift * cos_az, np.repeat(spec.height, steps)])

@@ -42,7 +42,9 @@ class SensorSpec:
     each shot drops out with probability ``dropout``. Coordinates
     are stored to ``quantum`` metres (KITTI: 1 mm; 0 keeps full float32).
     ``horizontal_offset`` (m, per laser, None for zeros) moves each emitter
-    to the left of its beam.
+    to the left of its beam. ``azimuth_jitter`` (rad) moves every shot's
+    azimuth by a uniform amount within +-jitter (0: shots on the regular grid),
+    as a motion-compensated or resampled cloud has no regular shot grid.
     """
 
     inclination: np.ndarray
@@ -57,6 +59,7 @@ class SensorSpec:
     dropout: float = 0.02
     quantum: float = 0.001
     horizontal_offset: np.ndarray | None = None
+    azimuth_jitter: float = 0.0
 
     def __post_init__(self) -> None:
         self.inclination = np.asarray(self.inclination, dtype=np.float64).reshape(-1)
@@ -80,8 +83,8 @@ class SensorSpec:
         self.azimuth_steps = int(self.azimuth_steps)
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"SensorSpec: dropout is a probability in [0, 1), got {self.dropout}")
-        if min(self.range_noise, self.angular_noise, self.quantum) < 0:
-            raise ConfigError("SensorSpec: range_noise, angular_noise and quantum must be non-negative")
+        if min(self.range_noise, self.angular_noise, self.quantum, self.azimuth_jitter) < 0:
+            raise ConfigError("SensorSpec: range_noise, angular_noise, quantum and azimuth_jitter must be non-negative")
         if not self.bright_reflectance > 0:
             raise ConfigError(f"SensorSpec: bright_reflectance must be positive, got {self.bright_reflectance}")
         if not 0.0 <= self.min_range < self.max_range:
