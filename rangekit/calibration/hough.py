@@ -32,10 +32,13 @@ from ..errors import ConfigError, EstimationError, InputError
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
 from .height_prior import HeightPrior, apply_height_prior
 from .klines import KLines, moments
+from .seeding import height_curve, seed_lasers
 from ..sensor import LaserIntrinsics
 from .shot_grid import estimate_shot_grid
 
 
+_SEED_ROUNDS = 3
+"""Rounds of seeding lasers from the height curve (each after the refinement of the last round's seeds)."""
 _JOINT_POINTS = 400_000
 """Points (an even subsample) that several frames refine on together, and that fit the shot grid."""
 
@@ -220,6 +223,14 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
             extra = np.zeros((0, 2))
         if len(extra):
             lines = fit.run(np.vstack([lines, extra]), first=False)
+    # Lasers that see only a road ring leave no peak: seed them from the found lasers' height curve.
+    curve = height_curve(d, lines, fit)
+    for _ in range(_SEED_ROUNDS if curve is not None else 0):
+        seeds = seed_lasers(d, z, fit, curve, cfg)
+        if not len(seeds):
+            break
+        fit.curve = curve
+        lines = fit.run(np.vstack([lines, seeds]), first=False)
     return lines, acc, fit
 
 

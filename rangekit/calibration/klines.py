@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..sensor import LaserIntrinsics, RowTable
+from .seeding import CURVE_TOLERANCE, HeightCurve, ill_conditioned
 
 if TYPE_CHECKING:
     from .hough import HoughConfig
@@ -43,6 +44,8 @@ class KLines:
         self.support = np.zeros(0, dtype=np.int64)
         self.n_lines = 0
         self.sigma = (cfg.height_step, cfg.tan_step)
+        self.curve: HeightCurve | None = None
+        """When set, lines whose own height is ill-conditioned take it from this curve and fit only their slope."""
 
     def assign(self, lines: np.ndarray) -> None:
         """Give each point to its nearest line (least inclination error); lines sorted by slope, descending."""
@@ -91,7 +94,7 @@ class KLines:
             self._update_sigma(e)
             fit = self.inlier & (self.second > gate) if self.exhaustive else self.inlier
             lines = self._refit(lines, fit)
-            if it < 2:  # the check moves a tilted line at once; later iterations only polish
+            if it < 2 and self.curve is None:  # the check moves a tilted line at once; later iterations only polish
                 lines = self._trust_the_core(lines, self.inlier)
             lines = self._prune(self._merge(lines))
         self.assign(lines)
@@ -123,6 +126,15 @@ class KLines:
         new = lines.copy()
         new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
         new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+        if self.curve is not None:
+            # Held: lines whose own height is ill-conditioned or strays off the curve (a line drawn along
+            # the road through several rings would otherwise run off with their points).
+            astray = np.abs(new[:, 0] - self.curve(new[:, 1])) > CURVE_TOLERANCE
+            held = (ill_conditioned(n, sd, sdd) | astray) & (sdd > 0)
+            t = lines[held, 1]
+            for _ in range(3):  # the curve's height moves little with the slope: a few fixed-point steps
+                t = (sdz[held] - self.curve(t) * sd[held]) / sdd[held]
+            new[held] = np.column_stack([self.curve(t), t])
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
         # A line that drifts out of the height range searched is no laser (e.g. the ground plane itself,
         # z = ground height for every d, which a set of ground rings fits); its support goes.
@@ -201,6 +213,7 @@ class KLines:
         starts = np.searchsorted(rows, np.arange(n_l + 1))
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
+        lo_h, hi_h = self.cfg.height_range
         for a, b in candidates:
             if gone[a] or gone[b]:
                 continue
@@ -213,6 +226,8 @@ class KLines:
             line = fit_line(d2[near], z2[near]) if near.sum() >= 3 else None
             if line is None:
                 continue
+            if not lo_h <= line[0] <= hi_h:
+                continue  # two road rings share a line along the road itself, no laser's
             near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
             n_a = starts[a + 1] - starts[a]
             if near[:n_a].mean() < 0.9 or near[n_a:].mean() < 0.9:
