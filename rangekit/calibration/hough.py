@@ -377,20 +377,24 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         free = np.flatnonzero(alive)
         d_free, z_free = d[free], z[free]
         claimed = np.zeros(len(free), dtype=bool)
+        ground = np.zeros(len(free), dtype=bool)
         for hi, ti in peaks:
             need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
             line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
             if line is None or take.sum() < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
+                if line is None and take.sum() >= max(need, cfg.min_laser_points):
+                    ground |= take  # a ridge of road points (rings): their votes go, their lasers come from seeding
                 continue
             lines.append(line)
             strengths.append(float(smooth[hi, ti]))
             members.append(int(take.sum()))
             peaks_seen.append((hi, ti))
             claimed |= take
-        if claimed.any():
-            _vote(work, d_free[claimed], z_free[claimed], -1.0, cfg.tan_step)
-            alive[free[claimed]] = False
+        gone = claimed | ground
+        if gone.any():
+            _vote(work, d_free[gone], z_free[gone], -1.0, cfg.tan_step)
+            alive[free[gone]] = False
     acc.peaks = np.array(peaks_seen, dtype=np.int64).reshape(-1, 2)
     if not lines:
         raise EstimationError("no laser found: the Hough accumulator holds no peak that a set of points follows")

@@ -204,7 +204,10 @@ class KLines:
         i, j = np.triu_indices(n_l, 1)
         line, _ = pooled_fit(m[:, i] + m[:, j])
         rms = np.maximum(rms_about(m[:, i], line), rms_about(m[:, j], line))
-        ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen))
+        lo_h, hi_h = self.cfg.height_range
+        # Two road rings share a line along the road itself (at the road's height), no laser's.
+        along_road = (line[0] < lo_h) | (line[0] > hi_h)
+        ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen) & ~along_road)
         if len(ok) == 0:
             return lines
         candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
@@ -213,7 +216,6 @@ class KLines:
         starts = np.searchsorted(rows, np.arange(n_l + 1))
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
-        lo_h, hi_h = self.cfg.height_range
         for a, b in candidates:
             if gone[a] or gone[b]:
                 continue
@@ -227,7 +229,7 @@ class KLines:
             if line is None:
                 continue
             if not lo_h <= line[0] <= hi_h:
-                continue  # two road rings share a line along the road itself, no laser's
+                continue
             near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
             n_a = starts[a + 1] - starts[a]
             if near[:n_a].mean() < 0.9 or near[n_a:].mean() < 0.9:
