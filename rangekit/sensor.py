@@ -30,6 +30,8 @@ from .atomic import write_atomic
 from .conventions import TWO_PI, column_to_azimuth
 from .errors import ConfigError, InputError
 
+PRIOR_FLAGS = ("seeded", "height-curve", "height-prior")
+"""Per-laser flags of the Hough estimator that say a laser's geometry came partly from a prior."""
 _LUT_MIN_DISTANCE = 0.5
 """Points nearer than this (m, horizontal) skip the row lookup table and are solved exactly."""
 _LUT_S_BINS = 256
@@ -252,6 +254,13 @@ class LaserIntrinsics:
         for note in self.diagnostics.get("warnings", []):
             lines.append(f"warning: {note}")
         return "\n".join(lines)
+
+    def prior_rows(self) -> dict[int, list[str]]:
+        """Rows whose geometry the estimator took partly from a prior, with which: "seeded" (found by the
+        height curve, no Hough peak), "height-curve" (height held on the found lasers' curve) or
+        "height-prior" (height shrunk toward its emitter block's curve)."""
+        flags = self.diagnostics.get("per_laser", {}).get("flags", [])
+        return {i: [p for p in f if p in PRIOR_FLAGS] for i, f in enumerate(flags) if any(p in PRIOR_FLAGS for p in f)}
 
     def low_confidence_rows(self) -> list[int]:
         """Rows the estimator flagged (weak or merged peak, few points, short distance span)."""

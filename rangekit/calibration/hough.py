@@ -172,21 +172,23 @@ def hough_estimate(
         frames = [f for f in frames if len(f[1]) >= cfg.min_points]
         xyz, d, frame = _stack(frames)
         z = xyz[:, 2]
+    seeded = np.concatenate([f[3] for f in found])
     if len(found) == 1:
-        lines, acc, fit = found[0]
+        lines, acc, fit, _ = found[0]
     else:
         stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
         acc = accumulate(d[::stride], z[::stride], cfg)
         # Refine on an even subsample of all frames, then polish on every point.
         stride = max(1, int(math.ceil(len(d) / _JOINT_POINTS)))
         sub = KLines(d[::stride], z[::stride], cfg)
+        sub.curve = next((f[2].curve for f in found if f[2].curve is not None), None)
         lines = sub.run(np.vstack([f[0] for f in found]), first=False)
         fit = KLines(d, z, cfg)
-        fit.sigma = sub.sigma
+        fit.sigma, fit.curve = sub.sigma, sub.curve
         lines = fit.run(lines, first=False, iterations=2)
     lines = _choose(fit, lines, num_lasers, cfg)
     acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
-    intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg)
+    intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg, seeded)
     if far_points:
         intrinsics.diagnostics["points_beyond_max_range"] = far_points
         notes.append(
@@ -205,8 +207,12 @@ def _stack(frames: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.
     return xyz, d, frame
 
 
-def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, HoughAccumulator, "KLines"]:
-    """One frame's lasers: greedy Hough extraction on a subsample, refined on all its points."""
+def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, HoughAccumulator, "KLines", np.ndarray]:
+    """One frame's lasers: greedy Hough extraction on a subsample, refined on all its points.
+
+    Also returns the slopes of the lasers seeded from the height curve (:mod:`rangekit.calibration.seeding`)
+    that no Hough line had proposed.
+    """
     stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
     acc = accumulate(d[::stride], z[::stride], cfg)
     lines, _ = _extract(d[::stride], z[::stride], acc, cfg)
@@ -225,13 +231,16 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
             lines = fit.run(np.vstack([lines, extra]), first=False)
     # Lasers that see only a road ring leave no peak: seed them from the found lasers' height curve.
     curve = height_curve(d, lines, fit)
+    proposed = lines[:, 1].copy()
+    seeded = []
     for _ in range(_SEED_ROUNDS if curve is not None else 0):
         seeds = seed_lasers(d, z, fit, curve, cfg)
         if not len(seeds):
             break
         fit.curve = curve
+        seeded.extend(t for t in seeds[:, 1] if np.min(np.abs(proposed - t)) > 2 * cfg.tan_step)
         lines = fit.run(np.vstack([lines, seeds]), first=False)
-    return lines, acc, fit
+    return lines, acc, fit, np.array(seeded)
 
 
 def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -462,9 +471,14 @@ def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughCo
 
 
 # -------------------------------------------------------------------- result
-def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_frames: int, cfg: HoughConfig) -> LaserIntrinsics:
-    """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first)."""
+def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_frames: int, cfg: HoughConfig,
+            seeded: np.ndarray) -> LaserIntrinsics:
+    """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first).
+
+    ``seeded``: slopes of the lasers the height curve seeded (no Hough peak proposed them).
+    """
     n_l = len(lines)
+    source = _prior_sources(lines, fit, seeded, cfg)
     row, inl = fit.row, fit.inlier
     prior = _height_prior(d, z, lines, fit) if cfg.height_prior else None
     if prior is not None:
@@ -507,6 +521,9 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         },
         "warnings": [],
     }
+    for f, s in zip(flags, source):
+        if s != "none":
+            f.append(s)
     if prior is not None:
         diagnostics["height_prior_blocks"] = prior.blocks
         diagnostics["per_laser"]["height_sigma_mm"] = [float(v * 1000) for v in prior.height_sigma]
@@ -538,6 +555,24 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         diagnostics=diagnostics,
         horizontal_offset=horizontal,
     )
+
+
+def _prior_sources(lines: np.ndarray, fit: KLines, seeded: np.ndarray, cfg: HoughConfig) -> list[str]:
+    """Per laser, where its geometry came from besides its own points.
+
+    "seeded": the height curve found it (no Hough peak did) and gave its height; "height-curve": its own
+    height was ill-conditioned and the curve held it; "none" otherwise. (They become the lasers' flags.)
+    """
+    source = ["none"] * len(lines)
+    if fit.curve is None:
+        return source
+    held = fit.held_by_curve(lines)
+    for i, (is_held, t) in enumerate(zip(held, lines[:, 1])):
+        if len(seeded) and np.min(np.abs(seeded - t)) <= 2 * cfg.tan_step:
+            source[i] = "seeded"
+        elif is_held:
+            source[i] = "height-curve"
+    return source
 
 
 def _height_prior(d: np.ndarray, z: np.ndarray, lines: np.ndarray, fit: KLines) -> HeightPrior:

@@ -120,17 +120,11 @@ class KLines:
 
     def _refit(self, lines: np.ndarray, use: np.ndarray) -> np.ndarray:
         """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values."""
-        n, sd, sdd, sz, sdz = moments(self.row[use], self.d[use], self.z[use], len(lines))
-        det = n * sdd - sd * sd
-        ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
-        new = lines.copy()
-        new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
-        new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+        sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
+        n, sd, sdd, sz, sdz = sums
+        new = _free_fit(lines, *sums)
         if self.curve is not None:
-            # Held: lines whose own height is ill-conditioned or strays off the curve (a line drawn along
-            # the road through several rings would otherwise run off with their points).
-            astray = np.abs(new[:, 0] - self.curve(new[:, 1])) > CURVE_TOLERANCE
-            held = (ill_conditioned(n, sd, sdd) | astray) & (sdd > 0)
+            held = self._held(new, n, sd, sdd)
             t = lines[held, 1]
             for _ in range(3):  # the curve's height moves little with the slope: a few fixed-point steps
                 t = (sdz[held] - self.curve(t) * sd[held]) / sdd[held]
@@ -141,6 +135,20 @@ class KLines:
         lo, hi = self.cfg.height_range
         self.support[(new[:, 0] < lo) | (new[:, 0] > hi)] = 0
         return new
+
+    def _held(self, free: np.ndarray, n: np.ndarray, sd: np.ndarray, sdd: np.ndarray) -> np.ndarray:
+        """Lines the curve holds: their own height (``free`` fit) is ill-conditioned or strays off the curve
+        (a line drawn along the road through several rings would otherwise run off with their points)."""
+        astray = np.abs(free[:, 0] - self.curve(free[:, 1])) > CURVE_TOLERANCE
+        return (ill_conditioned(n, sd, sdd) | astray) & (sdd > 0)
+
+    def held_by_curve(self, lines: np.ndarray) -> np.ndarray:
+        """Which of the final ``lines`` (after :meth:`run`) the height curve holds; all False without a curve."""
+        if self.curve is None:
+            return np.zeros(len(lines), dtype=bool)
+        use = self.inlier
+        sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
+        return self._held(_free_fit(lines, *sums), *sums[:3])
 
     def _trust_the_core(self, lines: np.ndarray, use: np.ndarray, window: float = 0.2) -> np.ndarray:
         """Refit on its core the line whose core (most points within ``window`` m of distance) disagrees with the rest.
@@ -250,6 +258,16 @@ class KLines:
         order = np.argsort(-lines[:, 1], kind="stable")
         self.support = support[order]  # stays aligned with the lines until the next assignment
         return lines[order]
+
+
+def _free_fit(lines: np.ndarray, n, sd, sdd, sz, sdz) -> np.ndarray:
+    """Least-squares (h, t) per line from its sums of 1, d, d^2, z, d z; degenerate lines keep ``lines``' values."""
+    det = n * sdd - sd * sd
+    ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
+    new = lines.copy()
+    new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
+    new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+    return new
 
 
 def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tuple[np.ndarray, ...]:
