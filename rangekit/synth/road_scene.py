@@ -10,10 +10,14 @@ which some lasers hit 1-2.5 m away. Sensor frame: x forward, y left, z up, metre
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..boxes import Boxes
 from .scene import Scene
+from .sensors import SENSORS, sensor_spec
+from .simulate import SimScan, simulate
 
 EGO_ROOF = (0.7, 0.5, 0.55)
 """Half length, half width (m) and depth of the cabin roof box below the sensor."""
@@ -59,3 +63,22 @@ def _beyond(params: np.ndarray, radius: float) -> np.ndarray:
     """Which boxes lie wholly beyond ``radius`` (m) from the spin axis (footprint circle test)."""
     reach = np.hypot(params[:, 3], params[:, 4]) / 2.0
     return np.hypot(params[:, 0], params[:, 1]) - reach > radius
+
+
+HARD_RANGE_NOISE = 0.02
+"""Range noise (m, 1 sigma) of the hard sweeps: the Velodyne datasheets' +-2 cm accuracy."""
+HARD_ANGULAR_NOISE = 2e-4
+"""Jitter (rad, 1 sigma) of each shot's direction in the hard sweeps: spreads a road ring across its beam too."""
+
+
+def hard_sweep(sensor: str, seed: int = 0) -> SimScan:
+    """One sweep of a named sensor (:data:`~rangekit.synth.sensors.SENSORS`) with every hard case at once.
+
+    The open road of :func:`ego_road_scene` with the ego car, shots jittered
+    by up to half a shot (no regular shot grid), returns from 0.3 m on (the
+    car's roof), ``HARD_RANGE_NOISE`` and ``HARD_ANGULAR_NOISE``.
+    """
+    steps = SENSORS[sensor][3] if sensor in SENSORS else 1
+    spec = sensor_spec(sensor, azimuth_jitter=math.pi / steps, min_range=0.3, range_noise=HARD_RANGE_NOISE,
+                       angular_noise=HARD_ANGULAR_NOISE)
+    return simulate(spec, ego_road_scene(seed), seed=seed)
