@@ -219,17 +219,8 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
     lines = KLines(d[::stride], z[::stride], cfg, exhaustive=True).run(lines)
     fit = KLines(d, z, cfg)
     lines = fit.run(lines, first=False)
-    # A second look at the points no line explains: two lasers too close for one accumulator peak.
-    missed = ~fit.inlier
-    if missed.sum() >= max(cfg.min_laser_points, 0.25 * float(np.median(fit.support)), 100):
-        second = accumulate(d[missed], z[missed], cfg)
-        try:
-            extra, _ = _extract(d[missed], z[missed], second, cfg)
-        except EstimationError:
-            extra = np.zeros((0, 2))
-        if len(extra):
-            lines = fit.run(np.vstack([lines, extra]), first=False)
-    # Lasers that see only a road ring leave no peak: seed them from the found lasers' height curve.
+    # Lasers that see only a road ring leave no peak: seed them from the found lasers' height curve
+    # (before the second look, which would otherwise draw ghost lines through their rings).
     curve = height_curve(d, lines, fit)
     proposed = lines[:, 1].copy()
     seeded = []
@@ -240,6 +231,16 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
         fit.curve = curve
         seeded.extend(t for t in seeds[:, 1] if np.min(np.abs(proposed - t)) > 2 * cfg.tan_step)
         lines = fit.run(np.vstack([lines, seeds]), first=False)
+    # A second look at the points no line explains: two lasers too close for one accumulator peak.
+    missed = ~fit.inlier
+    if missed.sum() >= max(cfg.min_laser_points, 0.25 * float(np.median(fit.support)), 100):
+        second = accumulate(d[missed], z[missed], cfg)
+        try:
+            extra, _ = _extract(d[missed], z[missed], second, cfg)
+        except EstimationError:
+            extra = np.zeros((0, 2))
+        if len(extra):
+            lines = fit.run(np.vstack([lines, extra]), first=False)
     return lines, acc, fit, np.array(seeded)
 
 
@@ -438,16 +439,21 @@ def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughCo
     """The lines the data supports as lasers: all well-supported ones, or the ``num_lasers`` best.
 
     Well supported: at least ``support_fraction`` of the median line's points and, below half the
-    median, fitted no worse than three times the median line's RMS (a line through scattered clutter
-    gathers points spread evenly across its gate, not a laser's tight band).
+    median, fitted no worse than three times the median line's RMS, or no worse in angle (residual over
+    distance) than 1.5 times the median line (a line through scattered clutter gathers points spread evenly across
+    its gate, not a laser's tight band).
     """
     support = fit.support
     typical = float(np.median(support))
     rr = fit.row[fit.inlier]
     e = fit.residual(lines)[fit.inlier]
     rms = np.sqrt(np.bincount(rr, weights=e * e, minlength=len(lines)) / np.maximum(support, 1))
+    # Scatter in angle: a laser seeing only far walls fits loosely in height, as tightly as any in angle.
+    angle = e / fit.d[fit.inlier]
+    angular_rms = np.sqrt(np.bincount(rr, weights=angle * angle, minlength=len(lines)) / np.maximum(support, 1))
     # A loose fit is only suspect in a weak line: two unresolved lasers on one line fit loosely too.
-    plausible = (rms <= 3.0 * float(np.median(rms)) + 1e-4) | (support >= 0.5 * typical)
+    plausible = ((rms <= 3.0 * float(np.median(rms)) + 1e-4) | (support >= 0.5 * typical)
+                 | (angular_rms <= 1.5 * float(np.median(angular_rms))))
     strong = (support >= max(cfg.min_laser_points, cfg.support_fraction * typical)) & plausible
     if num_lasers is None:
         chosen = lines[strong]
