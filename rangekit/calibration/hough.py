@@ -500,6 +500,10 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
     n, sd, sdd, _, _ = moments(rr, dd, ee, n_l)
     var_d = np.maximum(sdd / np.maximum(n, 1) - (sd / np.maximum(n, 1)) ** 2, 1e-12)
     sigma_t = rms / np.sqrt(np.maximum(n, 1) * var_d)
+    held = np.array([src in ("seeded", "height-curve") for src in source])
+    if held.any():  # height from the curve: the slope's error is its points' scatter plus the curve's, over distance
+        sdd_h = np.maximum(sdd[held], 1e-12)
+        sigma_t[held] = np.sqrt(rms[held] ** 2 / sdd_h + (fit.curve.sigma * sd[held] / sdd_h) ** 2)
     hi, ti = acc.cell(lines[:, 0], lines[:, 1])
     # Peak strength: the strongest smoothed cell within 3 bins of the laser's line (a laser seen over a short
     # distance span leaves a ridge, not a point, and the refined line need not sit on its top).

@@ -26,6 +26,8 @@ WELL_CONDITIONED = 3.0
 """A laser's height serves the curve when its standard error is at most this many times the median laser's."""
 CURVE_TOLERANCE = 0.02
 """Farthest (m) a laser's free height may lie from the curve before the curve holds it (one block's spread)."""
+_CURVE_SIGMA_FLOOR = 1e-4
+"""Least height error (m) credited to the curve."""
 _EDGE_KNOTS = 4
 """Knots at each end of the curve whose straight line extends it beyond them."""
 _BIN = 0.5
@@ -58,6 +60,22 @@ class HeightCurve:
                 edge = 0 if end.start is None else -1
                 h = np.where(outside, self.height[edge] + rise * (t - self.slope[edge]), h)
         return h
+
+    @property
+    def sigma(self) -> float:
+        """Typical error (m) of the curve's height: the knots' scatter about the line through their neighbours.
+
+        Each interior knot is compared with the linear interpolation of the
+        knots either side (a robust sigma of those residuals, over sqrt(1.5)
+        for the neighbours' own errors); at least 0.1 mm.
+        """
+        if len(self.slope) < 3:
+            return _CURVE_SIGMA_FLOOR
+        t0, t1, t2 = self.slope[:-2], self.slope[1:-1], self.slope[2:]
+        h0, h1, h2 = self.height[:-2], self.height[1:-1], self.height[2:]
+        between = h0 + (h2 - h0) * (t1 - t0) / np.maximum(t2 - t0, 1e-12)
+        scatter = 1.4826 * float(np.median(np.abs(h1 - between))) / np.sqrt(1.5)
+        return max(scatter, _CURVE_SIGMA_FLOOR)
 
     def slopes(self, d: np.ndarray, z: np.ndarray, rounds: int = 3) -> np.ndarray:
         """Each point's slope t with z = h(t) + d t (fixed-point iteration from z / d)."""
