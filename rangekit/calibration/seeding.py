@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from .klines import KLines
 
 WELL_CONDITIONED = 3.0
-"""A laser's height serves the curve when its standard error is at most this many times the median laser's."""
+"""A laser's height serves the curve when its standard error is at most this many times the lower quartile laser's."""
 CURVE_TOLERANCE = 0.02
 """Farthest (m) a laser's free height may lie from the curve before the curve holds it (one block's spread)."""
 _CURVE_SIGMA_FLOOR = 1e-4
@@ -98,12 +98,15 @@ def height_conditioning(n: np.ndarray, sd: np.ndarray, sdd: np.ndarray) -> np.nd
 
 
 def ill_conditioned(n: np.ndarray, sd: np.ndarray, sdd: np.ndarray) -> np.ndarray:
-    """Lines whose height is over ``WELL_CONDITIONED`` times less certain than the median line's."""
+    """Lines whose height is over ``WELL_CONDITIONED`` times less certain than the lower quartile line's.
+
+    The quartile, not the median: on an open road most lasers see only rings, and the median line is one.
+    """
     cond = height_conditioning(n, sd, sdd)
     finite = np.isfinite(cond)
     if not finite.any():
         return np.ones(len(n), dtype=bool)
-    return cond > WELL_CONDITIONED * float(np.median(cond[finite]))
+    return cond > WELL_CONDITIONED * float(np.percentile(cond[finite], 25))
 
 
 def height_curve(d: np.ndarray, lines: np.ndarray, fit: KLines) -> HeightCurve | None:
