@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..sensor import LaserIntrinsics, RowTable
-from .seeding import CURVE_TOLERANCE, HeightCurve, ill_conditioned
+from .seeding import HeightCurve, height_conditioning
 
 if TYPE_CHECKING:
     from .hough import HoughConfig
@@ -119,16 +119,22 @@ class KLines:
         self.sigma = (max(sz, 1e-5), max(sa, 1e-7))
 
     def _refit(self, lines: np.ndarray, use: np.ndarray) -> np.ndarray:
-        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values."""
+        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values.
+
+        With a height curve, each line's height is the inverse-variance mean of its own least-squares
+        height and the curve's, and its slope is refitted with the height held there.
+        """
         sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
         n, sd, sdd, sz, sdz = sums
         new = _free_fit(lines, *sums)
         if self.curve is not None:
-            held = self._held(new, n, sd, sdd)
-            t = lines[held, 1]
+            weight = self._curve_weight(new, use, sums)
+            on = np.flatnonzero((weight > 0) & (sdd > 0))
+            w, t = weight[on], new[on, 1]
             for _ in range(3):  # the curve's height moves little with the slope: a few fixed-point steps
-                t = (sdz[held] - self.curve(t) * sd[held]) / sdd[held]
-            new[held] = np.column_stack([self.curve(t), t])
+                h = (1.0 - w) * new[on, 0] + w * self.curve(t)
+                t = (sdz[on] - h * sd[on]) / sdd[on]
+            new[on] = np.column_stack([(1.0 - w) * new[on, 0] + w * self.curve(t), t])
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
         # A line that drifts out of the height range searched is no laser (e.g. the ground plane itself,
         # z = ground height for every d, which a set of ground rings fits); its support goes.
@@ -136,19 +142,31 @@ class KLines:
         self.support[(new[:, 0] < lo) | (new[:, 0] > hi)] = 0
         return new
 
-    def _held(self, free: np.ndarray, n: np.ndarray, sd: np.ndarray, sdd: np.ndarray) -> np.ndarray:
-        """Lines the curve holds: their own height (``free`` fit) is ill-conditioned or strays off the curve
-        (a line drawn along the road through several rings would otherwise run off with their points)."""
-        astray = np.abs(free[:, 0] - self.curve(free[:, 1])) > CURVE_TOLERANCE
-        return (ill_conditioned(n, sd, sdd) | astray) & (sdd > 0)
+    def _curve_weight(self, free: np.ndarray, use: np.ndarray, sums: tuple[np.ndarray, ...]) -> np.ndarray:
+        """Per line, the curve's weight in its height: sigma_free^2 / (sigma_free^2 + sigma_curve^2).
+
+        sigma_free is the standard error of the line's own least-squares height (``free``, on its
+        points ``use``); a line whose own height leaves the height range searched (a line drawn along
+        the road through several rings) takes the curve's whole.
+        """
+        n, sd, sdd = sums[:3]
+        rows, d = self.row[use], self.d[use]
+        e = self.z[use] - free[rows, 0] - d * free[rows, 1]
+        rms = np.sqrt(np.bincount(rows, weights=e * e, minlength=len(free)) / np.maximum(n, 1))
+        sigma_free = np.maximum(rms, 1e-6) * height_conditioning(n, sd, sdd)
+        weight = np.where(np.isfinite(sigma_free), sigma_free**2 / (sigma_free**2 + self.curve.sigma**2), 1.0)
+        lo, hi = self.cfg.height_range
+        weight[(free[:, 0] < lo) | (free[:, 0] > hi)] = 1.0
+        return weight
 
     def held_by_curve(self, lines: np.ndarray) -> np.ndarray:
-        """Which of the final ``lines`` (after :meth:`run`) the height curve holds; all False without a curve."""
+        """Which of the final ``lines`` (after :meth:`run`) owe over half their height to the curve; all False
+        without a curve."""
         if self.curve is None:
             return np.zeros(len(lines), dtype=bool)
         use = self.inlier
         sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
-        return self._held(_free_fit(lines, *sums), *sums[:3])
+        return self._curve_weight(_free_fit(lines, *sums), use, sums) >= 0.5
 
     def _trust_the_core(self, lines: np.ndarray, use: np.ndarray, window: float = 0.2) -> np.ndarray:
         """Refit on its core the line whose core (most points within ``window`` m of distance) disagrees with the rest.

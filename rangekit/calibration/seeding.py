@@ -24,8 +24,6 @@ if TYPE_CHECKING:
 
 WELL_CONDITIONED = 3.0
 """A laser's height serves the curve when its standard error is at most this many times the lower quartile laser's."""
-CURVE_TOLERANCE = 0.02
-"""Farthest (m) a laser's free height may lie from the curve before the curve holds it (one block's spread)."""
 _CURVE_SIGMA_FLOOR = 1e-4
 """Least height error (m) credited to the curve."""
 _EDGE_KNOTS = 4
