@@ -262,13 +262,14 @@ def test_gates_hold_at_their_thresholds_and_judge_a_frame_of_one_point():
 
 def test_a_continuum_of_beams_fails_the_inclination_confidence_gate():
     """300 beams 0.13 degrees apart (a scan pattern with no distinct lasers, as a solid-state lidar's): the
-    estimator still finds lines, but it cannot tell neighbouring beams apart, and the gate says so."""
+    estimator still finds lines, but it cannot state their angles apart with confidence, and the gate says so.
+    (Since the height-curve seeding it even puts the rows right; the gate still refuses the angles.)"""
     from rangekit.calibration.hough import estimate_intrinsics
 
     spec = SensorSpec.uniform(300, fov_up=math.radians(15), fov_down=math.radians(-25), azimuth_steps=600)
     estimate = estimate_intrinsics(simulate(spec, Scene.random(0), seed=0).points)
     failures = {f.gate: f for f in check_estimate(estimate, QualityGates())}
-    assert failures["max_inclination_sigma_ratio"].measured > 1  # rows would swap
+    assert failures["max_inclination_sigma_ratio"].measured > QualityGates().max_inclination_sigma_ratio
 
 
 def test_two_beams_closer_than_their_uncertainty_fail_the_confidence_gate():
