@@ -1,0 +1,172 @@
+"""Estimation time per sweep and row accuracy of the Hough estimator on simulated and real sensors.
+
+Cases: one hard sweep of each simulated sensor (:func:`rangekit.synth.road_scene.hard_sweep`:
+open road, ego car, no shot grid; truth = the simulator's laser, scored on the
+points at least 2 m from the spin axis), the three real KITTI frames (truth
+from storage order) and the shared Ouster OS-0-128 scan (truth rows shipped
+with it), whichever are present. Each estimate gets the shuffled points and
+no laser count. Per case it prints the lasers found (against the true count),
+the share of points in their true row (rows are compared by index, as a
+user sees them) and the best wall-clock time of ``--repeat`` estimates (ms,
+after one warm-up estimate that pays the imports).
+
+``--baseline REF`` measures the estimator of git revision REF (default: the
+commit this branch started from) on the very same inputs in the same run: its
+``rangekit`` is exported to a temporary folder and run in a child process.
+Asserts nothing.
+
+    python bench/bench_sensors.py [--repeat 3] [--baseline 7bd3169] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("RANGEKIT_SHARED_DATA", REPO.parent / "shared" / "data"))
+BASELINE = "7bd3169"
+"""The commit before the height-curve seeding (the estimator the issue measured)."""
+
+
+def kitti_rows(points: np.ndarray) -> np.ndarray:
+    """KITTI stores each laser's points contiguously; a row starts where the azimuth in [0, 2 pi) drops."""
+    azimuth = np.mod(np.arctan2(points[:, 1], points[:, 0]), 2 * math.pi)
+    return np.cumsum(np.r_[False, np.diff(azimuth) < -math.pi])
+
+
+def build_cases(seed: int) -> dict[str, dict[str, np.ndarray]]:
+    """Every case's shuffled points, their true rows, the scored points and the true laser count."""
+    from rangekit.synth.road_scene import hard_sweep
+    from rangekit.synth.sensors import SENSORS
+
+    cases = {}
+    for name in SENSORS:
+        scan = hard_sweep(name, seed)
+        scored = np.hypot(scan.points[:, 0], scan.points[:, 1]) >= 2.0
+        cases[f"sim {name}"] = {"points": scan.points, "truth": scan.laser, "scored": scored,
+                                "lasers": np.array(scan.spec.num_lasers)}
+    for frame in ("000000", "000001", "000002"):
+        path = SHARED / f"kitti/training/velodyne/{frame}.bin"
+        if path.exists():
+            points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+            cases[f"kitti {frame}"] = {"points": points, "truth": kitti_rows(points),
+                                       "scored": np.ones(len(points), bool), "lasers": np.array(64)}
+    path = SHARED / "ouster/os0-128.bin"
+    if path.exists():
+        points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+        truth = np.load(SHARED / "ouster/os0-128_truth.npz")["row"]
+        cases["ouster os0-128"] = {"points": points, "truth": truth, "scored": np.ones(len(points), bool),
+                                   "lasers": np.array(128)}
+    for i, case in enumerate(cases.values()):
+        order = np.random.default_rng(i).permutation(len(case["points"]))
+        case["shuffled"] = case["points"][order]
+    return cases
+
+
+def measure(cases: dict[str, dict[str, np.ndarray]], repeat: int) -> dict[str, dict]:
+    """Lasers found, true-row share and best time (ms) of the importable estimator on each case."""
+    from rangekit import estimate_intrinsics
+
+    first = next(iter(cases.values()))
+    estimate_intrinsics(first["shuffled"])  # warm-up: imports and first-call costs
+    results = {}
+    for name, case in cases.items():
+        best, intr, error = math.inf, None, ""
+        for _ in range(repeat):
+            start = time.perf_counter()
+            try:
+                intr = estimate_intrinsics(case["shuffled"])
+            except Exception as exc:  # a refusal is a result here: the bench reports it
+                error = f"{type(exc).__name__}: {exc}"[:60]
+                intr = None
+            best = min(best, time.perf_counter() - start)
+        if intr is None:
+            results[name] = {"lasers": 0, "rows": 0.0, "ms": best * 1e3, "error": error}
+            continue
+        scored = case["scored"]
+        rows = float(np.mean(intr.rows(case["points"][scored]) == case["truth"][scored]))
+        prior = getattr(intr, "prior_rows", lambda: {})()
+        results[name] = {"lasers": intr.num_lasers, "rows": rows, "ms": best * 1e3, "prior": len(prior)}
+    return results
+
+
+def baseline(cases_file: Path, ref: str, repeat: int) -> dict[str, dict]:
+    """:func:`measure` with the ``rangekit`` of git revision ``ref``, in a child process."""
+    with tempfile.TemporaryDirectory() as tree:
+        archive = subprocess.run(["git", "-C", str(REPO), "archive", ref, "rangekit"], check=True,
+                                 capture_output=True).stdout
+        with tarfile.open(fileobj=BytesIO(archive)) as tar:
+            tar.extractall(tree)
+        env = dict(os.environ, PYTHONPATH=tree)
+        out = subprocess.run([sys.executable, __file__, "--measure", str(cases_file), "--repeat", str(repeat)],
+                             check=True, capture_output=True, text=True, env=env, cwd=tree).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def save(cases: dict[str, dict[str, np.ndarray]], path: Path) -> None:
+    flat = {f"{name}|{key}": value for name, case in cases.items() for key, value in case.items()}
+    np.savez(path, **flat)
+
+
+def load(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    cases: dict[str, dict[str, np.ndarray]] = {}
+    with np.load(path) as data:
+        for key in data.files:
+            name, field = key.split("|")
+            cases.setdefault(name, {})[field] = data[key]
+    return cases
+
+
+def cell(result: dict | None, lasers: int) -> str:
+    if result is None:
+        return f"{'-':>34}"
+    if result.get("error"):
+        return f"{result['error'][:34]:>34}"
+    return f"{result['lasers']:>4}/{lasers:<4} {result['rows'] * 100:8.3f}% {result['ms']:8.0f} ms"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0, help="scene and noise seed of the simulated sweeps")
+    parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with ('' for none)")
+    parser.add_argument("--measure", type=Path, help=argparse.SUPPRESS)  # child process: measure, print JSON
+    args = parser.parse_args()
+    if args.measure:
+        print(json.dumps(measure(load(args.measure), args.repeat)))
+        return
+    sys.path.insert(0, str(REPO))
+    cases = build_cases(args.seed)
+    after = measure(cases, args.repeat)
+    before: dict[str, dict] = {}
+    if args.baseline:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "cases.npz"
+            save(cases, path)
+            before = baseline(path, args.baseline, args.repeat)
+    label = f"before ({args.baseline})" if args.baseline else "before"
+    print(f"{'case':<16} {'points':>7} | {label + ': lasers, rows, time':>34} | {'now: lasers, rows, time':>34} "
+          f"| {'prior':>5} | {'speed-up':>8}")
+    for name, case in cases.items():
+        lasers = int(case["lasers"])
+        now, old = after[name], before.get(name)
+        ratio = f"{old['ms'] / now['ms']:7.1f}x" if old and not old.get("error") else f"{'-':>8}"
+        print(f"{name:<16} {len(case['points']):>7} | {cell(old, lasers)} | {cell(now, lasers)} | "
+              f"{now.get('prior', 0):>5} | {ratio}")
+    print("rows: share of the scored points (simulated: >= 2 m from the axis) in their true row; "
+          "prior: lasers flagged seeded / height-curve / height-prior; target <= 1000 ms per sweep")
+
+
+if __name__ == "__main__":
+    main()
