@@ -39,6 +39,8 @@ from .shot_grid import estimate_shot_grid
 
 _SEED_ROUNDS = 3
 """Rounds of seeding lasers from the height curve (each after the refinement of the last round's seeds)."""
+_SEED_ITERATIONS = 3
+"""k-lines passes after each round of seeds (the lasers already found need only polishing)."""
 _JOINT_POINTS = 400_000
 """Points (an even subsample) that several frames refine on together, and that fit the shot grid."""
 
@@ -230,7 +232,7 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
             break
         fit.curve = curve
         seeded.extend(t for t in seeds[:, 1] if np.min(np.abs(proposed - t)) > 2 * cfg.tan_step)
-        lines = fit.run(np.vstack([lines, seeds]), first=False)
+        lines = fit.run(np.vstack([lines, seeds]), first=False, iterations=_SEED_ITERATIONS)
     # A second look at the points no line explains: two lasers too close for one accumulator peak.
     missed = ~fit.inlier
     if missed.sum() >= max(cfg.min_laser_points, 0.25 * float(np.median(fit.support)), 100):
