@@ -129,3 +129,32 @@ def test_no_laser_count_is_needed_but_a_given_one_is_honoured():
     far = far_points(scan)
     assert estimate.num_lasers == 16 and np.mean(estimate.rows(scan.points[far]) == scan.laser[far]) >= 0.995
     assert math.isclose(np.degrees(estimate.inclination[0]), 15.0, abs_tol=0.05)
+
+
+def test_calibrate_prints_the_lasers_that_came_from_a_prior(tmp_path):
+    from typer.testing import CliRunner
+
+    from rangekit.cli.main import app
+    from rangekit.sensor import LaserIntrinsics
+    from rangekit.synth import write_kitti
+
+    scan, estimate = estimated("hdl-32e")
+    write_kitti(tmp_path / "kitti", [scan])
+    out = tmp_path / "intrinsics.json"
+    result = CliRunner().invoke(app, ["calibrate", "kitti", str(tmp_path / "kitti"), "--frames", "1", "--out", str(out)],
+                                env={"COLUMNS": "200"})
+    assert result.exit_code == 0, result.output
+    seeded = sorted(row for row, how in LaserIntrinsics.from_json(out).prior_rows().items() if "seeded" in how)
+    assert seeded == sorted(row for row, how in estimate.prior_rows().items() if "seeded" in how)
+    assert f"seeded {', '.join(map(str, seeded))}" in " ".join(result.output.split())
+    assert "32 lasers" in result.output
+
+
+def test_an_unknown_simulated_sensor_or_a_negative_jitter_is_a_clear_error():
+    from rangekit.errors import ConfigError
+    from rangekit.synth.sensors import sensor_spec
+
+    with pytest.raises(ConfigError, match=r"unknown simulated sensor 'hdl-64'; known: vlp-16, hdl-32e"):
+        sensor_spec("hdl-64")
+    with pytest.raises(ConfigError, match="azimuth_jitter must be non-negative"):
+        sensor_spec("vlp-16", azimuth_jitter=-0.001)

@@ -74,6 +74,13 @@ def report_sensor(sensor: dict, gate_failures: list[dict]) -> None:
         flags = intrinsics.diagnostics["per_laser"]["flags"]
         listed = ", ".join(f"{row} ({'/'.join(flags[row])})" for row in low)
         err_console.print(f"[yellow]low confidence[/] rows: {plain(listed)}")
+    by_prior: dict[str, list[int]] = {}
+    for row, priors in intrinsics.prior_rows().items():
+        for prior in priors:
+            by_prior.setdefault(prior, []).append(row)
+    if by_prior:
+        listed = "; ".join(f"{prior} {', '.join(map(str, rows))}" for prior, rows in sorted(by_prior.items()))
+        err_console.print(f"lasers partly from a prior: {plain(listed)}")
     for note in intrinsics.diagnostics.get("warnings", []):
         err_console.print(f"[yellow]warning[/]: {plain(note)}")
     for failure in gate_failures:
