@@ -12,7 +12,8 @@ after one warm-up estimate that pays the imports).
 
 ``--baseline REF`` measures the estimator of git revision REF (default: the
 commit this branch started from) on the very same inputs in the same run: its
-``rangekit`` is exported to a temporary folder and run in a child process.
+``rangekit`` is exported to a temporary folder and run in a child process, and
+the two estimators alternate run by run, so both see the same machine load.
 Asserts nothing.
 
     python bench/bench_sensors.py [--repeat 3] [--baseline 7bd3169] [--seed 0]
@@ -74,44 +75,62 @@ def build_cases(seed: int) -> dict[str, dict[str, np.ndarray]]:
     return cases
 
 
-def measure(cases: dict[str, dict[str, np.ndarray]], repeat: int) -> dict[str, dict]:
-    """Lasers found, true-row share and best time (ms) of the importable estimator on each case."""
+def estimate_once(case: dict[str, np.ndarray]) -> dict:
+    """One estimate of the importable ``rangekit`` on a case: lasers, true-row share, time (ms), prior count."""
     from rangekit import estimate_intrinsics
 
-    first = next(iter(cases.values()))
-    estimate_intrinsics(first["shuffled"])  # warm-up: imports and first-call costs
-    results = {}
-    for name, case in cases.items():
-        best, intr, error = math.inf, None, ""
-        for _ in range(repeat):
-            start = time.perf_counter()
-            try:
-                intr = estimate_intrinsics(case["shuffled"])
-            except Exception as exc:  # a refusal is a result here: the bench reports it
-                error = f"{type(exc).__name__}: {exc}"[:60]
-                intr = None
-            best = min(best, time.perf_counter() - start)
-        if intr is None:
-            results[name] = {"lasers": 0, "rows": 0.0, "ms": best * 1e3, "error": error}
-            continue
-        scored = case["scored"]
-        rows = float(np.mean(intr.rows(case["points"][scored]) == case["truth"][scored]))
-        prior = getattr(intr, "prior_rows", lambda: {})()
-        results[name] = {"lasers": intr.num_lasers, "rows": rows, "ms": best * 1e3, "prior": len(prior)}
-    return results
+    start = time.perf_counter()
+    try:
+        intr = estimate_intrinsics(case["shuffled"])
+    except Exception as exc:  # a refusal is a result here: the bench reports it
+        return {"lasers": 0, "rows": 0.0, "ms": (time.perf_counter() - start) * 1e3,
+                "error": f"{type(exc).__name__}: {exc}"[:60]}
+    ms = (time.perf_counter() - start) * 1e3
+    scored = case["scored"]
+    rows = float(np.mean(intr.rows(case["points"][scored]) == case["truth"][scored]))
+    prior = getattr(intr, "prior_rows", lambda: {})()
+    return {"lasers": intr.num_lasers, "rows": rows, "ms": ms, "prior": len(prior)}
 
 
-def baseline(cases_file: Path, ref: str, repeat: int) -> dict[str, dict]:
-    """:func:`measure` with the ``rangekit`` of git revision ``ref``, in a child process."""
-    with tempfile.TemporaryDirectory() as tree:
+def serve(cases_file: Path) -> None:
+    """Child process: estimate the case named on each line of stdin, answer with one JSON line."""
+    cases = load(cases_file)
+    estimate_once(next(iter(cases.values())))  # warm-up: imports and first-call costs
+    print("ready", flush=True)
+    for line in sys.stdin:
+        print(json.dumps(estimate_once(cases[line.strip()])), flush=True)
+
+
+class Baseline:
+    """The estimator of git revision ``ref`` in a child process, asked case by case (interleaved timing)."""
+
+    def __init__(self, cases: dict[str, dict[str, np.ndarray]], ref: str):
+        self.tmp = tempfile.TemporaryDirectory()
+        tree = Path(self.tmp.name)
         archive = subprocess.run(["git", "-C", str(REPO), "archive", ref, "rangekit"], check=True,
                                  capture_output=True).stdout
         with tarfile.open(fileobj=BytesIO(archive)) as tar:
             tar.extractall(tree)
-        env = dict(os.environ, PYTHONPATH=tree)
-        out = subprocess.run([sys.executable, __file__, "--measure", str(cases_file), "--repeat", str(repeat)],
-                             check=True, capture_output=True, text=True, env=env, cwd=tree).stdout
-    return json.loads(out.strip().splitlines()[-1])
+        save(cases, tree / "cases.npz")
+        self.child = subprocess.Popen([sys.executable, __file__, "--serve", str(tree / "cases.npz")],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=tree,
+                                      env=dict(os.environ, PYTHONPATH=str(tree)))
+        assert self.child.stdout.readline().strip() == "ready"
+
+    def estimate(self, name: str) -> dict:
+        self.child.stdin.write(name + "\n")
+        self.child.stdin.flush()
+        return json.loads(self.child.stdout.readline())
+
+    def close(self) -> None:
+        self.child.stdin.close()
+        self.child.wait()
+        self.tmp.cleanup()
+
+
+def best(results: list[dict]) -> dict:
+    """The first result with the least time (the runs agree on everything else)."""
+    return min(results, key=lambda r: r["ms"])
 
 
 def save(cases: dict[str, dict[str, np.ndarray]], path: Path) -> None:
@@ -141,28 +160,37 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0, help="scene and noise seed of the simulated sweeps")
     parser.add_argument("--baseline", default=BASELINE, help="git revision to compare with ('' for none)")
-    parser.add_argument("--measure", type=Path, help=argparse.SUPPRESS)  # child process: measure, print JSON
+    parser.add_argument("--serve", type=Path, help=argparse.SUPPRESS)  # the baseline's child process
     args = parser.parse_args()
-    if args.measure:
-        print(json.dumps(measure(load(args.measure), args.repeat)))
+    if args.serve:
+        serve(args.serve)
         return
     sys.path.insert(0, str(REPO))
     cases = build_cases(args.seed)
-    after = measure(cases, args.repeat)
-    before: dict[str, dict] = {}
-    if args.baseline:
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "cases.npz"
-            save(cases, path)
-            before = baseline(path, args.baseline, args.repeat)
+    estimate_once(next(iter(cases.values())))  # warm-up: imports and first-call costs
+    old = Baseline(cases, args.baseline) if args.baseline else None
+    after, before = {}, {}
+    try:
+        for name, case in cases.items():  # before and now alternate, so both see the same machine load
+            runs_now, runs_old = [], []
+            for _ in range(args.repeat):
+                runs_now.append(estimate_once(case))
+                if old:
+                    runs_old.append(old.estimate(name))
+            after[name] = best(runs_now)
+            if old:
+                before[name] = best(runs_old)
+    finally:
+        if old:
+            old.close()
     label = f"before ({args.baseline})" if args.baseline else "before"
     print(f"{'case':<16} {'points':>7} | {label + ': lasers, rows, time':>34} | {'now: lasers, rows, time':>34} "
           f"| {'prior':>5} | {'speed-up':>8}")
     for name, case in cases.items():
         lasers = int(case["lasers"])
-        now, old = after[name], before.get(name)
-        ratio = f"{old['ms'] / now['ms']:7.1f}x" if old and not old.get("error") else f"{'-':>8}"
-        print(f"{name:<16} {len(case['points']):>7} | {cell(old, lasers)} | {cell(now, lasers)} | "
+        now, then = after[name], before.get(name)
+        ratio = f"{then['ms'] / now['ms']:7.1f}x" if then and not then.get("error") else f"{'-':>8}"
+        print(f"{name:<16} {len(case['points']):>7} | {cell(then, lasers)} | {cell(now, lasers)} | "
               f"{now.get('prior', 0):>5} | {ratio}")
     print("rows: share of the scored points (simulated: >= 2 m from the axis) in their true row; "
           "prior: lasers flagged seeded / height-curve / height-prior; target <= 1000 ms per sweep")
