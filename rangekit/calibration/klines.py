@@ -16,7 +16,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..sensor import LaserIntrinsics, RowTable
-from .seeding import HeightCurve, height_conditioning
+from .seeding import HeightCurve, height_conditioning, ill_conditioned
 
 if TYPE_CHECKING:
     from .hough import HoughConfig
@@ -146,8 +146,9 @@ class KLines:
         """Per line, the curve's weight in its height: sigma_free^2 / (sigma_free^2 + sigma_curve^2).
 
         sigma_free is the standard error of the line's own least-squares height (``free``, on its
-        points ``use``); a line whose own height leaves the height range searched (a line drawn along
-        the road through several rings) takes the curve's whole.
+        points ``use``); well-conditioned lines (those the curve is made of) get none, and a line
+        whose own height leaves the height range searched (a line drawn along the road through
+        several rings) takes the curve's whole.
         """
         n, sd, sdd = sums[:3]
         rows, d = self.row[use], self.d[use]
@@ -155,6 +156,7 @@ class KLines:
         rms = np.sqrt(np.bincount(rows, weights=e * e, minlength=len(free)) / np.maximum(n, 1))
         sigma_free = np.maximum(rms, 1e-6) * height_conditioning(n, sd, sdd)
         weight = np.where(np.isfinite(sigma_free), sigma_free**2 / (sigma_free**2 + self.curve.sigma**2), 1.0)
+        weight[~ill_conditioned(n, sd, sdd)] = 0.0  # the lasers the curve is made of keep their own heights
         lo, hi = self.cfg.height_range
         weight[(free[:, 0] < lo) | (free[:, 0] > hi)] = 1.0
         return weight

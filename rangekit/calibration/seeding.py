@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .height_prior import BLOCK_JUMP
+
 if TYPE_CHECKING:
     from .hough import HoughConfig
     from .klines import KLines
@@ -26,6 +28,8 @@ WELL_CONDITIONED = 3.0
 """A laser's height serves the curve when its standard error is at most this many times the lower quartile laser's."""
 _CURVE_SIGMA_FLOOR = 1e-4
 """Least height error (m) credited to the curve."""
+_SMOOTH_KNOTS = 5
+"""Knots (nearest in slope) whose straight line gives each knot's height on a one-block curve."""
 _EDGE_KNOTS = 4
 """Knots at each end of the curve whose straight line extends it beyond them."""
 _BIN = 0.5
@@ -43,10 +47,14 @@ class HeightCurve:
     Between the knots (slope ascending) it interpolates linearly; beyond
     them it follows the straight line fitted to the ``_EDGE_KNOTS`` knots
     nearest that end (the heights of one head change steadily with the angle).
+    ``measured`` are the knots' own fitted heights; ``smoothed``: ``height`` holds
+    each knot's local line through its neighbours instead (one block).
     """
 
     slope: np.ndarray
     height: np.ndarray
+    measured: np.ndarray
+    smoothed: bool = False
 
     def __call__(self, t: np.ndarray | float) -> np.ndarray:
         t = np.asarray(t, dtype=np.float64)
@@ -61,7 +69,8 @@ class HeightCurve:
 
     @property
     def sigma(self) -> float:
-        """Typical error (m) of the curve's height: the knots' scatter about the line through their neighbours.
+        """Typical error (m) of the curve's height for a laser: the measured knots' scatter about the line
+        through their neighbours.
 
         Each interior knot is compared with the linear interpolation of the
         knots either side (a robust sigma of those residuals, over sqrt(1.5)
@@ -70,9 +79,11 @@ class HeightCurve:
         if len(self.slope) < 3:
             return _CURVE_SIGMA_FLOOR
         t0, t1, t2 = self.slope[:-2], self.slope[1:-1], self.slope[2:]
-        h0, h1, h2 = self.height[:-2], self.height[1:-1], self.height[2:]
+        h0, h1, h2 = self.measured[:-2], self.measured[1:-1], self.measured[2:]
         between = h0 + (h2 - h0) * (t1 - t0) / np.maximum(t2 - t0, 1e-12)
         scatter = 1.4826 * float(np.median(np.abs(h1 - between))) / np.sqrt(1.5)
+        if self.smoothed:
+            scatter /= np.sqrt(min(_SMOOTH_KNOTS, len(self.slope)))  # each height averages that many knots
         return max(scatter, _CURVE_SIGMA_FLOOR)
 
     def slopes(self, d: np.ndarray, z: np.ndarray, rounds: int = 3) -> np.ndarray:
@@ -115,7 +126,25 @@ def height_curve(d: np.ndarray, lines: np.ndarray, fit: KLines) -> HeightCurve |
     if well.sum() < 2:
         return None
     order = np.argsort(lines[well, 1], kind="stable")
-    return HeightCurve(lines[well, 1][order], lines[well, 0][order])
+    slope, measured = lines[well, 1][order], lines[well, 0][order]
+    # One block: each knot's height is the line through its nearest knots (averaging their errors).
+    if np.ptp(measured) <= BLOCK_JUMP:
+        return HeightCurve(slope, _local_lines(slope, measured), measured, smoothed=True)
+    return HeightCurve(slope, measured, measured)
+
+
+def _local_lines(t: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Each height replaced by the least-squares line through the ``_SMOOTH_KNOTS`` knots nearest in slope."""
+    k = min(_SMOOTH_KNOTS, len(t))
+    out = np.empty(len(t))
+    for i in range(len(t)):
+        near = np.argsort(np.abs(t - t[i]), kind="stable")[:k]
+        if np.ptp(t[near]) > 0:
+            rise, base = np.polyfit(t[near], h[near], 1)
+            out[i] = base + rise * t[i]
+        else:
+            out[i] = float(np.mean(h[near]))
+    return out
 
 
 def seed_lasers(d: np.ndarray, z: np.ndarray, fit: KLines, curve: HeightCurve, cfg: HoughConfig) -> np.ndarray:
@@ -137,7 +166,7 @@ def seed_lasers(d: np.ndarray, z: np.ndarray, fit: KLines, curve: HeightCurve, c
     lo = float(t.min())
     index = np.floor((t - lo) / step).astype(np.int64)
     counts = np.bincount(index).astype(np.float64)
-    smooth = np.convolve(counts, [0.25, 0.5, 0.25], mode="same")
+    smooth = np.convolve(np.pad(counts, 1), [0.25, 0.5, 0.25], mode="valid")  # one value per bin, even for 1 or 2
     taken = np.zeros(len(counts), dtype=bool)
     seeds = []
     for peak in np.argsort(-smooth, kind="stable"):
