@@ -11,7 +11,10 @@ and the lasers are where the lines meet. Per frame, the estimate
    near their line and, when enough points follow, accepted; their votes
    are removed so that the peaks they hid come out (:func:`_extract`),
 3. refines the lines by k-lines (:mod:`rangekit.klines`), first on the
-   voting points comparing each with every line, then on all points.
+   voting points comparing each with every line, then on all points,
+4. seeds the lasers that left no peak (road rings) from the found lasers'
+   height curve (:mod:`rangekit.calibration.seeding`), then takes a second
+   look at the points still unexplained.
 
 Several frames then refine together; the lasers the data support are kept
 (all, or the ``num_lasers`` best), the heights of ill-conditioned lasers
