@@ -11,7 +11,10 @@ and the lasers are where the lines meet. Per frame, the estimate
    near their line and, when enough points follow, accepted; their votes
    are removed so that the peaks they hid come out (:func:`_extract`),
 3. refines the lines by k-lines (:mod:`rangekit.klines`), first on the
-   voting points comparing each with every line, then on all points.
+   voting points comparing each with every line, then on all points,
+4. seeds the lasers that left no peak (road rings) from the found lasers'
+   height curve (:mod:`rangekit.calibration.seeding`), then takes a second
+   look at the points still unexplained.
 
 Several frames then refine together; the lasers the data support are kept
 (all, or the ``num_lasers`` best), the heights of ill-conditioned lasers
@@ -32,10 +35,15 @@ from ..errors import ConfigError, EstimationError, InputError
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
 from .height_prior import HeightPrior, apply_height_prior
 from .klines import KLines, moments
+from .seeding import height_curve, seed_lasers
 from ..sensor import LaserIntrinsics
 from .shot_grid import estimate_shot_grid
 
 
+_SEED_ROUNDS = 3
+"""Rounds of seeding lasers from the height curve (each after the refinement of the last round's seeds)."""
+_SEED_ITERATIONS = 3
+"""k-lines passes after each round of seeds (the lasers already found need only polishing)."""
 _JOINT_POINTS = 400_000
 """Points (an even subsample) that several frames refine on together, and that fit the shot grid."""
 
@@ -169,21 +177,23 @@ def hough_estimate(
         frames = [f for f in frames if len(f[1]) >= cfg.min_points]
         xyz, d, frame = _stack(frames)
         z = xyz[:, 2]
+    seeded = np.concatenate([f[3] for f in found])
     if len(found) == 1:
-        lines, acc, fit = found[0]
+        lines, acc, fit, _ = found[0]
     else:
         stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
         acc = accumulate(d[::stride], z[::stride], cfg)
         # Refine on an even subsample of all frames, then polish on every point.
         stride = max(1, int(math.ceil(len(d) / _JOINT_POINTS)))
         sub = KLines(d[::stride], z[::stride], cfg)
+        sub.curve = next((f[2].curve for f in found if f[2].curve is not None), None)
         lines = sub.run(np.vstack([f[0] for f in found]), first=False)
         fit = KLines(d, z, cfg)
-        fit.sigma = sub.sigma
+        fit.sigma, fit.curve = sub.sigma, sub.curve
         lines = fit.run(lines, first=False, iterations=2)
     lines = _choose(fit, lines, num_lasers, cfg)
     acc.peaks = np.column_stack(acc.cell(lines[:, 0], lines[:, 1]))
-    intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg)
+    intrinsics = _finish(xyz, d, z, frame, lines, acc, fit, len(frames), cfg, seeded)
     if far_points:
         intrinsics.diagnostics["points_beyond_max_range"] = far_points
         notes.append(
@@ -202,14 +212,30 @@ def _stack(frames: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.
     return xyz, d, frame
 
 
-def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, HoughAccumulator, "KLines"]:
-    """One frame's lasers: greedy Hough extraction on a subsample, refined on all its points."""
+def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, HoughAccumulator, "KLines", np.ndarray]:
+    """One frame's lasers: greedy Hough extraction on a subsample, refined on all its points.
+
+    Also returns the slopes of the lasers seeded from the height curve (:mod:`rangekit.calibration.seeding`)
+    that no Hough line had proposed.
+    """
     stride = max(1, int(math.ceil(len(d) / cfg.vote_points)))
     acc = accumulate(d[::stride], z[::stride], cfg)
     lines, _ = _extract(d[::stride], z[::stride], acc, cfg)
     lines = KLines(d[::stride], z[::stride], cfg, exhaustive=True).run(lines)
     fit = KLines(d, z, cfg)
     lines = fit.run(lines, first=False)
+    # Lasers that see only a road ring leave no peak: seed them from the found lasers' height curve
+    # (before the second look, which would otherwise draw ghost lines through their rings).
+    curve = height_curve(d, lines, fit)
+    proposed = lines[:, 1].copy()
+    seeded = []
+    for _ in range(_SEED_ROUNDS if curve is not None else 0):
+        seeds = seed_lasers(d, z, fit, curve, cfg)
+        if not len(seeds):
+            break
+        fit.curve = curve
+        seeded.extend(t for t in seeds[:, 1] if np.min(np.abs(proposed - t)) > 2 * cfg.tan_step)
+        lines = fit.run(np.vstack([lines, seeds]), first=False, iterations=_SEED_ITERATIONS)
     # A second look at the points no line explains: two lasers too close for one accumulator peak.
     missed = ~fit.inlier
     if missed.sum() >= max(cfg.min_laser_points, 0.25 * float(np.median(fit.support)), 100):
@@ -220,7 +246,7 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
             extra = np.zeros((0, 2))
         if len(extra):
             lines = fit.run(np.vstack([lines, extra]), first=False)
-    return lines, acc, fit
+    return lines, acc, fit, np.array(seeded)
 
 
 def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -366,20 +392,24 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         free = np.flatnonzero(alive)
         d_free, z_free = d[free], z[free]
         claimed = np.zeros(len(free), dtype=bool)
+        ground = np.zeros(len(free), dtype=bool)
         for hi, ti in peaks:
             need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
             line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
             if line is None or take.sum() < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
+                if line is None and take.sum() >= max(need, cfg.min_laser_points):
+                    ground |= take  # a ridge of road points (rings): their votes go, their lasers come from seeding
                 continue
             lines.append(line)
             strengths.append(float(smooth[hi, ti]))
             members.append(int(take.sum()))
             peaks_seen.append((hi, ti))
             claimed |= take
-        if claimed.any():
-            _vote(work, d_free[claimed], z_free[claimed], -1.0, cfg.tan_step)
-            alive[free[claimed]] = False
+        gone = claimed | ground
+        if gone.any():
+            _vote(work, d_free[gone], z_free[gone], -1.0, cfg.tan_step)
+            alive[free[gone]] = False
     acc.peaks = np.array(peaks_seen, dtype=np.int64).reshape(-1, 2)
     if not lines:
         raise EstimationError("no laser found: the Hough accumulator holds no peak that a set of points follows")
@@ -414,16 +444,21 @@ def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughCo
     """The lines the data supports as lasers: all well-supported ones, or the ``num_lasers`` best.
 
     Well supported: at least ``support_fraction`` of the median line's points and, below half the
-    median, fitted no worse than three times the median line's RMS (a line through scattered clutter
-    gathers points spread evenly across its gate, not a laser's tight band).
+    median, fitted no worse than three times the median line's RMS, or no worse in angle (residual over
+    distance) than 1.5 times the median line (a line through scattered clutter gathers points spread evenly across
+    its gate, not a laser's tight band).
     """
     support = fit.support
     typical = float(np.median(support))
     rr = fit.row[fit.inlier]
     e = fit.residual(lines)[fit.inlier]
     rms = np.sqrt(np.bincount(rr, weights=e * e, minlength=len(lines)) / np.maximum(support, 1))
+    # Scatter in angle: a laser seeing only far walls fits loosely in height, as tightly as any in angle.
+    angle = e / fit.d[fit.inlier]
+    angular_rms = np.sqrt(np.bincount(rr, weights=angle * angle, minlength=len(lines)) / np.maximum(support, 1))
     # A loose fit is only suspect in a weak line: two unresolved lasers on one line fit loosely too.
-    plausible = (rms <= 3.0 * float(np.median(rms)) + 1e-4) | (support >= 0.5 * typical)
+    plausible = ((rms <= 3.0 * float(np.median(rms)) + 1e-4) | (support >= 0.5 * typical)
+                 | (angular_rms <= 1.5 * float(np.median(angular_rms))))
     strong = (support >= max(cfg.min_laser_points, cfg.support_fraction * typical)) & plausible
     if num_lasers is None:
         chosen = lines[strong]
@@ -447,9 +482,14 @@ def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughCo
 
 
 # -------------------------------------------------------------------- result
-def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_frames: int, cfg: HoughConfig) -> LaserIntrinsics:
-    """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first)."""
+def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_frames: int, cfg: HoughConfig,
+            seeded: np.ndarray) -> LaserIntrinsics:
+    """LaserIntrinsics with diagnostics from the final lines (sorted highest beam first).
+
+    ``seeded``: slopes of the lasers the height curve seeded (no Hough peak proposed them).
+    """
     n_l = len(lines)
+    source = _prior_sources(lines, fit, seeded, cfg)
     row, inl = fit.row, fit.inlier
     prior = _height_prior(d, z, lines, fit) if cfg.height_prior else None
     if prior is not None:
@@ -465,6 +505,10 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
     n, sd, sdd, _, _ = moments(rr, dd, ee, n_l)
     var_d = np.maximum(sdd / np.maximum(n, 1) - (sd / np.maximum(n, 1)) ** 2, 1e-12)
     sigma_t = rms / np.sqrt(np.maximum(n, 1) * var_d)
+    held = np.array([src in ("seeded", "height-curve") for src in source])
+    if held.any():  # height from the curve: the slope's error is its points' scatter plus the curve's, over distance
+        sdd_h = np.maximum(sdd[held], 1e-12)
+        sigma_t[held] = np.sqrt(rms[held] ** 2 / sdd_h + (fit.curve.sigma * sd[held] / sdd_h) ** 2)
     hi, ti = acc.cell(lines[:, 0], lines[:, 1])
     # Peak strength: the strongest smoothed cell within 3 bins of the laser's line (a laser seen over a short
     # distance span leaves a ridge, not a point, and the refined line need not sit on its top).
@@ -492,6 +536,9 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         },
         "warnings": [],
     }
+    for f, s in zip(flags, source):
+        if s != "none":
+            f.append(s)
     if prior is not None:
         diagnostics["height_prior_blocks"] = prior.blocks
         diagnostics["per_laser"]["height_sigma_mm"] = [float(v * 1000) for v in prior.height_sigma]
@@ -523,6 +570,24 @@ def _finish(xyz, d, z, frame, lines, acc: HoughAccumulator, fit: KLines, num_fra
         diagnostics=diagnostics,
         horizontal_offset=horizontal,
     )
+
+
+def _prior_sources(lines: np.ndarray, fit: KLines, seeded: np.ndarray, cfg: HoughConfig) -> list[str]:
+    """Per laser, where its geometry came from besides its own points.
+
+    "seeded": the height curve found it (no Hough peak did) and gave its height; "height-curve": its own
+    height was ill-conditioned and the curve held it; "none" otherwise. (They become the lasers' flags.)
+    """
+    source = ["none"] * len(lines)
+    if fit.curve is None:
+        return source
+    held = fit.held_by_curve(lines)
+    for i, (is_held, t) in enumerate(zip(held, lines[:, 1])):
+        if len(seeded) and np.min(np.abs(seeded - t)) <= 2 * cfg.tan_step:
+            source[i] = "seeded"
+        elif is_held:
+            source[i] = "height-curve"
+    return source
 
 
 def _height_prior(d: np.ndarray, z: np.ndarray, lines: np.ndarray, fit: KLines) -> HeightPrior:

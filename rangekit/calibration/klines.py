@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..sensor import LaserIntrinsics, RowTable
+from .seeding import HeightCurve, height_conditioning, ill_conditioned
 
 if TYPE_CHECKING:
     from .hough import HoughConfig
@@ -43,6 +44,8 @@ class KLines:
         self.support = np.zeros(0, dtype=np.int64)
         self.n_lines = 0
         self.sigma = (cfg.height_step, cfg.tan_step)
+        self.curve: HeightCurve | None = None
+        """When set, lines whose own height is ill-conditioned take it from this curve and fit only their slope."""
 
     def assign(self, lines: np.ndarray) -> None:
         """Give each point to its nearest line (least inclination error); lines sorted by slope, descending."""
@@ -91,7 +94,7 @@ class KLines:
             self._update_sigma(e)
             fit = self.inlier & (self.second > gate) if self.exhaustive else self.inlier
             lines = self._refit(lines, fit)
-            if it < 2:  # the check moves a tilted line at once; later iterations only polish
+            if it < 2 and self.curve is None:  # the check moves a tilted line at once; later iterations only polish
                 lines = self._trust_the_core(lines, self.inlier)
             lines = self._prune(self._merge(lines))
         self.assign(lines)
@@ -116,19 +119,56 @@ class KLines:
         self.sigma = (max(sz, 1e-5), max(sa, 1e-7))
 
     def _refit(self, lines: np.ndarray, use: np.ndarray) -> np.ndarray:
-        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values."""
-        n, sd, sdd, sz, sdz = moments(self.row[use], self.d[use], self.z[use], len(lines))
-        det = n * sdd - sd * sd
-        ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
-        new = lines.copy()
-        new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
-        new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values.
+
+        With a height curve, each line's height is the inverse-variance mean of its own least-squares
+        height and the curve's, and its slope is refitted with the height held there.
+        """
+        sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
+        n, sd, sdd, sz, sdz = sums
+        new = _free_fit(lines, *sums)
+        if self.curve is not None:
+            weight = self._curve_weight(new, use, sums)
+            on = np.flatnonzero((weight > 0) & (sdd > 0))
+            w, t = weight[on], new[on, 1]
+            for _ in range(3):  # the curve's height moves little with the slope: a few fixed-point steps
+                h = (1.0 - w) * new[on, 0] + w * self.curve(t)
+                t = (sdz[on] - h * sd[on]) / sdd[on]
+            new[on] = np.column_stack([(1.0 - w) * new[on, 0] + w * self.curve(t), t])
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
         # A line that drifts out of the height range searched is no laser (e.g. the ground plane itself,
         # z = ground height for every d, which a set of ground rings fits); its support goes.
         lo, hi = self.cfg.height_range
         self.support[(new[:, 0] < lo) | (new[:, 0] > hi)] = 0
         return new
+
+    def _curve_weight(self, free: np.ndarray, use: np.ndarray, sums: tuple[np.ndarray, ...]) -> np.ndarray:
+        """Per line, the curve's weight in its height: sigma_free^2 / (sigma_free^2 + sigma_curve^2).
+
+        sigma_free is the standard error of the line's own least-squares height (``free``, on its
+        points ``use``); well-conditioned lines (those the curve is made of) get none, and a line
+        whose own height leaves the height range searched (a line drawn along the road through
+        several rings) takes the curve's whole.
+        """
+        n, sd, sdd = sums[:3]
+        rows, d = self.row[use], self.d[use]
+        e = self.z[use] - free[rows, 0] - d * free[rows, 1]
+        rms = np.sqrt(np.bincount(rows, weights=e * e, minlength=len(free)) / np.maximum(n, 1))
+        sigma_free = np.maximum(rms, 1e-6) * height_conditioning(n, sd, sdd)
+        weight = np.where(np.isfinite(sigma_free), sigma_free**2 / (sigma_free**2 + self.curve.sigma**2), 1.0)
+        weight[~ill_conditioned(n, sd, sdd)] = 0.0  # the lasers the curve is made of keep their own heights
+        lo, hi = self.cfg.height_range
+        weight[(free[:, 0] < lo) | (free[:, 0] > hi)] = 1.0
+        return weight
+
+    def held_by_curve(self, lines: np.ndarray) -> np.ndarray:
+        """Which of the final ``lines`` (after :meth:`run`) owe over half their height to the curve; all False
+        without a curve."""
+        if self.curve is None:
+            return np.zeros(len(lines), dtype=bool)
+        use = self.inlier
+        sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
+        return self._curve_weight(_free_fit(lines, *sums), use, sums) >= 0.5
 
     def _trust_the_core(self, lines: np.ndarray, use: np.ndarray, window: float = 0.2) -> np.ndarray:
         """Refit on its core the line whose core (most points within ``window`` m of distance) disagrees with the rest.
@@ -192,7 +232,10 @@ class KLines:
         i, j = np.triu_indices(n_l, 1)
         line, _ = pooled_fit(m[:, i] + m[:, j])
         rms = np.maximum(rms_about(m[:, i], line), rms_about(m[:, j], line))
-        ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen))
+        lo_h, hi_h = self.cfg.height_range
+        # Two road rings share a line along the road itself (at the road's height), no laser's.
+        along_road = (line[0] < lo_h) | (line[0] > hi_h)
+        ok = np.flatnonzero((np.minimum(m[0, i], m[0, j]) > 0) & (rms <= screen) & ~along_road)
         if len(ok) == 0:
             return lines
         candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
@@ -212,6 +255,8 @@ class KLines:
             near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
             line = fit_line(d2[near], z2[near]) if near.sum() >= 3 else None
             if line is None:
+                continue
+            if not lo_h <= line[0] <= hi_h:
                 continue
             near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
             n_a = starts[a + 1] - starts[a]
@@ -233,6 +278,16 @@ class KLines:
         order = np.argsort(-lines[:, 1], kind="stable")
         self.support = support[order]  # stays aligned with the lines until the next assignment
         return lines[order]
+
+
+def _free_fit(lines: np.ndarray, n, sd, sdd, sz, sdz) -> np.ndarray:
+    """Least-squares (h, t) per line from its sums of 1, d, d^2, z, d z; degenerate lines keep ``lines``' values."""
+    det = n * sdd - sd * sd
+    ok = (n >= 3) & (det > 1e-9 * np.maximum(n * n, 1.0))
+    new = lines.copy()
+    new[ok, 1] = (n[ok] * sdz[ok] - sd[ok] * sz[ok]) / det[ok]
+    new[ok, 0] = (sz[ok] - new[ok, 1] * sd[ok]) / n[ok]
+    return new
 
 
 def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tuple[np.ndarray, ...]:
