@@ -509,5 +509,5 @@ def test_kitti_format_labels_far_past_any_lidar_are_refused(tmp_path, scan):
     (tmp_path / "labels" / "000000.txt").write_text(KITTI_CAR + KITTI_CAR.replace("16.70", "1e300"))
     (tmp_path / "calib.txt").write_text(KITTI_CALIB.format(dx="0.0"))
     frames = FileFrames([tmp_path / "points"], labels=tmp_path / "labels", calib=tmp_path / "calib.txt")
-    with pytest.raises(InputError, match=r"000000.txt \[box 1\]: the box's centre or size lies beyond 1000 m"):
+    with pytest.raises(InputError, match=r"000000.txt \[line 2\]: object 1 has a size or location beyond 1000 m"):
         frames.read(0)

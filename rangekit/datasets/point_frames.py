@@ -22,7 +22,7 @@ from ..boxes import Boxes
 from ..errors import ConfigError, InputError
 from ..fingerprints import InputSpan
 from ..frame import Frame
-from ..io.box_json import MAX_BOX_VALUE, read_box_json
+from ..io.box_json import read_box_json
 from ..io.kitti import read_calib, read_labels
 from ..io.points import SUFFIXES, PointCloud, PointLayout, read_points
 
@@ -190,13 +190,7 @@ class FileFrames(PointFrames):
         if calib is None:
             raise InputError("KITTI-format labels need a calibration (--calib FILE or FOLDER): their boxes are in "
                              "camera coordinates", label)
-        boxes = read_labels(label, read_calib(calib))[0]
-        far = np.flatnonzero(~(np.abs(boxes.params[:, :6]) <= MAX_BOX_VALUE).all(axis=1))
-        if len(far):
-            raise InputError(f"the box's centre or size lies beyond {MAX_BOX_VALUE:g} m, farther than a LiDAR measures "
-                             f"(centre {', '.join(f'{v:.3g}' for v in boxes.params[far[0], :3])})", label,
-                             f"box {int(far[0])}")
-        return boxes
+        return read_labels(label, read_calib(calib))[0]  # which refuses sizes and locations beyond 1000 m
 
     def __repr__(self) -> str:
         return f"FileFrames({str(self.root)!r}, {len(self)} frames, {self.layout.describe()})"
