@@ -1,0 +1,130 @@
+"""A small RCD region-proposal network: RCD blocks at the input, a column-downsampling backbone, four heads.
+
+Input (B, F, H, W) features (:mod:`rangekit.torch.batch`) and (B, H, W)
+range (m). Two or more RCD blocks with different initial lambda read the
+input; their outputs, concatenated with the input, go through a small
+encoder-decoder that pools along columns only ([1, 2] max pooling, twice:
+a range image has few rows and many columns) and upsamples back with skip
+connections. The heads, at full resolution, give logits:
+
+- ``class_logits`` (B, C, H, W): one sigmoid score per training class 1..C
+  (background is all scores low);
+- ``top_logits`` / ``left_logits`` (B, H, W): the pixel above / to the left
+  belongs to the same object;
+- ``box`` (B, 8, H, W): the box relative to the pixel, encoded as
+  dx, dy, dz (m), log length, log width, log height, cos and sin of
+  dheading (:func:`decode_box` gives the 7-D ``box_relative``).
+
+3 x 3 convolutions pad columns by wrapping on a full sweep, with zeros on a
+crop, and rows with zeros.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from ..rcd import AngularResolution
+from .rcd_block import RCDBlock
+
+BOX_CODE_SIZE = 8
+
+
+@dataclass(frozen=True)
+class RPNConfig:
+    """Everything that shapes an :class:`RCDRPN` (stored in its checkpoints)."""
+
+    in_channels: int
+    num_classes: int
+    horizontal_resolution: float
+    vertical_resolution: float
+    wrap_columns: bool
+    rcd_widths: tuple[float, ...] = (1.0, 3.0)
+    """Initial lambda (m) of each input RCD block."""
+    rcd_channels: int = 8
+    kernel_size: int = 3
+    widths: tuple[int, int, int] = (16, 24, 32)
+    """Channels at full, 1/2 and 1/4 column resolution."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "RPNConfig":
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+class RangeConv(nn.Module):
+    """3 x 3 convolution + BatchNorm + ELU; columns padded by wrapping on a full sweep, else zeros."""
+
+    def __init__(self, in_channels: int, out_channels: int, wrap_columns: bool):
+        super().__init__()
+        self.wrap_columns = wrap_columns
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, bias=False)
+        self.norm = nn.BatchNorm2d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = nn.functional.pad(x, (1, 1, 0, 0), mode="circular" if self.wrap_columns else "constant")
+        x = nn.functional.pad(x, (0, 0, 1, 1))
+        return nn.functional.elu(self.norm(self.conv(x)))
+
+
+def _upsample_columns(x: torch.Tensor, width: int) -> torch.Tensor:
+    return nn.functional.interpolate(x, size=(x.shape[2], width), mode="nearest")
+
+
+class RCDRPN(nn.Module):
+    """The first stage of the seed paper's detector, small enough to train on a CPU."""
+
+    def __init__(self, config: RPNConfig):
+        super().__init__()
+        self.config = config
+        resolution = AngularResolution(config.horizontal_resolution, config.vertical_resolution)
+        self.rcd = nn.ModuleList(
+            RCDBlock(config.in_channels, config.rcd_channels, resolution, config.wrap_columns,
+                     kernel_size=config.kernel_size, nominal_width=width)
+            for width in config.rcd_widths
+        )
+        full, half, quarter = config.widths
+        wrap = config.wrap_columns
+        stem_in = config.in_channels + config.rcd_channels * len(config.rcd_widths)
+        self.stem = RangeConv(stem_in, full, wrap)
+        self.down1 = nn.Sequential(RangeConv(full, half, wrap), RangeConv(half, half, wrap))
+        self.down2 = nn.Sequential(RangeConv(half, quarter, wrap), RangeConv(quarter, quarter, wrap))
+        self.up1 = RangeConv(quarter + half, half, wrap)
+        self.up0 = RangeConv(half + full, full, wrap)
+        self.class_head = nn.Conv2d(full, config.num_classes, 1)
+        self.same_head = nn.Conv2d(full, 2, 1)
+        self.box_head = nn.Conv2d(full, BOX_CODE_SIZE, 1)
+        prior = -4.6  # sigmoid(-4.6) = 0.01: the focal-loss paper's start, so background does not swamp the loss
+        nn.init.constant_(self.class_head.bias, prior)
+
+    def forward(self, features: torch.Tensor, range_m: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = torch.cat([features, *(block(features, range_m) for block in self.rcd)], dim=1)
+        x0 = self.stem(x)
+        x1 = self.down1(nn.functional.max_pool2d(x0, (1, 2), ceil_mode=True))
+        x2 = self.down2(nn.functional.max_pool2d(x1, (1, 2), ceil_mode=True))
+        y1 = self.up1(torch.cat([_upsample_columns(x2, x1.shape[3]), x1], dim=1))
+        y0 = self.up0(torch.cat([_upsample_columns(y1, x0.shape[3]), x0], dim=1))
+        same = self.same_head(y0)
+        return {
+            "class_logits": self.class_head(y0),
+            "top_logits": same[:, 0],
+            "left_logits": same[:, 1],
+            "box": self.box_head(y0),
+        }
+
+
+def decode_box(code: torch.Tensor) -> torch.Tensor:
+    """(B, 7, H, W) ``box_relative`` (dx, dy, dz, l, w, h, dheading) from the (B, 8, H, W) box code."""
+    size = torch.exp(code[:, 3:6].clamp(max=5.0))
+    heading = torch.atan2(code[:, 7], code[:, 6])
+    return torch.cat([code[:, :3], size, heading.unsqueeze(1)], dim=1)
+
+
+def encode_box(box_relative: torch.Tensor) -> torch.Tensor:
+    """(B, 8, H, W) box code of (B, 7, H, W) ``box_relative`` (sizes must be positive where it is used)."""
+    size = torch.log(box_relative[:, 3:6].clamp(min=1e-3))
+    heading = box_relative[:, 6:7]
+    return torch.cat([box_relative[:, :3], size, torch.cos(heading), torch.sin(heading)], dim=1)
