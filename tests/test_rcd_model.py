@@ -171,3 +171,93 @@ def test_range_gate_fades_taps_on_another_surface():
     even = slice(0, None, 2)
     assert torch.allclose(gated[..., centre, :, even], plain[..., centre, :, even], atol=1e-12)
     assert torch.allclose(gated[..., right, :, even], plain[..., right, :, even] * math.exp(-4.5), atol=1e-12)
+
+
+# --- the RPN and its losses ------------------------------------------------------------------------------------
+
+from rangekit.torch.losses import focal_loss_sum, rpn_losses  # noqa: E402
+from rangekit.torch.rpn import RCDRPN, RPNConfig, decode_box, encode_box  # noqa: E402
+
+
+def test_focal_loss_values():
+    logits = torch.tensor([0.0, 0.0, math.log(3.0)], dtype=torch.float64)
+    target = torch.tensor([1, 0, 1])
+    keep = torch.tensor([True, True, True])
+    # p = 0.5: (1 - 0.5)^2 * ln 2 each; p = 0.75 on a positive: 0.25^2 * ln(4/3)
+    expected = 2 * 0.25 * math.log(2.0) + 0.0625 * math.log(4.0 / 3.0)
+    assert focal_loss_sum(logits, target, keep).item() == pytest.approx(expected, rel=1e-12)
+    assert focal_loss_sum(logits, target, torch.tensor([False, True, False])).item() == pytest.approx(0.25 * math.log(2.0))
+
+
+def _hand_targets(height=2, width=6):
+    """One image: box 0 (class 1) on 4 pixels, box 1 (class 2) on 1 pixel, an ignored pixel, an empty pixel."""
+    cls = torch.zeros(1, height, width, dtype=torch.int8)
+    cls[0, 0, 0:4] = 1
+    cls[0, 1, 5] = 2
+    cls[0, 1, 0] = -1
+    mask = torch.ones(1, height, width, dtype=torch.bool)
+    mask[0, 1, 3] = False
+    n_points = torch.zeros(1, height, width, dtype=torch.int32)
+    n_points[0, 0, 0:4] = 4
+    n_points[0, 1, 5] = 1
+    box = torch.zeros(1, 7, height, width)
+    box[0, 3:6] = 1.0
+    box[0, :, 0, 0:4] = torch.tensor([1.0, 0.5, 0.0, 4.0, 1.8, 1.5, 0.2]).view(7, 1)
+    box[0, :, 1, 5] = torch.tensor([0.3, 0.0, 0.1, 0.8, 0.6, 1.7, -1.0])
+    same = torch.full((1, height, width), -1, dtype=torch.int8)
+    same[0, 0, 1:4] = 1
+    same[0, 0, 4] = 0
+    return {"target/class": cls, "mask": mask, "target/n_points": n_points, "target/box_relative": box,
+            "target/top_same": same.clone(), "target/left_same": same, "target/num_valid": torch.tensor([[11]])}
+
+
+def test_box_loss_counts_each_box_once_whatever_its_pixels():
+    batch = _hand_targets()
+    code = encode_box(batch["target/box_relative"])
+    outputs = {"class_logits": torch.zeros(1, 2, 2, 6), "top_logits": torch.zeros(1, 2, 6),
+               "left_logits": torch.zeros(1, 2, 6), "box": code.clone()}
+    outputs["box"][0, 0, 0, 0:4] += 2.0  # box 0: every pixel 2 m off in dx (smooth-L1, beta 0.1: 1.95)
+    outputs["box"][0, 2, 1, 5] += 1.0  # box 1: 1 m off in dz (0.95)
+    outputs["box"][0, 0, 1, 2] += 5.0  # background pixel: no box loss
+    losses = rpn_losses(outputs, batch)
+    assert losses["box"].item() == pytest.approx((1.95 + 0.95) / 2, rel=1e-6)
+
+
+def test_score_losses_are_normalised_by_valid_pixels_and_skip_ignored():
+    batch = _hand_targets()
+    outputs = {"class_logits": torch.zeros(1, 2, 2, 6), "top_logits": torch.zeros(1, 2, 6),
+               "left_logits": torch.zeros(1, 2, 6), "box": encode_box(batch["target/box_relative"])}
+    per_term = 0.25 * math.log(2.0)  # focal loss of p = 0.5 on either target
+    losses = rpn_losses(outputs, batch)
+    # class: 2 classes x (12 pixels - 1 empty - 1 ignored) terms; same-object: the 4 pixels with a 0 / 1 target
+    assert losses["class"].item() == pytest.approx(2 * 10 * per_term / 11, rel=1e-6)
+    assert losses["top"].item() == pytest.approx(4 * per_term / 11, rel=1e-6)
+    assert losses["box"].item() == pytest.approx(0.0, abs=1e-12)
+    batch["target/num_valid"] = torch.tensor([[22]])
+    assert rpn_losses(outputs, batch)["class"].item() == pytest.approx(losses["class"].item() / 2, rel=1e-6)
+
+
+def test_box_code_round_trip():
+    box = torch.tensor([1.5, -0.5, 0.3, 4.2, 1.7, 1.5, -3.0], dtype=torch.float64).view(1, 7, 1, 1)
+    assert torch.allclose(decode_box(encode_box(box)), box, atol=1e-12)
+
+
+def _tiny_rpn(wrap: bool, width=64) -> RCDRPN:
+    torch.manual_seed(0)
+    config = RPNConfig(5, 3, 2 * math.pi / width, 0.01, wrap, rcd_widths=(1.0,), rcd_channels=4, widths=(4, 4, 4))
+    return RCDRPN(config).eval()
+
+
+@pytest.mark.parametrize("wrap", [True, False])
+def test_rpn_shapes_and_seam(wrap):
+    model = _tiny_rpn(wrap)
+    features = torch.zeros(1, 5, 4, 64)  # wider than the receptive field (about 40 columns)
+    range_m = torch.full((1, 4, 64), 1000.0)  # far: RCD taps stay within a column
+    with torch.no_grad():
+        base = model(features, range_m)
+        features[0, :, 2, 0] = 1.0
+        moved = model(features, range_m)
+    assert base["class_logits"].shape == (1, 3, 4, 64) and base["box"].shape == (1, 8, 4, 64)
+    assert base["top_logits"].shape == base["left_logits"].shape == (1, 4, 64)
+    reach = (moved["class_logits"] - base["class_logits"]).abs().amax(dim=(0, 1, 2))
+    assert (reach[-1] > 0) == wrap  # the last column sees column 0 only on a full sweep

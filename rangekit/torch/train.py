@@ -1,0 +1,183 @@
+"""Training and evaluation of the RCD-RPN on a shard folder (what ``examples/train_rcd.py`` runs).
+
+:func:`train` reads frames through :class:`rangekit.shards.ShardDataset` and
+a torch ``DataLoader`` (worker processes, flips and shifts from
+:class:`rangekit.augment.AugmentPolicy`, a new draw every epoch), optimises
+:func:`rangekit.torch.losses.rpn_losses` with Adam and writes checkpoints.
+:func:`evaluate` runs the model on every frame of a folder, decodes its
+outputs with :func:`rangekit.decode.detect` and scores the boxes with
+:func:`rangekit.torch.scoring.bev_ap`. Everything is seeded: the same
+shards and config give the same weights on the same machine.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from ..augment import AugmentPolicy
+from ..decode import detect, is_full_sweep
+from ..shards import ShardDataset, collate
+from ..targets import BOX_CLASS, BOX_DIFFICULTY, BOXES, MASK, RANGE_IMAGE
+from .batch import INPUT_FEATURES, geometry, to_device
+from .losses import rpn_losses
+from .rpn import RCDRPN, RPNConfig, decode_box
+from .scoring import bev_ap
+
+LOSS_NAMES = ("total", "class", "top", "left", "box")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train; the defaults are the memorisation run on the two fixture frames (docs/model.md)."""
+
+    epochs: int = 150
+    batch_size: int = 2
+    learning_rate: float = 3e-3
+    workers: int = 1
+    threads: int = 1
+    seed: int = 0
+    augment: bool = True
+    device: str = "cpu"
+    checkpoint_every: int = 0
+    """Write ``checkpoint-EEEE.pt`` every this many epochs (0: only ``last.pt``)."""
+    widths: tuple[int, int, int] = (16, 24, 32)
+    rcd_channels: int = 8
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """Options of :func:`rangekit.decode.detect` used by :func:`evaluate`."""
+
+    method: str = "group"
+    score_threshold: float = 0.3
+    same_threshold: float = 0.5
+    min_pixels: int = 1
+
+
+class _EpochFrames(torch.utils.data.Dataset):
+    """Items keyed (epoch, frame): each worker sets the epoch itself, so persistent workers draw anew."""
+
+    def __init__(self, dataset: ShardDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]) -> dict[str, Any]:
+        epoch, index = key
+        self.dataset.set_epoch(epoch)
+        return self.dataset[index]
+
+
+def _batches(frames: int, epochs: int, batch_size: int, seed: int) -> list[list[tuple[int, int]]]:
+    """Per epoch a seeded permutation of the frames, cut into batches (the last one may be short)."""
+    out = []
+    for epoch in range(epochs):
+        order = np.random.default_rng([seed, epoch]).permutation(frames)
+        out += [[(epoch, int(i)) for i in order[k:k + batch_size]] for k in range(0, frames, batch_size)]
+    return out
+
+
+def num_classes(dataset: ShardDataset) -> int:
+    """Training classes of a shard folder: the largest id of its class map."""
+    return max(int(i) for i in dataset.manifest.class_map["ids"].values())
+
+
+def build_model(dataset: ShardDataset, config: TrainConfig) -> RCDRPN:
+    """An untrained RCD-RPN for the frames of ``dataset`` (geometry from its first frame), seeded."""
+    resolution, wraps = geometry(dataset[0])
+    torch.manual_seed(config.seed)
+    return RCDRPN(RPNConfig(len(INPUT_FEATURES), num_classes(dataset), resolution.horizontal, resolution.vertical,
+                            wraps, rcd_channels=config.rcd_channels, widths=tuple(config.widths)))
+
+
+def train(dataset: ShardDataset, config: TrainConfig, out: Path | None = None,
+          log: Callable[[str], None] = print) -> tuple[RCDRPN, list[dict[str, float]]]:
+    """Train a new RCD-RPN on ``dataset``; returns it and the per-step losses. Checkpoints go to ``out``."""
+    torch.set_num_threads(config.threads)
+    model = build_model(dataset, config).to(config.device)
+    if config.augment:
+        dataset.augment = [AugmentPolicy(flip_probability=0.5, max_shift=None, seed=config.seed)]
+    loader = torch.utils.data.DataLoader(
+        _EpochFrames(dataset), batch_sampler=_batches(len(dataset), config.epochs, config.batch_size, config.seed),
+        num_workers=config.workers, collate_fn=collate, persistent_workers=config.workers > 0)
+    optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    steps_per_epoch = -(-len(dataset) // config.batch_size)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, config.learning_rate, total_steps=config.epochs * steps_per_epoch,
+                                                   pct_start=0.1)
+    history: list[dict[str, float]] = []
+    start = time.perf_counter()
+    model.train()
+    for step, items in enumerate(loader):
+        batch = to_device(items, config.device)
+        losses = rpn_losses(model(batch["features"], batch["range"]), batch)
+        optimiser.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimiser.step()
+        schedule.step()
+        epoch = step // steps_per_epoch
+        history.append({"step": step, "epoch": epoch, **{k: float(losses[k].detach()) for k in LOSS_NAMES}})
+        last_of_epoch = (step + 1) % steps_per_epoch == 0
+        if last_of_epoch and (epoch % 10 == 0 or epoch == config.epochs - 1):
+            log(f"epoch {epoch}: loss {history[-1]['total']:.4f} ({time.perf_counter() - start:.0f} s)")
+        if out is not None and last_of_epoch and config.checkpoint_every and (epoch + 1) % config.checkpoint_every == 0:
+            save_checkpoint(out / f"checkpoint-{epoch + 1:04d}.pt", model, optimiser, epoch + 1, config)
+    if out is not None:
+        save_checkpoint(out / "last.pt", model, optimiser, config.epochs, config)
+    return model, history
+
+
+def save_checkpoint(path: Path, model: RCDRPN, optimiser: torch.optim.Optimizer, epochs: int, config: TrainConfig) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"model_config": model.config.to_dict(), "train_config": asdict(config), "epochs": epochs,
+                "model": model.state_dict(), "optimiser": optimiser.state_dict()}, path)
+
+
+def load_model(path: str | Path, device: str = "cpu") -> RCDRPN:
+    """An RCD-RPN from a checkpoint written by :func:`train`."""
+    state = torch.load(path, map_location=device, weights_only=True)
+    model = RCDRPN(RPNConfig.from_dict(state["model_config"]))
+    model.load_state_dict(state["model"])
+    return model.to(device)
+
+
+@torch.no_grad()
+def predict(model: RCDRPN, item: dict[str, Any], device: str = "cpu") -> dict[str, np.ndarray]:
+    """``rangekit.decode`` outputs (probabilities and ``box_relative``) of one shard item."""
+    model.eval()
+    batch = to_device(collate([item]), device)
+    raw = model(batch["features"], batch["range"])
+    return {
+        "class_scores": torch.sigmoid(raw["class_logits"])[0].cpu().numpy(),
+        "top_same": torch.sigmoid(raw["top_logits"])[0].cpu().numpy(),
+        "left_same": torch.sigmoid(raw["left_logits"])[0].cpu().numpy(),
+        "box_relative": decode_box(raw["box"])[0].cpu().numpy(),
+    }
+
+
+def evaluate(model: RCDRPN, dataset: ShardDataset, device: str = "cpu", options: DetectConfig = DetectConfig()) -> dict[str, Any]:
+    """Moderate BEV AP at 40 recall points per class present, and their mean ``bev_ap``, over ``dataset``'s frames."""
+    predictions, truths = [], []
+    for index in range(len(dataset)):
+        item = dataset[index]
+        found = detect(predict(model, item, device), item[RANGE_IMAGE], item[MASK], full_sweep=is_full_sweep(item["meta"]),
+                       **asdict(options))
+        predictions.append(found)
+        truths.append({"boxes": item[BOXES], "classes": item[BOX_CLASS], "difficulty": item[BOX_DIFFICULTY]})
+    names = _class_names(dataset.manifest.class_map)
+    return bev_ap(predictions, truths, names)
+
+
+def _class_names(class_map: dict) -> dict[int, str]:
+    """Training id -> the first class name (sorted) that maps to it."""
+    names: dict[int, str] = {}
+    for name, ident in sorted(class_map["ids"].items()):
+        if int(ident) >= 1:
+            names.setdefault(int(ident), name)
+    return names
