@@ -261,3 +261,45 @@ def test_rpn_shapes_and_seam(wrap):
     assert base["top_logits"].shape == base["left_logits"].shape == (1, 4, 64)
     reach = (moved["class_logits"] - base["class_logits"]).abs().amax(dim=(0, 1, 2))
     assert (reach[-1] > 0) == wrap  # the last column sees column 0 only on a full sweep
+
+
+# --- training, decoding and scoring end to end -----------------------------------------------------------------
+
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from rangekit.errors import ConfigError  # noqa: E402
+from rangekit.shards import ShardDataset  # noqa: E402
+from rangekit.torch.train import TrainConfig, build_model, evaluate  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _convert_fixtures(out: Path, fov: str) -> Path:
+    subprocess.run([sys.executable, "-m", "rangekit.cli.main", "convert", "kitti", str(REPO / "fixtures/kitti"),
+                    "--out", str(out), "--fov", fov, "--intrinsics", str(REPO / "fixtures/kitti/intrinsics_true.json"),
+                    "--workers", "1"], check=True, capture_output=True, cwd=REPO)
+    return out
+
+
+@pytest.fixture(scope="module")
+def fixture_shards(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("rcd_shards")
+    return {fov: _convert_fixtures(root / fov, fov) for fov in ("front30", "full")}
+
+
+def test_scoring_frames_of_another_geometry_is_a_config_error(fixture_shards):
+    crop_model = build_model(ShardDataset(fixture_shards["front30"]), TrainConfig(widths=(4, 4), rcd_channels=2))
+    with pytest.raises(ConfigError, match="full 360 degree sweeps but the model was trained on crops"):
+        evaluate(crop_model, ShardDataset(fixture_shards["full"]))
+
+
+def test_train_rcd_reports_a_missing_shard_folder_in_one_line(tmp_path):
+    result = subprocess.run([sys.executable, str(REPO / "examples/train_rcd.py"), "--shards", str(tmp_path / "none"),
+                             "--out", str(tmp_path / "run")], capture_output=True, text=True, cwd=REPO,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert result.returncode == 1
+    assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert "no such file or folder" in result.stderr and str(tmp_path / "none") in result.stderr

@@ -1,6 +1,7 @@
 """The core never imports torch: only rangekit.torch (the ``rangekit[torch]`` extra) does."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +22,7 @@ def test_core_modules_leave_torch_unimported():
         "print('torch' in sys.modules, sorted(m for m in sys.modules if m.startswith('rangekit')))\n"
     )
     result = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, check=True,
-                            env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
     imported_torch, modules = result.stdout.split(" ", 1)
     assert "rangekit.targets" in modules and "rangekit.synth" in modules
     assert imported_torch == "False", modules

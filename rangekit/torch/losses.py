@@ -34,8 +34,12 @@ def focal_loss_sum(logits: torch.Tensor, target: torch.Tensor, keep: torch.Tenso
     return (loss * keep.to(logits.dtype)).sum()
 
 
-def rpn_losses(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], box_beta: float = 0.1) -> dict[str, torch.Tensor]:
-    """``{"class", "top", "left", "box", "total"}`` losses of a batch (mean over its images)."""
+def rpn_losses(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], box_beta: float = 0.1,
+               score_weight: float = 1.0) -> dict[str, torch.Tensor]:
+    """``{"class", "top", "left", "box", "total"}`` losses of a batch (mean over its images).
+
+    ``total`` = ``score_weight`` * (class + top + left) + box; ``box_beta`` is the smooth-L1 knee.
+    """
     cls = batch[TARGET_CLASS].long()
     valid = batch[MASK]
     num_valid = batch[TARGET_NUM_VALID].reshape(-1).clamp(min=1).to(outputs["box"].dtype)
@@ -58,7 +62,7 @@ def rpn_losses(outputs: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     per_pixel = nn.functional.smooth_l1_loss(outputs["box"], code, beta=box_beta, reduction="none").sum(dim=1)
     boxes = weight.sum().clamp(min=1.0)  # sum of 1 / n_i over a box's pixels is 1: the number of boxes
     losses["box"] = (per_pixel * weight).sum() / boxes
-    losses["total"] = losses["class"] + losses["top"] + losses["left"] + losses["box"]
+    losses["total"] = score_weight * (losses["class"] + losses["top"] + losses["left"]) + losses["box"]
     return losses
 
 

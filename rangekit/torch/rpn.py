@@ -3,9 +3,9 @@
 Input (B, F, H, W) features (:mod:`rangekit.torch.batch`) and (B, H, W)
 range (m). Two or more RCD blocks with different initial lambda read the
 input; their outputs, concatenated with the input, go through a small
-encoder-decoder that pools along columns only ([1, 2] max pooling, twice:
-a range image has few rows and many columns) and upsamples back with skip
-connections. The heads, at full resolution, give logits:
+encoder-decoder that pools along columns only ([1, 2] max pooling at each
+of its levels: a range image has few rows and many columns) and upsamples
+back with skip connections. The heads, at full resolution, give logits:
 
 - ``class_logits`` (B, C, H, W): one sigmoid score per training class 1..C
   (background is all scores low);
@@ -44,8 +44,8 @@ class RPNConfig:
     """Initial lambda (m) of each input RCD block."""
     rcd_channels: int = 8
     kernel_size: int = 3
-    widths: tuple[int, int, int] = (16, 24, 32)
-    """Channels at full, 1/2 and 1/4 column resolution."""
+    widths: tuple[int, ...] = (16, 24, 32, 48, 64)
+    """Channels at full, 1/2, 1/4, ... column resolution (one encoder-decoder level each)."""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -56,17 +56,22 @@ class RPNConfig:
 
 
 class RangeConv(nn.Module):
-    """3 x 3 convolution + BatchNorm + ELU; columns padded by wrapping on a full sweep, else zeros."""
+    """3 x 3 convolution + BatchNorm + ELU; columns padded by wrapping on a full sweep, else zeros; rows with zeros.
 
-    def __init__(self, in_channels: int, out_channels: int, wrap_columns: bool):
+    ``row_dilation`` spreads the taps over more rows (the image has few),
+    widening the vertical context at no extra cost.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, wrap_columns: bool, row_dilation: int = 1):
         super().__init__()
         self.wrap_columns = wrap_columns
-        self.conv = nn.Conv2d(in_channels, out_channels, 3, bias=False)
+        self.row_dilation = row_dilation
+        self.conv = nn.Conv2d(in_channels, out_channels, 3, dilation=(row_dilation, 1), bias=False)
         self.norm = nn.BatchNorm2d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = nn.functional.pad(x, (1, 1, 0, 0), mode="circular" if self.wrap_columns else "constant")
-        x = nn.functional.pad(x, (0, 0, 1, 1))
+        x = nn.functional.pad(x, (0, 0, self.row_dilation, self.row_dilation))
         return nn.functional.elu(self.norm(self.conv(x)))
 
 
@@ -75,7 +80,13 @@ def _upsample_columns(x: torch.Tensor, width: int) -> torch.Tensor:
 
 
 class RCDRPN(nn.Module):
-    """The first stage of the seed paper's detector, small enough to train on a CPU."""
+    """The first stage of the seed paper's detector, small enough to train on a CPU.
+
+    Level k of the encoder-decoder works at 1 / 2^k of the columns with
+    ``config.widths[k]`` channels (two 3 x 3 convolutions below the top
+    level, the second with row dilation 2); the decoder upsamples each level
+    back (nearest, columns only) onto its skip connection.
+    """
 
     def __init__(self, config: RPNConfig):
         super().__init__()
@@ -86,33 +97,33 @@ class RCDRPN(nn.Module):
                      kernel_size=config.kernel_size, nominal_width=width)
             for width in config.rcd_widths
         )
-        full, half, quarter = config.widths
         wrap = config.wrap_columns
+        widths = config.widths
         stem_in = config.in_channels + config.rcd_channels * len(config.rcd_widths)
-        self.stem = RangeConv(stem_in, full, wrap)
-        self.down1 = nn.Sequential(RangeConv(full, half, wrap), RangeConv(half, half, wrap))
-        self.down2 = nn.Sequential(RangeConv(half, quarter, wrap), RangeConv(quarter, quarter, wrap))
-        self.up1 = RangeConv(quarter + half, half, wrap)
-        self.up0 = RangeConv(half + full, full, wrap)
-        self.class_head = nn.Conv2d(full, config.num_classes, 1)
-        self.same_head = nn.Conv2d(full, 2, 1)
-        self.box_head = nn.Conv2d(full, BOX_CODE_SIZE, 1)
+        self.encoder = nn.ModuleList([RangeConv(stem_in, widths[0], wrap)])
+        for below, width in zip(widths[:-1], widths[1:]):
+            self.encoder.append(nn.Sequential(RangeConv(below, width, wrap), RangeConv(width, width, wrap, row_dilation=2)))
+        self.decoder = nn.ModuleList(RangeConv(deep + skip, skip, wrap) for skip, deep in zip(widths[:-1], widths[1:]))
+        self.class_head = nn.Conv2d(widths[0], config.num_classes, 1)
+        self.same_head = nn.Conv2d(widths[0], 2, 1)
+        self.box_head = nn.Conv2d(widths[0], BOX_CODE_SIZE, 1)
         prior = -4.6  # sigmoid(-4.6) = 0.01: the focal-loss paper's start, so background does not swamp the loss
         nn.init.constant_(self.class_head.bias, prior)
 
     def forward(self, features: torch.Tensor, range_m: torch.Tensor) -> dict[str, torch.Tensor]:
         x = torch.cat([features, *(block(features, range_m) for block in self.rcd)], dim=1)
-        x0 = self.stem(x)
-        x1 = self.down1(nn.functional.max_pool2d(x0, (1, 2), ceil_mode=True))
-        x2 = self.down2(nn.functional.max_pool2d(x1, (1, 2), ceil_mode=True))
-        y1 = self.up1(torch.cat([_upsample_columns(x2, x1.shape[3]), x1], dim=1))
-        y0 = self.up0(torch.cat([_upsample_columns(y1, x0.shape[3]), x0], dim=1))
-        same = self.same_head(y0)
+        levels = [self.encoder[0](x)]
+        for stage in self.encoder[1:]:
+            levels.append(stage(nn.functional.max_pool2d(levels[-1], (1, 2), ceil_mode=True)))
+        y = levels[-1]
+        for k in range(len(levels) - 2, -1, -1):
+            y = self.decoder[k](torch.cat([_upsample_columns(y, levels[k].shape[3]), levels[k]], dim=1))
+        same = self.same_head(y)
         return {
-            "class_logits": self.class_head(y0),
+            "class_logits": self.class_head(y),
             "top_logits": same[:, 0],
             "left_logits": same[:, 1],
-            "box": self.box_head(y0),
+            "box": self.box_head(y),
         }
 
 

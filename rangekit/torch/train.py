@@ -11,9 +11,9 @@ shards and config give the same weights on the same machine.
 """
 from __future__ import annotations
 
-import json
+import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -22,6 +22,7 @@ import torch
 
 from ..augment import AugmentPolicy
 from ..decode import detect, is_full_sweep
+from ..errors import ConfigError
 from ..shards import ShardDataset, collate
 from ..targets import BOX_CLASS, BOX_DIFFICULTY, BOXES, MASK, RANGE_IMAGE
 from .batch import INPUT_FEATURES, geometry, to_device
@@ -36,9 +37,9 @@ LOSS_NAMES = ("total", "class", "top", "left", "box")
 class TrainConfig:
     """How to train; the defaults are the memorisation run on the two fixture frames (docs/model.md)."""
 
-    epochs: int = 150
+    epochs: int = 300
     batch_size: int = 2
-    learning_rate: float = 3e-3
+    learning_rate: float = 5e-3
     workers: int = 1
     threads: int = 1
     seed: int = 0
@@ -46,8 +47,10 @@ class TrainConfig:
     device: str = "cpu"
     checkpoint_every: int = 0
     """Write ``checkpoint-EEEE.pt`` every this many epochs (0: only ``last.pt``)."""
-    widths: tuple[int, int, int] = (16, 24, 32)
+    widths: tuple[int, ...] = (16, 24, 32, 48, 64)
     rcd_channels: int = 8
+    score_weight: float = 10.0
+    """Weight of the three focal losses against the box loss (:func:`rangekit.torch.losses.rpn_losses`)."""
 
 
 @dataclass(frozen=True)
@@ -97,15 +100,49 @@ def build_model(dataset: ShardDataset, config: TrainConfig) -> RCDRPN:
                             wraps, rcd_channels=config.rcd_channels, widths=tuple(config.widths)))
 
 
+def check_device(device: str) -> None:
+    """A :class:`ConfigError` unless torch can run on ``device`` (``cpu``, ``cuda``, ``cuda:N``)."""
+    if device == "cpu":
+        return
+    if not device.startswith("cuda"):
+        raise ConfigError(f"--device must be cpu or cuda, got {device!r}")
+    if not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: this torch has no CUDA device (torch.cuda.is_available() is False); use --device cpu")
+
+
+def check_geometry(model: RCDRPN, dataset: ShardDataset) -> None:
+    """A :class:`ConfigError` when ``dataset``'s frames are not the geometry or classes the model was built for.
+
+    The RCD blocks turn angles into pixels with the training images'
+    resolution and wrap columns only on a full sweep, so a model trained on
+    crops gives wrong receptive fields on full sweeps (and the other way).
+    """
+    resolution, wraps = geometry(dataset[0])
+    config = model.config
+    problems = []
+    if wraps != config.wrap_columns:
+        problems.append(f"{'full 360 degree sweeps' if wraps else 'crops'} but the model was trained on "
+                        f"{'full sweeps' if config.wrap_columns else 'crops'}")
+    if not math.isclose(resolution.horizontal, config.horizontal_resolution, rel_tol=1e-6):
+        problems.append(f"{resolution.horizontal:.6g} rad per column, the model {config.horizontal_resolution:.6g}")
+    if not math.isclose(resolution.vertical, config.vertical_resolution, rel_tol=0.05):
+        problems.append(f"{resolution.vertical:.6g} rad per row, the model {config.vertical_resolution:.6g}")
+    if num_classes(dataset) != config.num_classes:
+        problems.append(f"{num_classes(dataset)} training classes, the model {config.num_classes}")
+    if problems:
+        raise ConfigError(f"{dataset.root}: the frames do not fit the model: " + "; ".join(problems))
+
+
 def train(dataset: ShardDataset, config: TrainConfig, out: Path | None = None,
           log: Callable[[str], None] = print) -> tuple[RCDRPN, list[dict[str, float]]]:
     """Train a new RCD-RPN on ``dataset``; returns it and the per-step losses. Checkpoints go to ``out``."""
+    check_device(config.device)
     torch.set_num_threads(config.threads)
     model = build_model(dataset, config).to(config.device)
-    if config.augment:
-        dataset.augment = [AugmentPolicy(flip_probability=0.5, max_shift=None, seed=config.seed)]
+    policy = [AugmentPolicy(flip_probability=0.5, max_shift=None, seed=config.seed)] if config.augment else None
+    frames = ShardDataset(dataset.root, augment=policy, seed=dataset.seed)  # the caller's dataset stays as it is
     loader = torch.utils.data.DataLoader(
-        _EpochFrames(dataset), batch_sampler=_batches(len(dataset), config.epochs, config.batch_size, config.seed),
+        _EpochFrames(frames), batch_sampler=_batches(len(dataset), config.epochs, config.batch_size, config.seed),
         num_workers=config.workers, collate_fn=collate, persistent_workers=config.workers > 0)
     optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     steps_per_epoch = -(-len(dataset) // config.batch_size)
@@ -116,7 +153,7 @@ def train(dataset: ShardDataset, config: TrainConfig, out: Path | None = None,
     model.train()
     for step, items in enumerate(loader):
         batch = to_device(items, config.device)
-        losses = rpn_losses(model(batch["features"], batch["range"]), batch)
+        losses = rpn_losses(model(batch["features"], batch["range"]), batch, score_weight=config.score_weight)
         optimiser.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimiser.step()
@@ -163,6 +200,7 @@ def predict(model: RCDRPN, item: dict[str, Any], device: str = "cpu") -> dict[st
 
 def evaluate(model: RCDRPN, dataset: ShardDataset, device: str = "cpu", options: DetectConfig = DetectConfig()) -> dict[str, Any]:
     """Moderate BEV AP at 40 recall points per class present, and their mean ``bev_ap``, over ``dataset``'s frames."""
+    check_geometry(model, dataset)
     predictions, truths = [], []
     for index in range(len(dataset)):
         item = dataset[index]
