@@ -303,3 +303,20 @@ def test_train_rcd_reports_a_missing_shard_folder_in_one_line(tmp_path):
     assert result.returncode == 1
     assert result.stderr.startswith("error: ") and result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
     assert "no such file or folder" in result.stderr and str(tmp_path / "none") in result.stderr
+
+
+MEMORISE = TrainConfig(epochs=60, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
+"""The CI memorisation run: the two fixture frames' front 30 degrees, a narrow network, one thread."""
+
+
+def test_memorises_the_fixture_frames(fixture_shards, tmp_path):
+    from rangekit.torch.train import train
+
+    dataset = ShardDataset(fixture_shards["front30"])
+    untrained = evaluate(build_model(dataset, MEMORISE), dataset)
+    model, history = train(dataset, MEMORISE, out=tmp_path, log=lambda line: None)
+    trained = evaluate(model, dataset)
+    assert (tmp_path / "last.pt").exists()
+    assert history[-1]["total"] < 0.25 * history[0]["total"]
+    assert untrained["bev_ap"] == 0.0
+    assert trained["bev_ap"] >= MEMORISE_BEV_AP, trained

@@ -6,7 +6,7 @@ a torch ``DataLoader`` (worker processes, flips and shifts from
 :func:`rangekit.torch.losses.rpn_losses` with Adam and writes checkpoints.
 :func:`evaluate` runs the model on every frame of a folder, decodes its
 outputs with :func:`rangekit.decode.detect` and scores the boxes with
-:func:`rangekit.torch.scoring.bev_ap`. Everything is seeded: the same
+:mod:`rangekit.metrics` (KITTI or Waymo, by the shards' dataset). Everything is seeded: the same
 shards and config give the same weights on the same machine.
 """
 from __future__ import annotations
@@ -23,12 +23,13 @@ import torch
 from ..augment import AugmentPolicy
 from ..decode import detect, is_full_sweep
 from ..errors import ConfigError
+from ..metrics import kitti_detection, waymo_detection
+from ..metrics.predictions import WAYMO_TYPES
 from ..shards import ShardDataset, collate
 from ..targets import BOX_CLASS, BOX_DIFFICULTY, BOXES, MASK, RANGE_IMAGE
 from .batch import INPUT_FEATURES, geometry, to_device
 from .losses import rpn_losses
 from .rpn import RCDRPN, RPNConfig, decode_box
-from .scoring import bev_ap
 
 LOSS_NAMES = ("total", "class", "top", "left", "box")
 
@@ -199,17 +200,61 @@ def predict(model: RCDRPN, item: dict[str, Any], device: str = "cpu") -> dict[st
 
 
 def evaluate(model: RCDRPN, dataset: ShardDataset, device: str = "cpu", options: DetectConfig = DetectConfig()) -> dict[str, Any]:
-    """Moderate BEV AP at 40 recall points per class present, and their mean ``bev_ap``, over ``dataset``'s frames."""
+    """Decode every frame of ``dataset`` with the model and score the boxes against the frames' ground truth.
+
+    KITTI (and any non-Waymo) shards: :func:`rangekit.metrics.kitti_detection`
+    with the stored difficulty; ``bev_ap`` is the moderate BEV AP at 40
+    recall points, the mean over the classes present (with at least one easy
+    or moderate box), ``per_class`` each. Waymo shards:
+    :func:`rangekit.metrics.waymo_detection`; ``bev_ap`` is then the official
+    3D AP at LEVEL_2, the mean over the types present (``metric`` says which).
+    """
     check_geometry(model, dataset)
-    predictions, truths = [], []
+    names = _class_names(dataset.manifest.class_map)
+    pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame, gt_difficulty = ([] for _ in range(8))
     for index in range(len(dataset)):
         item = dataset[index]
         found = detect(predict(model, item, device), item[RANGE_IMAGE], item[MASK], full_sweep=is_full_sweep(item["meta"]),
                        **asdict(options))
-        predictions.append(found)
-        truths.append({"boxes": item[BOXES], "classes": item[BOX_CLASS], "difficulty": item[BOX_DIFFICULTY]})
-    names = _class_names(dataset.manifest.class_map)
-    return bev_ap(predictions, truths, names)
+        pred_box.append(found["boxes"].astype(np.float64).reshape(-1, 7))
+        pred_class.append(found["classes"].astype(np.int64))
+        pred_score.append(found["scores"].astype(np.float64))
+        pred_frame.append(np.full(len(found["scores"]), index, np.int64))
+        gt_box.append(np.asarray(item[BOXES], np.float64).reshape(-1, 7))
+        gt_class.append(np.asarray(item[BOX_CLASS], np.int64))
+        gt_difficulty.append(np.asarray(item[BOX_DIFFICULTY], np.int64))
+        gt_frame.append(np.full(len(item[BOX_CLASS]), index, np.int64))
+    flat = [np.concatenate(part) for part in (pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame,
+                                              gt_difficulty)]
+    if dataset.manifest.source.get("dataset") == "waymo":
+        return _waymo_summary(names, *flat)
+    return _kitti_summary(names, *flat)
+
+
+def _kitti_summary(names, pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame, gt_difficulty) -> dict:
+    def named(ids: np.ndarray) -> np.ndarray:
+        return np.array([names.get(int(i), "Ignored") for i in ids], dtype=object).astype(str)
+
+    table = kitti_detection(pred_box, named(pred_class), pred_score, pred_frame, gt_box, named(gt_class), gt_frame,
+                            gt_difficulty=gt_difficulty)
+    present = [name for ident, name in sorted(names.items())
+               if np.any((gt_class == ident) & (gt_difficulty >= 0) & (gt_difficulty <= 1))]
+    per_class = {name: table[f"{name}/bev/moderate/R40"] for name in present}
+    return {"bev_ap": float(np.mean(list(per_class.values()))) if per_class else 0.0, "per_class": per_class,
+            "metric": "KITTI moderate BEV AP R40 (rangekit.metrics.kitti_detection)",
+            "per_class_3d": {name: table[f"{name}/3d/moderate/R40"] for name in present}}
+
+
+def _waymo_summary(names, pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame, gt_difficulty) -> dict:
+    def typed(ids: np.ndarray) -> np.ndarray:
+        return np.array([WAYMO_TYPES.get(names.get(int(i), ""), 0) for i in ids], dtype=np.int64)
+
+    table = waymo_detection(pred_box, typed(pred_class), pred_score, pred_frame, gt_box, typed(gt_class), gt_frame,
+                            gt_difficulty)
+    present = [name for ident, name in sorted(names.items()) if name in WAYMO_TYPES and np.any(gt_class == ident)]
+    per_class = {name: table[f"OBJECT_TYPE_TYPE_{name.upper()}_LEVEL_2"]["AP"] for name in present}
+    return {"bev_ap": float(np.mean(list(per_class.values()))) if per_class else 0.0, "per_class": per_class,
+            "metric": "Waymo 3D AP LEVEL_2 (rangekit.metrics.waymo_detection)"}
 
 
 def _class_names(class_map: dict) -> dict[int, str]:
