@@ -30,6 +30,7 @@ from ..targets import BOX_CLASS, BOX_DIFFICULTY, BOXES, MASK, RANGE_IMAGE
 from .batch import INPUT_FEATURES, geometry, to_device
 from .losses import rpn_losses
 from .rpn import RCDRPN, RPNConfig, decode_box
+from .scoring import bev_ap
 
 LOSS_NAMES = ("total", "class", "top", "left", "box")
 
@@ -38,7 +39,7 @@ LOSS_NAMES = ("total", "class", "top", "left", "box")
 class TrainConfig:
     """How to train; the defaults are the memorisation run on the two fixture frames (docs/model.md)."""
 
-    epochs: int = 300
+    epochs: int = 600
     batch_size: int = 2
     learning_rate: float = 5e-3
     workers: int = 1
@@ -200,21 +201,29 @@ def predict(model: RCDRPN, item: dict[str, Any], device: str = "cpu") -> dict[st
 
 
 def evaluate(model: RCDRPN, dataset: ShardDataset, device: str = "cpu", options: DetectConfig = DetectConfig()) -> dict[str, Any]:
-    """Decode every frame of ``dataset`` with the model and score the boxes against the frames' ground truth.
-
-    KITTI (and any non-Waymo) shards: :func:`rangekit.metrics.kitti_detection`
-    with the stored difficulty; ``bev_ap`` is the moderate BEV AP at 40
-    recall points, the mean over the classes present (with at least one easy
-    or moderate box), ``per_class`` each. Waymo shards:
-    :func:`rangekit.metrics.waymo_detection`; ``bev_ap`` is then the official
-    3D AP at LEVEL_2, the mean over the types present (``metric`` says which).
-    """
+    """Decode every frame of ``dataset`` with the model and score the boxes (:func:`score_outputs`)."""
     check_geometry(model, dataset)
+    return score_outputs(dataset, lambda item: predict(model, item, device), options)
+
+
+def score_outputs(dataset: ShardDataset, outputs_of: Callable[[dict[str, Any]], dict[str, np.ndarray]],
+                  options: DetectConfig = DetectConfig()) -> dict[str, Any]:
+    """Score the boxes :func:`rangekit.decode.detect` finds in ``outputs_of(item)`` against each frame's ground truth.
+
+    KITTI (and any non-Waymo) shards: ``bev_ap`` is the moderate BEV AP at 40
+    recall points, interpolated (:func:`rangekit.torch.scoring.bev_ap`), the
+    mean over the classes present (with at least one easy or moderate box),
+    ``per_class`` each; ``devkit_bev_ap`` / ``devkit_per_class`` are
+    :func:`rangekit.metrics.kitti_detection`'s figures with the stored
+    difficulty. Waymo shards: :func:`rangekit.metrics.waymo_detection`;
+    ``bev_ap`` is then the official 3D AP at LEVEL_2, the mean over the types
+    present (``metric`` says which).
+    """
     names = _class_names(dataset.manifest.class_map)
     pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame, gt_difficulty = ([] for _ in range(8))
     for index in range(len(dataset)):
         item = dataset[index]
-        found = detect(predict(model, item, device), item[RANGE_IMAGE], item[MASK], full_sweep=is_full_sweep(item["meta"]),
+        found = detect(outputs_of(item), item[RANGE_IMAGE], item[MASK], full_sweep=is_full_sweep(item["meta"]),
                        **asdict(options))
         pred_box.append(found["boxes"].astype(np.float64).reshape(-1, 7))
         pred_class.append(found["classes"].astype(np.int64))
@@ -239,10 +248,16 @@ def _kitti_summary(names, pred_box, pred_class, pred_score, pred_frame, gt_box, 
                             gt_difficulty=gt_difficulty)
     present = [name for ident, name in sorted(names.items())
                if np.any((gt_class == ident) & (gt_difficulty >= 0) & (gt_difficulty <= 1))]
-    per_class = {name: table[f"{name}/bev/moderate/R40"] for name in present}
-    return {"bev_ap": float(np.mean(list(per_class.values()))) if per_class else 0.0, "per_class": per_class,
-            "metric": "KITTI moderate BEV AP R40 (rangekit.metrics.kitti_detection)",
-            "per_class_3d": {name: table[f"{name}/3d/moderate/R40"] for name in present}}
+    devkit = {name: table[f"{name}/bev/moderate/R40"] for name in present}
+    frames = [{"boxes": pred_box[pred_frame == f], "scores": pred_score[pred_frame == f], "classes": pred_class[pred_frame == f]}
+              for f in range(int(max(pred_frame.max(initial=-1), gt_frame.max(initial=-1))) + 1)]
+    truths = [{"boxes": gt_box[gt_frame == f], "classes": gt_class[gt_frame == f], "difficulty": gt_difficulty[gt_frame == f]}
+              for f in range(len(frames))]
+    interpolated = bev_ap({ident: name for ident, name in names.items() if name in present}, frames, truths)
+    return {"bev_ap": interpolated["bev_ap"], "per_class": interpolated["per_class"],
+            "metric": "moderate BEV AP R40, interpolated (rangekit.torch.scoring)",
+            "devkit_bev_ap": float(np.mean(list(devkit.values()))) if devkit else 0.0, "devkit_per_class": devkit,
+            "devkit_metric": "rangekit.metrics.kitti_detection Car|Pedestrian|Cyclist/bev/moderate/R40"}
 
 
 def _waymo_summary(names, pred_box, pred_class, pred_score, pred_frame, gt_box, gt_class, gt_frame, gt_difficulty) -> dict:
