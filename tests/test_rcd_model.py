@@ -323,9 +323,10 @@ def test_train_rcd_reports_a_missing_shard_folder_in_one_line(tmp_path):
     assert "no such file or folder" in result.stderr and str(tmp_path / "none") in result.stderr
 
 
-MEMORISE_BEV_AP = 0.0
-MEMORISE = TrainConfig(epochs=60, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
-"""The CI memorisation run: the two fixture frames' front 30 degrees, a narrow network, one thread."""
+MEMORISE_CAR_AP = 0.2
+"""Reached: 0.35 (seed 0); 0.75 is the most the crop allows (4 of 16 moderate cars have no pixel in it)."""
+MEMORISE = TrainConfig(epochs=300, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
+"""The CI memorisation run: the two fixture frames' front 30 degrees, a narrow network, one thread (about 45 s of CPU)."""
 
 
 def test_memorises_the_fixture_frames(fixture_shards, tmp_path):
@@ -336,6 +337,6 @@ def test_memorises_the_fixture_frames(fixture_shards, tmp_path):
     model, history = train(dataset, MEMORISE, out=tmp_path, log=lambda line: None)
     trained = evaluate(model, dataset)
     assert (tmp_path / "last.pt").exists()
-    assert history[-1]["total"] < 0.25 * history[0]["total"]
+    assert history[-1]["total"] < 0.2 * history[0]["total"]
     assert untrained["bev_ap"] == 0.0
-    assert trained["bev_ap"] >= MEMORISE_BEV_AP, trained
+    assert trained["per_class"]["Car"] >= MEMORISE_CAR_AP, trained
