@@ -41,7 +41,7 @@ def loss_curve_image(history: Sequence[dict[str, float]], size: tuple[int, int] 
         cv2.putText(image, name, (width - right - 80, top + 20 + 18 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1, cv2.LINE_AA)
     cv2.putText(image, f"step (0 .. {int(span)})", (width // 2 - 60, height - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                 (60, 60, 60), 1, cv2.LINE_AA)
-    cv2.putText(image, "loss", (8, top + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(image, "loss (log scale)", (left + 8, top + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (60, 60, 60), 1, cv2.LINE_AA)
     return image
 
 
