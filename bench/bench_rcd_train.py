@@ -52,10 +52,10 @@ def memorisation(scratch: Path) -> dict:
                     "--out", str(shards), "--fov", "front90", "--intrinsics", str(REPO / "fixtures/kitti/intrinsics_true.json"),
                     "--workers", "1"], check=True, capture_output=True)
     dataset = ShardDataset(shards)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     model, _ = train(dataset, TrainConfig(), log=lambda line: None)
-    seconds = time.perf_counter() - start
-    return {"bev_ap": evaluate(model, dataset), "train_seconds": seconds}
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu
+    return {"bev_ap": evaluate(model, dataset), "train_seconds": seconds, "train_cpu_seconds": cpu_seconds}
 
 
 def generalisation(scratch: Path, train_frames: int, heldout_frames: int, epochs: int) -> dict:
@@ -106,7 +106,7 @@ def main() -> None:
             figures["memorisation"] = memorisation(Path(scratch))
             m = figures["memorisation"]
             print(f"memorisation: BEV AP {m['bev_ap']['bev_ap']:.3f} {m['bev_ap']['per_class']} "
-                  f"in {m['train_seconds']:.0f} s", flush=True)
+                  f"in {m['train_seconds']:.0f} s ({m['train_cpu_seconds']:.0f} s CPU in the training process)", flush=True)
         figures["generalisation"] = generalisation(Path(scratch), args.train_frames, args.heldout_frames, args.epochs)
         g = figures["generalisation"]
         print(f"held-out BEV AP: trained {g['trained']['bev_ap']:.3f} {g['trained']['per_class']}, untrained "
