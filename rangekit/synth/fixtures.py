@@ -36,14 +36,14 @@ def make_fixtures(root: str | Path) -> list[Path]:
     scans = fixture_scans()
     frame_ids = write_kitti(root, scans)
     truth = root / "intrinsics_true.json"
-    write_atomic(truth, (json.dumps(_truth_dict(scans[0].spec), indent=2, sort_keys=True) + "\n").encode())
+    write_atomic(truth, (json.dumps(truth_dict(scans[0].spec), indent=2, sort_keys=True) + "\n").encode())
     split = root / "training"
     files = [split / folder / f"{frame_id}.{ext}" for frame_id in frame_ids
              for folder, ext in (("velodyne", "bin"), ("label_2", "txt"), ("calib", "txt"))]
     return files + [truth]
 
 
-def _truth_dict(spec: SensorSpec) -> dict:
+def truth_dict(spec: SensorSpec) -> dict:
     """The sensor's true geometry in the keys ``LaserIntrinsics.from_json`` reads."""
     return {
         "num_lasers": spec.num_lasers,

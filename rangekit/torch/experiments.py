@@ -14,7 +14,7 @@ from typing import Sequence
 from ..convert import ConvertConfig, convert
 from ..convert.config import RunOptions
 from ..synth import Scene, SensorSpec, simulate, write_kitti
-from ..synth.fixtures import FIXTURE_AZIMUTH_STEPS, _truth_dict
+from ..synth.fixtures import FIXTURE_AZIMUTH_STEPS, truth_dict
 
 
 def synthetic_shards(folder: str | Path, seeds: Sequence[int], fov: str = "front90", workers: int = 1) -> Path:
@@ -25,7 +25,7 @@ def synthetic_shards(folder: str | Path, seeds: Sequence[int], fov: str = "front
     root = folder / "kitti"
     write_kitti(root, scans)
     truth = root / "intrinsics_true.json"
-    truth.write_text(json.dumps(_truth_dict(spec), indent=2, sort_keys=True) + "\n")
+    truth.write_text(json.dumps(truth_dict(spec), indent=2, sort_keys=True) + "\n")
     out = folder / "shards"
     convert(ConvertConfig(dataset="kitti", inputs=[str(root)], fov=fov, intrinsics=str(truth)), out,
             RunOptions(workers=workers))

@@ -30,7 +30,6 @@ from ..targets import BOX_CLASS, BOX_DIFFICULTY, BOXES, MASK, RANGE_IMAGE
 from .batch import INPUT_FEATURES, geometry, to_device
 from .losses import rpn_losses
 from .rpn import RCDRPN, RPNConfig, decode_box
-from .scoring import bev_ap
 
 LOSS_NAMES = ("total", "class", "top", "left", "box")
 
@@ -211,7 +210,8 @@ def score_outputs(dataset: ShardDataset, outputs_of: Callable[[dict[str, Any]], 
     """Score the boxes :func:`rangekit.decode.detect` finds in ``outputs_of(item)`` against each frame's ground truth.
 
     KITTI (and any non-Waymo) shards: ``bev_ap`` is the moderate BEV AP at 40
-    recall points, interpolated (:func:`rangekit.torch.scoring.bev_ap`), the
+    recall points read off the true precision-recall curve
+    (``kitti_detection(..., recall_sampling="curve")``), the
     mean over the classes present (with at least one easy or moderate box),
     ``per_class`` each; ``devkit_bev_ap`` / ``devkit_per_class`` are
     :func:`rangekit.metrics.kitti_detection`'s figures with the stored
@@ -244,18 +244,15 @@ def _kitti_summary(names, pred_box, pred_class, pred_score, pred_frame, gt_box, 
     def named(ids: np.ndarray) -> np.ndarray:
         return np.array([names.get(int(i), "Ignored") for i in ids], dtype=object).astype(str)
 
-    table = kitti_detection(pred_box, named(pred_class), pred_score, pred_frame, gt_box, named(gt_class), gt_frame,
-                            gt_difficulty=gt_difficulty)
+    arrays = (pred_box, named(pred_class), pred_score, pred_frame, gt_box, named(gt_class), gt_frame)
+    curve = kitti_detection(*arrays, gt_difficulty=gt_difficulty, recall_sampling="curve")
+    table = kitti_detection(*arrays, gt_difficulty=gt_difficulty)
     present = [name for ident, name in sorted(names.items())
                if np.any((gt_class == ident) & (gt_difficulty >= 0) & (gt_difficulty <= 1))]
+    per_class = {name: curve[f"{name}/bev/moderate/R40"] for name in present}
     devkit = {name: table[f"{name}/bev/moderate/R40"] for name in present}
-    frames = [{"boxes": pred_box[pred_frame == f], "scores": pred_score[pred_frame == f], "classes": pred_class[pred_frame == f]}
-              for f in range(int(max(pred_frame.max(initial=-1), gt_frame.max(initial=-1))) + 1)]
-    truths = [{"boxes": gt_box[gt_frame == f], "classes": gt_class[gt_frame == f], "difficulty": gt_difficulty[gt_frame == f]}
-              for f in range(len(frames))]
-    interpolated = bev_ap({ident: name for ident, name in names.items() if name in present}, frames, truths)
-    return {"bev_ap": interpolated["bev_ap"], "per_class": interpolated["per_class"],
-            "metric": "moderate BEV AP R40, interpolated (rangekit.torch.scoring)",
+    return {"bev_ap": float(np.mean(list(per_class.values()))) if per_class else 0.0, "per_class": per_class,
+            "metric": "rangekit.metrics.kitti_detection Car|Pedestrian|Cyclist/bev/moderate/R40, recall_sampling='curve'",
             "devkit_bev_ap": float(np.mean(list(devkit.values()))) if devkit else 0.0, "devkit_per_class": devkit,
             "devkit_metric": "rangekit.metrics.kitti_detection Car|Pedestrian|Cyclist/bev/moderate/R40"}
 
