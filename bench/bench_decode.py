@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import time
 
 import cv2
 import numpy as np
@@ -29,15 +28,7 @@ from rangekit.datasets.kitti import CLASS_MAP
 from rangekit.decode import detect, pixel_boxes, target_outputs
 from rangekit.synth import Scene, SensorSpec, simulate
 from rangekit.targets import build_sample
-
-
-def best_of(repeat: int, fn) -> float:
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+from timing import best_of
 
 
 def random_pairs(rng: np.random.Generator, count: int) -> tuple[np.ndarray, np.ndarray]:

@@ -33,17 +33,10 @@ from rangekit.shards import ShardDataset
 from rangekit.torch import RCDBlock
 from rangekit.torch.experiments import synthetic_shards
 from rangekit.torch.train import TrainConfig, build_model, evaluate, train
+from timing import best_of
 
 REPO = Path(__file__).resolve().parents[1]
 
-
-def best_of(repeat: int, fn) -> float:
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def memorisation(scratch: Path) -> dict:

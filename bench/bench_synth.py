@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,15 +17,7 @@ import numpy as np
 from rangekit.io.kitti import read_velodyne
 from rangekit.synth import Scene, SensorSpec, simulate, write_kitti
 from rangekit.synth.simulate import _slab
-
-
-def best_of(repeat: int, fn) -> float:
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+from timing import best_of
 
 
 def brute_force_cast(spec: SensorSpec, scene: Scene) -> np.ndarray:
