@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rangekit.metrics import kitti_detection
+from rangekit.metrics import kitti_detection, waymo_detection
 
 CAR_BOX = [10.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]
 
@@ -27,3 +27,28 @@ def test_kitti_a_detection_of_another_class_never_takes_a_box_from_the_class():
     for metric in ("bev", "3d"):
         assert result[f"Car/{metric}/moderate/R11"] == pytest.approx(1 / 11)
         assert result[f"Car/{metric}/hard/R11"] == pytest.approx(1 / 11)
+
+
+def _vehicle_ap(pred_boxes, pred_scores, gt_boxes) -> dict[str, float]:
+    pred_boxes, gt_boxes = np.array(pred_boxes, dtype=np.float64), np.array(gt_boxes, dtype=np.float64)
+    n, m = len(pred_boxes), len(gt_boxes)
+    result = waymo_detection(pred_boxes, np.ones(n, np.int64), np.array(pred_scores, dtype=np.float32),
+                             np.zeros(n, np.int64), gt_boxes, np.ones(m, np.int64), np.zeros(m, np.int64),
+                             np.ones(m, np.int64))
+    return result["OBJECT_TYPE_TYPE_VEHICLE_LEVEL_1"]
+
+
+def test_waymo_predictions_scored_below_the_first_nonzero_cutoff_count_at_cutoff_zero():
+    # Scores in [0, 0.01) pass only the 0.0 cut-off, and there they are detections like any other.
+    # A perfect prediction scored 0.005: at cut-off 0.0 tp 1, fp 0 (precision 1, recall 1); above it recall 0
+    # (precision 1 by definition): AP = APH = 1 (to the float32 sum over 0.05 recall steps).
+    box = [10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    result = _vehicle_ap([box], [0.005], [box])
+    assert result["AP"] == pytest.approx(1.0, abs=1e-6)
+    assert result["APH"] == pytest.approx(1.0, abs=1e-6)
+    # A second, false prediction far away, also scored 0.005: at cut-off 0.0 precision 1/2 at recall 1, above it
+    # recall 0: the envelope is 1/2 over recalls (0, 1], AP = APH = 0.5.
+    far = [60.0, 30.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    result = _vehicle_ap([box, far], [0.005, 0.005], [box])
+    assert result["AP"] == pytest.approx(0.5, abs=1e-6)
+    assert result["APH"] == pytest.approx(0.5, abs=1e-6)
