@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from rangekit.metrics import kitti_detection, waymo_detection
+from rangekit.metrics.matching import max_weight_matching
 
 CAR_BOX = [10.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]
 
@@ -52,3 +53,12 @@ def test_waymo_predictions_scored_below_the_first_nonzero_cutoff_count_at_cutoff
     result = _vehicle_ap([box, far], [0.005, 0.005], [box])
     assert result["AP"] == pytest.approx(0.5, abs=1e-6)
     assert result["APH"] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_max_weight_matching_is_exact_for_weights_beyond_float64_integers():
+    # float64 holds every integer only up to 2^53; these weights differ by units above 2^60. The six
+    # assignments' totals (rows 0, 1, 2 to columns): (2, 0, 1) 2^60 + 8, (2, 1, 0) 2^60 + 7, (0, 2, 1) 2^60 + 6,
+    # (1, 2, 0) 2^60 + 5, (0, 1, 2) 6, (1, 0, 2) 6: the first is the one maximum.
+    big = 2**60
+    weights = np.array([[2, 1, big + 3], [3, 2, big + 2], [2, 2, 2]], dtype=np.int64)
+    assert max_weight_matching(weights).tolist() == [2, 0, 1]
