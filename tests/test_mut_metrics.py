@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from rangekit.metrics import kitti_detection, waymo_detection
+from rangekit.box_iou import bev_iou
 from rangekit.metrics.matching import max_weight_matching
+from rangekit.metrics.pairs import same_group_overlaps
 
 CAR_BOX = [10.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]
 
@@ -62,3 +64,19 @@ def test_max_weight_matching_is_exact_for_weights_beyond_float64_integers():
     big = 2**60
     weights = np.array([[2, 1, big + 3], [3, 2, big + 2], [2, 2, 2]], dtype=np.int64)
     assert max_weight_matching(weights).tolist() == [2, 0, 1]
+
+
+def test_same_group_overlaps_over_many_groups_split_into_chunks_finds_every_pair():
+    # 200 frames of 20 boxes 10 m apart, the same boxes on both sides: (20 * g)^2 entries pass 2^16 past
+    # g = 12 frames, so the frames are overlapped in several chunks. Each box overlaps only its twin (IoU 1).
+    frames, per_frame = 200, 20
+    k = np.arange(per_frame)
+    one_frame = np.column_stack([10.0 * k, np.zeros(per_frame), np.zeros(per_frame),
+                                 np.full(per_frame, 4.0), np.full(per_frame, 2.0), np.full(per_frame, 1.5),
+                                 np.zeros(per_frame)])
+    boxes = np.tile(one_frame, (frames, 1))
+    group = np.repeat(np.arange(frames), per_frame)
+    i, j, value = same_group_overlaps(boxes, boxes, group, group, bev_iou)
+    assert i.tolist() == list(range(frames * per_frame))
+    assert j.tolist() == list(range(frames * per_frame))
+    assert np.allclose(value, 1.0, atol=1e-12)
