@@ -7,10 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rangekit.metrics import kitti_detection, waymo_detection
 from rangekit.box_iou import bev_iou
+from rangekit.errors import InputError
+from rangekit.metrics import kitti_detection, waymo_detection
 from rangekit.metrics.matching import max_weight_matching
 from rangekit.metrics.pairs import same_group_overlaps
+from rangekit.metrics.predictions import read_predictions
 
 CAR_BOX = [10.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]
 
@@ -80,3 +82,16 @@ def test_same_group_overlaps_over_many_groups_split_into_chunks_finds_every_pair
     assert i.tolist() == list(range(frames * per_frame))
     assert j.tolist() == list(range(frames * per_frame))
     assert np.allclose(value, 1.0, atol=1e-12)
+
+
+def test_predictions_with_negative_headings_are_read_and_a_negative_size_is_refused(tmp_path):
+    # Headings are angles (any sign); only the length, width and height must not be negative.
+    boxes = np.array([[10.0, 2.0, -1.0, 4.0, 1.8, 1.5, -2.5], [20.0, -3.0, -1.0, 0.8, 0.6, 1.7, -0.1]])
+    np.savez(tmp_path / "000000.npz", boxes=boxes, scores=np.array([0.9, 0.4]), classes=np.array([1, 2]))
+    (frame,) = read_predictions(tmp_path, ["000000"])
+    assert frame.boxes.tolist() == boxes.tolist()
+    assert frame.scores.tolist() == [0.9, 0.4] and frame.classes.tolist() == [1, 2]
+    boxes[1, 4] = -0.6
+    np.savez(tmp_path / "000000.npz", boxes=boxes, scores=np.array([0.9, 0.4]), classes=np.array([1, 2]))
+    with pytest.raises(InputError, match=r"1 detections with a non-finite value or negative size \(first: row 1\)"):
+        read_predictions(tmp_path, ["000000"])
