@@ -8,7 +8,9 @@ import pytest
 
 from rangekit.conventions import CHANNEL_INDEX, CHANNELS
 from rangekit.datasets.waymo_width import beam_intrinsics
+from rangekit.multi_image import join_images, split_images
 from rangekit.range_image import RangeImage
+from rangekit.sample import Sample
 
 ROWS = np.array([0.05, -0.02, -0.3])  # beam inclinations (rad), highest first
 
@@ -39,3 +41,17 @@ def test_native_beams_shoot_at_the_native_column_centres(width, offset):
         got_row, got_col = intrinsics.assign(points, width)
         assert got_row.tolist() == [row] * width
         assert got_col.tolist() == cols.tolist()
+
+
+def test_joining_the_one_image_of_a_single_lidar_sample_gives_the_sample_back():
+    # join_images is split_images' inverse: a sample of one lidar splits into {None: sample} and joins back
+    # into it unchanged (no "lidars" meta is added to it).
+    mask = np.array([[True, False, True]])
+    sample = Sample({"range_image": np.arange(24, dtype=np.float32).reshape(8, 1, 3), "mask": mask,
+                     "boxes": np.zeros((0, 7), np.float32)}, {"width": 3, "height": 1, "dataset": "waymo"})
+    parts = split_images(sample)
+    assert list(parts) == [None]
+    joined = join_images(parts)
+    assert joined.meta == {"width": 3, "height": 1, "dataset": "waymo"}
+    assert sorted(joined.tensors) == ["boxes", "mask", "range_image"]
+    assert joined.tensors["mask"].tolist() == [[True, False, True]]
