@@ -95,3 +95,12 @@ def test_predictions_with_negative_headings_are_read_and_a_negative_size_is_refu
     np.savez(tmp_path / "000000.npz", boxes=boxes, scores=np.array([0.9, 0.4]), classes=np.array([1, 2]))
     with pytest.raises(InputError, match=r"1 detections with a non-finite value or negative size \(first: row 1\)"):
         read_predictions(tmp_path, ["000000"])
+
+
+def test_waymo_a_prediction_scored_1_is_alone_at_the_1_0_cutoff():
+    # The cut-offs end 0.99, 1.0: a true positive scored 1.0 passes the 1.0 cut-off, a false one scored 0.995
+    # does not. At 1.0: precision 1, recall 1 (at 0.99 and below: 1/2, recall 1): the envelope is 1, AP = 1.
+    box = [10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    far = [60.0, 30.0, 0.0, 4.0, 2.0, 1.5, 0.0]
+    result = _vehicle_ap([box, far], [1.0, 0.995], [box])
+    assert result["AP"] == pytest.approx(1.0, abs=1e-6)
