@@ -139,15 +139,17 @@ def _prediction_stars(shard, p, g, weight, passed) -> tuple:
 
 
 def _match_group(p, g, weight, passed):
-    """(pred rows, gt rows, start, stop) of one group: the assignment for each band of cut-offs with the same predictions."""
+    """(pred rows, gt rows, start, stop) of one group: the assignment for each band of cut-offs with the same predictions.
+
+    A group here has at least two predictions and two boxes: :func:`_competing` takes every group of one box
+    (a box star) or one prediction (a prediction star) out before.
+    """
     preds, p_index = np.unique(p, return_inverse=True)
     gts, g_index = np.unique(g, return_inverse=True)
     matrix = np.zeros((len(preds), len(gts)), dtype=np.int64)
     matrix[p_index, g_index] = weight
     pred_passed = np.zeros(len(preds), dtype=np.int64)
     pred_passed[p_index] = passed
-    if len(preds) == 1:  # one prediction: its best box, for as long as it survives
-        return preds, gts[[int(np.argmax(matrix[0]))]], [0], pred_passed
     levels = np.unique(pred_passed)[::-1]  # numbers of cut-offs passed, high to low
     rows, cols, start, stop = [], [], [], []
     for i, top in enumerate(levels):
@@ -155,12 +157,7 @@ def _match_group(p, g, weight, passed):
             break
         bottom = levels[i + 1] if i + 1 < len(levels) else 0
         alive = np.flatnonzero(pred_passed >= top)
-        if len(gts) == 1:  # one box: the best surviving prediction
-            best = alive[int(np.argmax(matrix[alive, 0]))]
-            match = np.full(len(alive), -1)
-            match[np.flatnonzero(alive == best)] = 0
-        else:
-            match = max_weight_matching(matrix[alive])
+        match = max_weight_matching(matrix[alive])
         hit = match >= 0
         rows.append(preds[alive[hit]])
         cols.append(gts[match[hit]])
