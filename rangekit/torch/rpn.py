@@ -29,6 +29,8 @@ from ..rcd import AngularResolution
 from .rcd_block import RCDBlock
 
 BOX_CODE_SIZE = 8
+FOCAL_PRIOR_LOGIT = -4.6
+"""Initial bias of the score heads: probability 0.01 (Lin et al., focal loss)."""
 
 
 @dataclass(frozen=True)
@@ -107,8 +109,10 @@ class RCDRPN(nn.Module):
         self.class_head = nn.Conv2d(widths[0], config.num_classes, 1)
         self.same_head = nn.Conv2d(widths[0], 2, 1)
         self.box_head = nn.Conv2d(widths[0], BOX_CODE_SIZE, 1)
-        prior = -4.6  # sigmoid(-4.6) = 0.01: the focal-loss paper's start, so background does not swamp the loss
-        nn.init.constant_(self.class_head.bias, prior)
+        # sigmoid(-4.6) = 0.01, the focal-loss paper's start: most pixels are background, and so are most
+        # same-object targets (0 on every background pixel), so at 0.5 their loss would swamp the rest.
+        for head in (self.class_head, self.same_head):
+            nn.init.constant_(head.bias, FOCAL_PRIOR_LOGIT)
 
     def forward(self, features: torch.Tensor, range_m: torch.Tensor) -> dict[str, torch.Tensor]:
         x = torch.cat([features, *(block(features, range_m) for block in self.rcd)], dim=1)
