@@ -49,7 +49,10 @@ class TrainConfig:
     device: str = "cpu"
     checkpoint_every: int = 0
     """Write ``checkpoint-EEEE.pt`` every this many epochs (0: only ``last.pt``)."""
-    widths: tuple[int, ...] = (16, 24, 32, 48, 64)
+    widths: tuple[int, ...] = (16, 24, 32, 48, 64, 64, 64)
+    """Channels per encoder level, each at half the columns of the one above. Seven levels reach 1/64 of the
+    columns, so a pixel sees a whole near car (60+ columns at 512 per 90 degrees) and can place its centre;
+    five (1/16) left the centres of the fixture frames' cars 0.3-1 m off after 150 epochs."""
     rcd_channels: int = 8
     score_weight: float = 10.0
     """Weight of the three focal losses against the box loss (:func:`rangekit.torch.losses.rpn_losses`)."""
