@@ -40,7 +40,9 @@ class TrainConfig:
     """How to train; the defaults are the memorisation run on the two fixture frames (docs/model.md)."""
 
     epochs: int = 600
-    batch_size: int = 2
+    batch_size: int = 1
+    """Frames per step. One: twice the steps of two for the same CPU time, which memorisation needs more than
+    smoother gradients (fixtures' front 90 degrees, 150 epochs: Car BEV AP 0.114 against 0.064 with two)."""
     learning_rate: float = 5e-3
     workers: int = 1
     threads: int = 1
