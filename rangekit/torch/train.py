@@ -67,7 +67,9 @@ class DetectConfig:
     method: str = "group"
     score_threshold: float = 0.3
     same_threshold: float = 0.5
-    min_pixels: int = 1
+    min_pixels: int = 10
+    """Groups of fewer pixels give no box: stray pixels of a car split off its body otherwise score as high as
+    the body and rank as false positives (memorisation run: Car BEV AP 0.88 against 0.42 with 1)."""
 
 
 class _EpochFrames(torch.utils.data.Dataset):
