@@ -39,7 +39,9 @@ class TrainConfig:
     """How to train; the defaults are the memorisation run on the two fixture frames (docs/model.md)."""
 
     epochs: int = 600
-    batch_size: int = 2
+    batch_size: int = 1
+    """Frames per step. One: twice the steps of two for the same CPU time, which memorisation needs more than
+    smoother gradients (fixtures' front 90 degrees, 150 epochs: Car BEV AP 0.114 against 0.064 with two)."""
     learning_rate: float = 5e-3
     workers: int = 1
     threads: int = 1
@@ -48,7 +50,10 @@ class TrainConfig:
     device: str = "cpu"
     checkpoint_every: int = 0
     """Write ``checkpoint-EEEE.pt`` every this many epochs (0: only ``last.pt``)."""
-    widths: tuple[int, ...] = (16, 24, 32, 48, 64)
+    widths: tuple[int, ...] = (16, 24, 32, 48, 64, 64, 64)
+    """Channels per encoder level, each at half the columns of the one above. Seven levels reach 1/64 of the
+    columns, so a pixel sees a whole near car (60+ columns at 512 per 90 degrees) and can place its centre;
+    five (1/16) left the centres of the fixture frames' cars 0.3-1 m off after 150 epochs."""
     rcd_channels: int = 8
     score_weight: float = 10.0
     """Weight of the three focal losses against the box loss (:func:`rangekit.torch.losses.rpn_losses`)."""
@@ -61,7 +66,9 @@ class DetectConfig:
     method: str = "group"
     score_threshold: float = 0.3
     same_threshold: float = 0.5
-    min_pixels: int = 1
+    min_pixels: int = 10
+    """Groups of fewer pixels give no box: stray pixels of a car split off its body otherwise score as high as
+    the body and rank as false positives (memorisation run: Car BEV AP 0.88 against 0.42 with 1)."""
 
 
 class _EpochFrames(torch.utils.data.Dataset):
