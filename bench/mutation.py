@@ -87,6 +87,8 @@ TEST_MAP: dict[str, tuple[str, list[str]]] = {
                                                           "tests/test_mut_metrics.py"]),
     "kitti_labels": ("rangekit/metrics/kitti_labels.py", ["tests/test_metrics_predictions.py",
                                                           "tests/test_mut_metrics.py"]),
+    "metrics_arrays": ("rangekit/metrics/arrays.py", ["tests/test_metrics_waymo.py", "tests/test_metrics_kitti.py",
+                                                     "tests/test_mut_metrics.py"]),
     "matching": ("rangekit/metrics/matching.py", ["tests/test_metrics_waymo.py", "tests/test_review_metrics.py",
                                                   "tests/test_mut_metrics.py"]),
     "pairs": ("rangekit/metrics/pairs.py", ["tests/test_metrics_kitti.py", "tests/test_metrics_waymo.py",

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..box_iou import bev_intersection, bev_iou, iou_3d
 from ..errors import ConfigError, InputError
+from .arrays import box_rows
 from .kitti_greedy import greedy_assign
 from .pairs import same_group_overlaps
 
@@ -89,14 +90,7 @@ def kitti_detection(pred_box, pred_class, pred_score, pred_frame, gt_box, gt_cla
 
 
 def _read_side(side: str, box, names, frame, bbox) -> dict:
-    box = np.asarray(box, dtype=np.float64)
-    if box.size == 0:
-        box = box.reshape(0, 7)
-    if box.ndim != 2 or box.shape[1] != 7:
-        raise InputError(f"{side}_box must be (K, 7) x, y, z, length, width, height, heading; got shape {box.shape}")
-    bad = ~np.isfinite(box).all(axis=1) | (box[:, 3:6] < 0).any(axis=1)  # size 0 (a flat decoded box) overlaps nothing
-    if bad.any():
-        raise InputError(f"{int(bad.sum())} boxes with a non-finite value or negative size (first: row {int(np.argmax(bad))})", record=f"{side}_box")
+    box = box_rows(box, f"{side}_box")
     n = len(box)
     names = np.char.lower(np.asarray(names, dtype=str).reshape(-1))
     frame = np.asarray(frame).reshape(-1)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from .arrays import box_rows
 from .waymo_ap import average_precision, precision_recall
 from .waymo_config import LEVELS, RANGE_NAMES, SCORE_CUTOFFS, TYPE_NAMES, Side, cutoffs_passed
 from .waymo_match import match_events
@@ -50,11 +51,7 @@ def waymo_detection(pred_box, pred_type, pred_score, pred_frame, gt_box, gt_type
 
 def _read_side(side: str, box, kind, frame, extra) -> Side:
     """Validate one side's arrays; ``extra`` is the score (pred) or the difficulty (gt)."""
-    box = np.asarray(box, dtype=np.float64)
-    if box.size == 0:
-        box = box.reshape(0, 7)
-    if box.ndim != 2 or box.shape[1] != 7:
-        raise InputError(f"{side}_box must be (K, 7) x, y, z, length, width, height, heading; got shape {box.shape}")
+    box = box_rows(box, f"{side}_box")
     n = len(box)
     arrays = {"type": np.asarray(kind).reshape(-1), "frame": np.asarray(frame).reshape(-1), "extra": np.asarray(extra).reshape(-1)}
     extra_name = "score" if side == "pred" else "difficulty"
@@ -62,8 +59,6 @@ def _read_side(side: str, box, kind, frame, extra) -> Side:
         label = extra_name if name == "extra" else name
         if len(value) != n:
             raise InputError(f"{side}_{label} has {len(value)} entries, {side}_box has {n} rows")
-    _first_bad(side + "_box", ~np.isfinite(box).all(axis=1) | (box[:, 3:6] < 0).any(axis=1),
-               "non-finite value or negative size")
     if not np.issubdtype(arrays["type"].dtype, np.integer) and n:
         _first_bad(side + "_type", arrays["type"] != np.round(arrays["type"]), "not an integer type")
     kinds = arrays["type"].astype(np.int64)
