@@ -12,7 +12,7 @@
 
 Prints figures and ratios; asserts nothing.
 
-    python bench/bench_rcd_train.py [--train-frames 8] [--heldout-frames 4] [--epochs 40] [--skip-memorisation]
+    python bench/bench_rcd_train.py [--train-frames 32] [--heldout-frames 8] [--epochs 75] [--skip-memorisation]
 """
 from __future__ import annotations
 
@@ -84,9 +84,9 @@ def block_speed(repeat: int) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--train-frames", type=int, default=8)
-    parser.add_argument("--heldout-frames", type=int, default=4)
-    parser.add_argument("--epochs", type=int, default=40, help="epochs of the generalisation run")
+    parser.add_argument("--train-frames", type=int, default=32)
+    parser.add_argument("--heldout-frames", type=int, default=8)
+    parser.add_argument("--epochs", type=int, default=75, help="epochs of the generalisation run")
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--skip-memorisation", action="store_true")
     args = parser.parse_args()

@@ -1,13 +1,19 @@
-"""The RCD-RPN's training recipe: where its score heads start."""
+"""The RCD-RPN's training recipe: where its score heads start, and how its outputs are decoded for scoring."""
 from __future__ import annotations
 
 import math
+from dataclasses import asdict
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
+from rangekit.box_iou import bev_iou  # noqa: E402
+from rangekit.decode import detect  # noqa: E402
 from rangekit.torch.rpn import RCDRPN, RPNConfig  # noqa: E402
+from rangekit.torch.train import DetectConfig  # noqa: E402
+from test_decode import one_pixel_outputs  # noqa: E402
 
 
 def test_untrained_score_heads_start_at_the_focal_loss_prior():
@@ -25,3 +31,24 @@ def test_untrained_score_heads_start_at_the_focal_loss_prior():
         out = model(features, range_m)
     for name in ("class_logits", "top_logits", "left_logits"):
         assert float(torch.sigmoid(out[name]).median()) < 0.05, name
+
+
+def test_scoring_joins_the_fragments_of_one_object_and_keeps_neighbours_apart():
+    """Two fragments of one car whose rough boxes overlap by BEV IoU 1/3 are one box; a car 0.4 m beside it stays apart.
+
+    Same-object scores below the threshold split an object into groups (here
+    all 0: every pixel its own group); each group still regresses the whole
+    object, roughly. At ``merge_iou`` 0.5 each fragment was a false positive
+    (memorisation run: the pedestrian's AP 0.5, Car 0.877).
+    """
+    ahead = [21.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]  # the car at x = 20 m, regressed 1 m long ...
+    behind = [19.0, 0.0, 0.0, 4.0, 1.8, 1.5, 0.0]  # ... and 1 m short
+    beside = [20.0, 2.2, 0.0, 4.0, 1.8, 1.5, 0.0]  # another car, a 0.4 m gap away
+    np.testing.assert_allclose(bev_iou(np.array([ahead]), np.array([behind, beside])), [[1 / 3, 0.0]], atol=1e-6)
+    outputs, image, mask = one_pixel_outputs([ahead, behind, beside], [0.9, 0.8, 0.7])
+    config = {**asdict(DetectConfig()), "min_pixels": 1}
+    found = detect(outputs, image, mask, full_sweep=False, **config)
+    np.testing.assert_allclose(found["boxes"][:, :2], [[20.0 + 0.1 / 1.7, 0.0], [20.0, 2.2]], atol=1e-5)
+    np.testing.assert_allclose(found["scores"], [0.85, 0.7], atol=1e-6)
+    split = detect(outputs, image, mask, full_sweep=False, **{**config, "merge_iou": 0.5})
+    assert len(split["boxes"]) == 3

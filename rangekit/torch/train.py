@@ -69,6 +69,12 @@ class DetectConfig:
     min_pixels: int = 10
     """Groups of fewer pixels give no box: stray pixels of a car split off its body otherwise score as high as
     the body and rank as false positives (memorisation run: Car BEV AP 0.88 against 0.42 with 1)."""
+    merge_iou: float | None = 0.1
+    """Groups of one class whose boxes overlap by this BEV IoU are one object. Every pixel regresses the whole
+    box, so the fragments that unsure same-object scores split an object into still predict overlapping boxes,
+    but a fragment's box is rougher than the object's and often overlaps the others by less than 0.5; each
+    unmerged fragment is a false positive (memorisation run: BEV AP 0.967 against 0.792 with 0.5, the
+    pedestrian 1.0 against 0.5)."""
 
 
 class _EpochFrames(torch.utils.data.Dataset):
