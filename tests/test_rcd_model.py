@@ -323,8 +323,9 @@ def test_train_rcd_reports_a_missing_shard_folder_in_one_line(tmp_path):
     assert "no such file or folder" in result.stderr and str(tmp_path / "none") in result.stderr
 
 
-MEMORISE_CAR_AP = 0.2
-"""Reached: 0.35 (seed 0); 0.75 is the most the crop allows (4 of 16 moderate cars have no pixel in it)."""
+MEMORISE_CAR_AP = 0.3
+"""Reached: 0.446 (seed 0; 0.35 before fragments merged at BEV IoU 0.1); 0.75 is the most the crop allows (4 of
+16 moderate cars have no pixel in it)."""
 MEMORISE = TrainConfig(epochs=300, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
 """The CI memorisation run: the two fixture frames' front 30 degrees, a narrow network, one thread (about 45 s of CPU)."""
 
@@ -340,3 +341,23 @@ def test_memorises_the_fixture_frames(fixture_shards, tmp_path):
     assert history[-1]["total"] < 0.2 * history[0]["total"]
     assert untrained["bev_ap"] == 0.0
     assert trained["per_class"]["Car"] >= MEMORISE_CAR_AP, trained
+
+
+GENERALISE = TrainConfig(epochs=60, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
+"""The CI generalisation run: 16 simulator frames' front 30 degrees, the narrow network (about 80 s of CPU)."""
+GENERALISE_CAR_AP = 0.1
+"""Reached: 0.176 (seed 0) on the 4 held-out frames, whose 9 moderate cars an untrained network scores 0 on."""
+
+
+def test_beats_an_untrained_network_on_held_out_simulator_frames(tmp_path):
+    """Trained on 16 simulator scenes (seeds 10-25), scored on 4 others (1000-1003) that it never saw."""
+    from rangekit.torch.experiments import synthetic_shards
+    from rangekit.torch.train import train
+
+    training = ShardDataset(synthetic_shards(tmp_path / "train", range(10, 26), fov="front30"))
+    heldout = ShardDataset(synthetic_shards(tmp_path / "heldout", range(1000, 1004), fov="front30"))
+    untrained = evaluate(build_model(training, GENERALISE), heldout)
+    model, _ = train(training, GENERALISE, log=lambda line: None)
+    trained = evaluate(model, heldout)
+    assert untrained["bev_ap"] == 0.0
+    assert trained["per_class"]["Car"] >= GENERALISE_CAR_AP, trained
