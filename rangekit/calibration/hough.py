@@ -373,8 +373,6 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
     a peak, ridges of a laser seen over a short distance span vanish with
     it). Peaks that attract too few points are suppressed.
     """
-    from skimage.feature import peak_local_max  # scikit-image pulls in scipy: ~0.3 s, paid only by estimation
-
     votes = acc.votes.copy()
     work = HoughAccumulator(votes, acc.heights, acc.tans)
     alive = np.ones(len(d), dtype=bool)
@@ -388,7 +386,7 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         top = float(smooth.max())
         if top < floor or len(lines) >= cfg.max_lasers:
             break
-        peaks = peak_local_max(smooth, min_distance=2, threshold_abs=max(floor, 0.5 * top), exclude_border=False, num_peaks=64)
+        peaks = _peaks(smooth, max(floor, 0.5 * top))
         free = np.flatnonzero(alive)
         d_free, z_free = d[free], z[free]
         claimed = np.zeros(len(free), dtype=bool)
@@ -414,6 +412,31 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
     if not lines:
         raise EstimationError("no laser found: the Hough accumulator holds no peak that a set of points follows")
     return np.array(lines), np.array(strengths)
+
+
+def _peaks(smooth: np.ndarray, threshold: float, most: int = 64) -> list[tuple[int, int]]:
+    """The ``most`` strongest local maxima (height bin, slope bin) of ``smooth`` above ``threshold``, strongest first.
+
+    A local maximum is a cell no lower than any within 2 bins (edges repeated); among equally strong ones,
+    the first in row-major order comes first, and a maximum next to (within one bin of) one already taken is
+    skipped (the peaks of scikit-image's ``peak_local_max`` with ``min_distance=2``).
+    """
+    top = cv2.dilate(smooth, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    is_max = smooth == top
+    if is_max.all() and smooth.size > 1:  # a flat accumulator has no peak (a single cell is its own)
+        return []
+    hi, ti = np.nonzero(is_max & (smooth > threshold))
+    order = np.argsort(-smooth[hi, ti], kind="stable")
+    peaks: list[tuple[int, int]] = []
+    blocked: set[tuple[int, int]] = set()
+    for cell in zip(hi[order].tolist(), ti[order].tolist()):
+        if cell in blocked:
+            continue
+        peaks.append(cell)
+        if len(peaks) == most:
+            break
+        blocked.update((cell[0] + i, cell[1] + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    return peaks
 
 
 def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
