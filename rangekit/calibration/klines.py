@@ -296,15 +296,22 @@ def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tupl
 
 
 def fit_line(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
-    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary."""
-    if len(d) < 3:
+    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary.
+
+    Means are sums over the count (the same bits as ``np.mean``, without its per-call overhead: this runs
+    for every candidate pair of :meth:`KLines._merge`).
+    """
+    n = len(d)
+    if n < 3:
         return None
-    dm = d.mean()
-    var = float(np.mean((d - dm) ** 2))
+    dm = d.sum() / n
+    dc = d - dm
+    var = float((dc * dc).sum() / n)
     if var <= 1e-10:
         return None
-    slope = float(np.mean((d - dm) * (z - z.mean())) / var)
-    return np.array([float(z.mean()) - slope * dm, slope])
+    zm = z.sum() / n
+    slope = float((dc * (z - zm)).sum() / n / var)
+    return np.array([float(zm) - slope * dm, slope])
 
 
 def pooled_fit(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
