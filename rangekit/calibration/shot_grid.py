@@ -68,11 +68,12 @@ def estimate_shot_grid(
     sit on one grid).
     """
     frame = np.zeros(len(row), dtype=np.int64) if frame is None else np.asarray(frame)
-    order = np.lexsort((azimuth, row, frame))
-    steps, steps_score, pairs = _steps(azimuth[order], inv_d[order], row[order] + (num_lasers * frame[order]))
+    sweep_row = row + num_lasers * frame  # one row per laser and frame
+    order = _sorted_within(sweep_row, azimuth)
+    steps, steps_score, pairs = _steps(azimuth[order], inv_d[order], sweep_row[order])
     if steps is None:
         return None
-    order = np.lexsort((azimuth, row))
+    order = _sorted_within(row, azimuth)
     a, s, r = azimuth[order], inv_d[order], row[order]
     offset = np.zeros(num_lasers)
     horizontal = np.full(num_lasers, np.nan)
@@ -105,6 +106,16 @@ def estimate_shot_grid(
         score[laser] = abs(phasors[best])
         offset[laser] = np.mod(np.angle(phasors[best]) / steps + 0.5 * step, step) - 0.5 * step
     return ShotGrid(steps, offset, horizontal, score, steps_score, pairs)
+
+
+def _sorted_within(group: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """Indices that sort by integer ``group`` (>= 0), then by ``value``: ``np.lexsort((value, group))``, in two
+    stable passes (the group pass on 16-bit keys where they fit, which numpy radix-sorts)."""
+    by_value = np.argsort(value, kind="stable")
+    keys = group[by_value]
+    if len(keys) and int(keys.max()) < 2**15:
+        keys = keys.astype(np.int16)
+    return by_value[np.argsort(keys, kind="stable")]
 
 
 def _phasor(a: np.ndarray, s: np.ndarray, horizontal: float, steps: int) -> complex:
