@@ -439,9 +439,12 @@ def _nearest_line(line_q: np.ndarray, q_edges: np.ndarray) -> np.ndarray:
     if n_l == 1:
         return np.zeros((n_s, len(q_edges)), dtype=np.int64)
     mids = 0.5 * (sorted_q[:, 1:] + sorted_q[:, :-1])  # (S, L-1), increasing per row
-    # One global searchsorted: offset each row so the rows stay sorted end to end.
+    # One global search: offset each row so the rows stay sorted end to end. Each edge's rank is how many
+    # midpoints lie below it, counted from the places of the few midpoints among the many edges.
     span = float(max(q_edges[-1], mids.max()) - min(q_edges[0], mids.min())) + 1.0
     offsets = np.arange(n_s)[:, None] * span
-    pos = np.searchsorted((mids + offsets).reshape(-1), (q_edges[None, :] + offsets).reshape(-1))
-    rank = pos.reshape(n_s, len(q_edges)) - np.arange(n_s)[:, None] * (n_l - 1)
-    return np.take_along_axis(order, rank, axis=1)
+    edges = (q_edges[None, :] + offsets).reshape(-1)
+    placed = np.searchsorted(edges, (mids + offsets).reshape(-1), side="right")
+    below = np.cumsum(np.bincount(placed, minlength=len(edges) + 1)[:-1]).reshape(n_s, len(q_edges))
+    # below counts the earlier rows' n_l - 1 midpoints each: rank + row * n_l is below + row, an index of order
+    return np.take(order, below + np.arange(n_s)[:, None])
