@@ -343,19 +343,26 @@ def accumulate(d: np.ndarray, z: np.ndarray, config: HoughConfig | None = None) 
 
 
 def _vote(acc: HoughAccumulator, d: np.ndarray, z: np.ndarray, weight: float, tan_step: float) -> None:
-    """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin."""
+    """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin.
+
+    Height bin by height bin, every point's slope bin is counted into that bin's row (a row's counts stay in
+    cache, and no (points x heights) array is made).
+    """
     n_h, n_t = acc.votes.shape
     offset = (acc.tans[0] - 0.5 * tan_step) / tan_step
     width = n_t + 2  # one spill column each side takes the votes that leave the slope range
-    base = np.arange(n_h, dtype=np.intp)[None, :] * width + 1
-    chunk = max(1, 2_000_000 // n_h)
-    total = np.zeros(n_h * width, dtype=np.int64)
-    for start in range(0, len(d), chunk):
-        scale = 1.0 / (d[start : start + chunk] * tan_step)
-        t_bin = (z[start : start + chunk] * scale - offset)[:, None] - scale[:, None] * acc.heights[None, :]
-        t_bin = np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin).astype(np.intp)
-        total += np.bincount((t_bin + base).reshape(-1), minlength=n_h * width)
-    acc.votes += (weight * total.reshape(n_h, width)[:, 1:-1]).astype(np.float32)
+    scale = 1.0 / (d * tan_step)
+    start = z * scale - offset
+    total = np.empty((n_h, width), dtype=np.int64)
+    t_bin = np.empty(len(d))
+    cell = np.empty(len(d), dtype=np.intp)
+    for row, height in enumerate(acc.heights):
+        np.subtract(start, np.multiply(scale, height, out=t_bin), out=t_bin)
+        np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin)
+        np.copyto(cell, t_bin, casting="unsafe")
+        cell += 1
+        total[row] = np.bincount(cell, minlength=width)
+    acc.votes += (weight * total[:, 1:-1]).astype(np.float32)
 
 
 def _smoothed(votes: np.ndarray) -> np.ndarray:
@@ -391,9 +398,10 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         d_free, z_free = d[free], z[free]
         claimed = np.zeros(len(free), dtype=bool)
         ground = np.zeros(len(free), dtype=bool)
+        reach = (float(d_free.min()), float(d_free.max())) if len(free) else (0.0, 0.0)
         for hi, ti in peaks:
             need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
-            line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
+            line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg, reach)
             if line is None or take.sum() < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
                 if line is None and take.sum() >= max(need, cfg.min_laser_points):
@@ -439,28 +447,57 @@ def _peaks(smooth: np.ndarray, threshold: float, most: int = 64) -> list[tuple[i
     return peaks
 
 
-def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
-    """Refine line (h, t) on the free points near it; returns the line and the points it claims."""
-    gate = cfg.height_step + cfg.tan_step * d
-    take = alive & (np.abs(z - h - d * t) <= gate)
+_GROW_BAND = 4.0
+"""Gates (``height_step + tan_step * d``) around a peak's line within which :func:`_grow` looks for its points."""
+
+
+def _grow(d, z, alive, h, t, cfg: HoughConfig, reach: tuple[float, float]) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refine line (h, t) on the free points near it; returns the line and the points it claims (a mask over d).
+
+    Only the points within ``_GROW_BAND`` gates of the peak's line are looked at while each refined line
+    stays within two gates of it over the distances ``reach`` (m, the points' least and greatest), so that
+    its own gate stays inside the band; a line that moves farther looks at every point.
+    """
+    gate_all = cfg.height_step + cfg.tan_step * d
+    idx = np.flatnonzero(alive & (np.abs(z - h - d * t) <= _GROW_BAND * gate_all))
+    dn, zn, gate = d[idx], z[idx], gate_all[idx]
+    take = np.abs(zn - h - dn * t) <= gate
     line = np.array([h, t])
     for _ in range(3):
-        if take.sum() < 3:
-            return None, take
-        dd, zz = d[take], z[take]
-        dm = dd.mean()
-        var = float(np.mean((dd - dm) ** 2))
+        n = int(take.sum())
+        if n < 3:
+            return None, _mask(len(d), idx[take])
+        dd, zz = dn[take], zn[take]
+        dm, zm = dd.sum() / n, zz.sum() / n  # the bits of np.mean
+        var = float(((dd - dm) ** 2).sum() / n)
         if var > 1e-8:
-            slope = float(np.mean((dd - dm) * (zz - zz.mean())) / var)
-            line = np.array([zz.mean() - slope * dm, slope])
+            slope = float(((dd - dm) * (zz - zm)).sum() / n / var)
+            line = np.array([zm - slope * dm, slope])
         else:
-            line = np.array([zz.mean() - line[1] * dm, line[1]])
+            line = np.array([zm - line[1] * dm, line[1]])
         if not cfg.height_range[0] <= line[0] <= cfg.height_range[1]:
-            return None, take  # drifted off the lasers' heights: a flat surface (the ground), not a laser
-        e = z - line[0] - d * line[1]
+            return None, _mask(len(d), idx[take])  # drifted off the lasers' heights: a flat surface (the ground)
+        if len(idx) < len(d) and not _stays_near(line, h, t, reach, cfg):
+            take = _mask(len(d), idx[take])[alive]
+            idx = np.flatnonzero(alive)
+            dn, zn, gate = d[idx], z[idx], gate_all[idx]
+        e = zn - line[0] - dn * line[1]
         sigma = 1.4826 * float(np.median(np.abs(e[take])))
-        take = alive & (np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * d, gate))
-    return line, take
+        take = np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * dn, gate)
+    return line, _mask(len(d), idx[take])
+
+
+def _stays_near(line: np.ndarray, h: float, t: float, reach: tuple[float, float], cfg: HoughConfig) -> bool:
+    """Whether ``line`` (height m, slope) lies within two gates of the line (h, t) at every distance in ``reach`` (m)."""
+    return all(abs(line[0] - h + (line[1] - t) * dist) <= (_GROW_BAND - 2.0) * (cfg.height_step + cfg.tan_step * dist)
+               for dist in reach)
+
+
+def _mask(n: int, where: np.ndarray) -> np.ndarray:
+    """A boolean mask of ``n`` entries, True at the indices ``where``."""
+    mask = np.zeros(n, dtype=bool)
+    mask[where] = True
+    return mask
 
 
 def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughConfig) -> np.ndarray:
