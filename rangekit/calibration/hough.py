@@ -251,10 +251,28 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
 
 def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
     """One frame in canonical (lexicographic) order, without the returns nearer than ``min_distance``."""
-    xyz = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
+    xyz = xyz[_canonical_order(xyz)]
     d = np.hypot(xyz[:, 0], xyz[:, 1])
     near = d >= cfg.min_distance
     return xyz[near], d[near]
+
+
+def _canonical_order(xyz: np.ndarray) -> np.ndarray:
+    """Indices that sort the points by x, then y, then z, stably: ``np.lexsort((z, y, x))``.
+
+    One stable sort of x + iy (numpy orders complex numbers by real part, then imaginary part), then the
+    few runs of equal (x, y) by z.
+    """
+    xy = np.empty(len(xyz), dtype=np.complex128)
+    xy.real, xy.imag = xyz[:, 0], xyz[:, 1]
+    order = np.argsort(xy, kind="stable")
+    ordered = xy[order]
+    same = ordered[1:] == ordered[:-1]
+    if same.any():
+        run = np.cumsum(np.r_[True, ~same])
+        tied = np.flatnonzero(np.r_[same, False] | np.r_[False, same])
+        order[tied] = order[tied][np.lexsort((xyz[order[tied], 2], run[tied]))]
+    return order
 
 
 # --------------------------------------------------------------------- input
@@ -358,7 +376,7 @@ def _vote(acc: HoughAccumulator, d: np.ndarray, z: np.ndarray, weight: float, ta
     cell = np.empty(len(d), dtype=np.intp)
     for row, height in enumerate(acc.heights):
         np.subtract(start, np.multiply(scale, height, out=t_bin), out=t_bin)
-        np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin)
+        np.minimum(np.maximum(np.floor(t_bin, out=t_bin), -1, out=t_bin), n_t, out=t_bin)  # clip, without its wrapper
         np.copyto(cell, t_bin, casting="unsafe")
         cell += 1
         total[row] = np.bincount(cell, minlength=width)
@@ -399,8 +417,8 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         claimed = np.zeros(len(free), dtype=bool)
         ground = np.zeros(len(free), dtype=bool)
         reach = (float(d_free.min()), float(d_free.max())) if len(free) else (0.0, 0.0)
+        need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
         for hi, ti in peaks:
-            need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
             line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg, reach)
             if line is None or take.sum() < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
@@ -410,6 +428,7 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
             lines.append(line)
             strengths.append(float(smooth[hi, ti]))
             members.append(int(take.sum()))
+            need = max(3, cfg.support_fraction * float(np.median(members)))
             peaks_seen.append((hi, ti))
             claimed |= take
         gone = claimed | ground
