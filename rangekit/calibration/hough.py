@@ -416,10 +416,10 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         d_free, z_free = d[free], z[free]
         claimed = np.zeros(len(free), dtype=bool)
         ground = np.zeros(len(free), dtype=bool)
-        reach = (float(d_free.min()), float(d_free.max())) if len(free) else (0.0, 0.0)
+        free_points = _FreePoints(d_free, z_free, cfg)
         need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
         for hi, ti in peaks:
-            line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg, reach)
+            line, take = _grow(free_points, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
             if line is None or take.sum() < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
                 if line is None and take.sum() >= max(need, cfg.min_laser_points):
@@ -470,16 +470,28 @@ _GROW_BAND = 4.0
 """Gates (``height_step + tan_step * d``) around a peak's line within which :func:`_grow` looks for its points."""
 
 
-def _grow(d, z, alive, h, t, cfg: HoughConfig, reach: tuple[float, float]) -> tuple[np.ndarray | None, np.ndarray]:
-    """Refine line (h, t) on the free points near it; returns the line and the points it claims (a mask over d).
+class _FreePoints:
+    """The points still free in a round of :func:`_extract`: distances ``d`` and heights ``z`` (m), each point's
+    gate (m) and ``_GROW_BAND`` gates, and the least and greatest distance (``reach``, m)."""
+
+    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig):
+        self.d, self.z = d, z
+        self.gate = cfg.height_step + cfg.tan_step * d
+        self.band = _GROW_BAND * self.gate
+        self.reach = (float(d.min()), float(d.max())) if len(d) else (0.0, 0.0)
+
+
+def _grow(free: _FreePoints, alive: np.ndarray, h: float, t: float, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refine line (h, t) on the ``free`` points near it (those ``alive``); returns the line and the points it
+    claims (a mask over the free points).
 
     Only the points within ``_GROW_BAND`` gates of the peak's line are looked at while each refined line
-    stays within two gates of it over the distances ``reach`` (m, the points' least and greatest), so that
-    its own gate stays inside the band; a line that moves farther looks at every point.
+    stays within two gates of it over the points' distances, so that its own gate stays inside the band;
+    a line that moves farther looks at every point.
     """
-    gate_all = cfg.height_step + cfg.tan_step * d
-    idx = np.flatnonzero(alive & (np.abs(z - h - d * t) <= _GROW_BAND * gate_all))
-    dn, zn, gate = d[idx], z[idx], gate_all[idx]
+    d, z = free.d, free.z
+    idx = np.flatnonzero(alive & (np.abs(z - h - d * t) <= free.band))
+    dn, zn, gate = d[idx], z[idx], free.gate[idx]
     take = np.abs(zn - h - dn * t) <= gate
     line = np.array([h, t])
     for _ in range(3):
@@ -496,10 +508,10 @@ def _grow(d, z, alive, h, t, cfg: HoughConfig, reach: tuple[float, float]) -> tu
             line = np.array([zm - line[1] * dm, line[1]])
         if not cfg.height_range[0] <= line[0] <= cfg.height_range[1]:
             return None, _mask(len(d), idx[take])  # drifted off the lasers' heights: a flat surface (the ground)
-        if len(idx) < len(d) and not _stays_near(line, h, t, reach, cfg):
+        if len(idx) < len(d) and not _stays_near(line, h, t, free.reach, cfg):
             take = _mask(len(d), idx[take])[alive]
             idx = np.flatnonzero(alive)
-            dn, zn, gate = d[idx], z[idx], gate_all[idx]
+            dn, zn, gate = d[idx], z[idx], free.gate[idx]
         e = zn - line[0] - dn * line[1]
         sigma = 1.4826 * float(np.median(np.abs(e[take])))
         take = np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * dn, gate)

@@ -242,27 +242,16 @@ class KLines:
         order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
         rows, dd, zz, gate = rows[order], dd[order], zz[order], gate[order]
         starts = np.searchsorted(rows, np.arange(n_l + 1))
+        points = [(dd[lo:hi], zz[lo:hi], gate[lo:hi]) for lo, hi in zip(starts[:-1], starts[1:])]
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
         for a, b in candidates:
             if gone[a] or gone[b]:
                 continue
-            sa, sb = slice(starts[a], starts[a + 1]), slice(starts[b], starts[b + 1])
-            d2, z2, g2 = (np.concatenate([v[sa], v[sb]]) for v in (dd, zz, gate))
-            line = fit_line(d2, z2)
+            line = _merged_line(points[a], points[b], self.cfg.height_range)
             if line is None:
                 continue
-            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
-            line = fit_line(d2[near], z2[near]) if near.sum() >= 3 else None
-            if line is None:
-                continue
-            if not lo_h <= line[0] <= hi_h:
-                continue
-            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
-            n_a = starts[a + 1] - starts[a]
-            if near[:n_a].mean() < 0.9 or near[n_a:].mean() < 0.9:
-                continue
-            keep, drop = (a, b) if n_a >= len(near) - n_a else (b, a)
+            keep, drop = (a, b) if len(points[a][0]) >= len(points[b][0]) else (b, a)
             lines[keep] = line
             gone[drop] = True
             self.support[keep] += self.support[drop]
@@ -278,6 +267,28 @@ class KLines:
         order = np.argsort(-lines[:, 1], kind="stable")
         self.support = support[order]  # stays aligned with the lines until the next assignment
         return lines[order]
+
+
+def _merged_line(first: tuple[np.ndarray, ...], second: tuple[np.ndarray, ...],
+                 height_range: tuple[float, float]) -> np.ndarray | None:
+    """The line (height m, slope) that explains two lines' points within their gates; None if none does.
+
+    ``first``, ``second``: each line's distances, heights and gates (m). Their pooled least-squares line,
+    refitted once on the pooled points within the gate, must lie in ``height_range`` and keep 90% of each
+    line's points within the gate (the smaller set is checked first: it fails more cheaply).
+    """
+    d, z, gate = (np.concatenate(pair) for pair in zip(first, second))
+    line = fit_line(d, z)
+    if line is None:
+        return None
+    near = np.abs(z - line[0] - d * line[1]) <= gate
+    line = fit_line(d[near], z[near]) if near.sum() >= 3 else None
+    if line is None or not height_range[0] <= line[0] <= height_range[1]:
+        return None
+    for d_set, z_set, gate_set in sorted((first, second), key=lambda part: len(part[0])):
+        if int((np.abs(z_set - line[0] - d_set * line[1]) <= gate_set).sum()) / len(d_set) < 0.9:
+            return None
+    return line
 
 
 def _free_fit(lines: np.ndarray, n, sd, sdd, sz, sdz) -> np.ndarray:
