@@ -8,7 +8,8 @@ with it), whichever are present. Each estimate gets the shuffled points and
 no laser count. Per case it prints the lasers found (against the true count),
 the share of points in their true row (rows are compared by index, as a
 user sees them) and the best wall-clock time of ``--repeat`` estimates (ms,
-after one warm-up estimate that pays the imports).
+after one warm-up estimate that pays the imports), and the least CPU time of this
+process (``time.process_time``, ms) over them, which other jobs on the machine disturb less.
 
 ``--baseline REF`` measures the estimator of git revision REF (default: the
 commit this branch started from) on the very same inputs in the same run: its
@@ -76,20 +77,22 @@ def build_cases(seed: int) -> dict[str, dict[str, np.ndarray]]:
 
 
 def estimate_once(case: dict[str, np.ndarray]) -> dict:
-    """One estimate of the importable ``rangekit`` on a case: lasers, true-row share, time (ms), prior count."""
+    """One estimate of the importable ``rangekit`` on a case: lasers, true-row share, wall and CPU time (ms),
+    prior count."""
     from rangekit import estimate_intrinsics
 
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     try:
         intr = estimate_intrinsics(case["shuffled"])
     except Exception as exc:  # a refusal is a result here: the bench reports it
         return {"lasers": 0, "rows": 0.0, "ms": (time.perf_counter() - start) * 1e3,
-                "error": f"{type(exc).__name__}: {exc}"[:60]}
+                "cpu_ms": (time.process_time() - cpu_start) * 1e3, "error": f"{type(exc).__name__}: {exc}"[:60]}
     ms = (time.perf_counter() - start) * 1e3
+    cpu_ms = (time.process_time() - cpu_start) * 1e3
     scored = case["scored"]
     rows = float(np.mean(intr.rows(case["points"][scored]) == case["truth"][scored]))
     prior = getattr(intr, "prior_rows", lambda: {})()
-    return {"lasers": intr.num_lasers, "rows": rows, "ms": ms, "prior": len(prior)}
+    return {"lasers": intr.num_lasers, "rows": rows, "ms": ms, "cpu_ms": cpu_ms, "prior": len(prior)}
 
 
 def serve(cases_file: Path) -> None:
@@ -129,8 +132,8 @@ class Baseline:
 
 
 def best(results: list[dict]) -> dict:
-    """The first result with the least time (the runs agree on everything else)."""
-    return min(results, key=lambda r: r["ms"])
+    """The first result with the least time (the runs agree on everything else), with the least CPU time of all."""
+    return dict(min(results, key=lambda r: r["ms"]), cpu_ms=min(r.get("cpu_ms", math.nan) for r in results))
 
 
 def save(cases: dict[str, dict[str, np.ndarray]], path: Path) -> None:
@@ -185,13 +188,14 @@ def main() -> None:
             old.close()
     label = f"before ({args.baseline})" if args.baseline else "before"
     print(f"{'case':<16} {'points':>7} | {label + ': lasers, rows, time':>34} | {'now: lasers, rows, time':>34} "
-          f"| {'prior':>5} | {'speed-up':>8}")
+          f"| {'prior':>5} | {'speed-up':>8} | {'cpu ms: before, now':>19}")
     for name, case in cases.items():
         lasers = int(case["lasers"])
         now, then = after[name], before.get(name)
         ratio = f"{then['ms'] / now['ms']:7.1f}x" if then and not then.get("error") else f"{'-':>8}"
+        cpu = f"{then['cpu_ms'] if then else math.nan:8.0f}, {now['cpu_ms']:8.0f}"
         print(f"{name:<16} {len(case['points']):>7} | {cell(then, lasers)} | {cell(now, lasers)} | "
-              f"{now.get('prior', 0):>5} | {ratio}")
+              f"{now.get('prior', 0):>5} | {ratio} | {cpu:>19}")
     print("rows: share of the scored points (simulated: >= 2 m from the axis) in their true row; "
           "prior: lasers flagged seeded / height-curve / height-prior; target <= 1000 ms per sweep")
 
