@@ -62,9 +62,13 @@ class KLines:
         chunk = max(1, 4_000_000 // len(lines))
         h, t = lines[:, 0].astype(np.float32), lines[:, 1].astype(np.float32)
         d32, z32 = self.d.astype(np.float32), self.z.astype(np.float32)
+        err_rows = np.empty((min(chunk, len(d32)), len(lines)), dtype=np.float32)
+        rise_rows = np.empty_like(err_rows)
         for start in range(0, len(self.d), chunk):
             part = slice(start, start + chunk)
-            err = np.abs((z32[part, None] - h[None, :]) - d32[part, None] * t[None, :])
+            err, rise = err_rows[: len(d32[part])], rise_rows[: len(d32[part])]  # (z - h) - d t, in place
+            np.subtract(z32[part, None], h[None, :], out=err)
+            np.abs(np.subtract(err, np.multiply(d32[part, None], t[None, :], out=rise), out=err), out=err)
             best = np.argmin(err, axis=1)
             self.row[part] = best
             err[np.arange(len(best)), best] = np.inf

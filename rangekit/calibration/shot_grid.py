@@ -124,7 +124,8 @@ def _phasor(a: np.ndarray, s: np.ndarray, horizontal: float, steps: int) -> comp
 
 
 def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, float, int]:
-    """Shots per revolution from the azimuth gaps between neighbours of one laser.
+    """Shots per revolution from the azimuth gaps between neighbours of one laser (points sorted by row ``r``,
+    then azimuth ``a``).
 
     Model: gap = k * step + offset_l * (change of 1/d), k whole shots and
     offset_l the laser's horizontal offset (the asin shift, linearised),
@@ -138,7 +139,7 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
     gap, ds, laser = gap[same], ds[same], r[1:][same]
     if len(gap) < 50:
         return None, 0.0, len(gap)
-    laser = np.unique(laser, return_inverse=True)[1]
+    laser = np.cumsum(np.r_[0, laser[1:] != laser[:-1]])  # rows sorted: their ranks among the rows present
     n_l = int(laser.max()) + 1
     step = _smallest_cluster(gap)
     shift = np.zeros(len(gap))
@@ -162,7 +163,8 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
     base = int(round(TWO_PI / step))
     candidates = sorted({base * m // n for m in (1, 2, 3, 4) for n in (1, 2, 3, 4) if base * m % n == 0 and base * m // n >= 8})
     # Gaps are whole multiples of the shot spacing: c * gap should be a multiple of 2 pi (phase 0, not any phase).
-    scores = {c: float(np.cos(c * (gap - shift)).mean()) for c in candidates}
+    whole = gap - shift
+    scores = {c: float(np.cos(c * whole).mean()) for c in candidates}
     best = max(scores.values())
     if best < 0.5:
         return None, best, len(gap)
