@@ -442,18 +442,18 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         free_points = _FreePoints(d_free, z_free, cfg)
         need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
         for hi, ti in peaks:
-            line, take = _grow(free_points, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
-            if line is None or take.sum() < need:
+            line, take = _grow(free_points, claimed, acc.heights[hi], acc.tans[ti], cfg)
+            if line is None or len(take) < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
-                if line is None and take.sum() >= max(need, cfg.min_laser_points):
-                    ground |= take  # a ridge of road points (rings): their votes go, their lasers come from seeding
+                if line is None and len(take) >= max(need, cfg.min_laser_points):
+                    ground[take] = True  # a ridge of road points (rings): their votes go, their lasers come from seeding
                 continue
             lines.append(line)
             strengths.append(float(smooth[hi, ti]))
-            members.append(int(take.sum()))
+            members.append(len(take))
             need = max(3, cfg.support_fraction * float(np.median(members)))
             peaks_seen.append((hi, ti))
-            claimed |= take
+            claimed[take] = True
         gone = claimed | ground
         if gone.any():
             _vote(work, d_free[gone], z_free[gone], -1.0, cfg.tan_step)
@@ -504,23 +504,24 @@ class _FreePoints:
         self.reach = (float(d.min()), float(d.max())) if len(d) else (0.0, 0.0)
 
 
-def _grow(free: _FreePoints, alive: np.ndarray, h: float, t: float, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
-    """Refine line (h, t) on the ``free`` points near it (those ``alive``); returns the line and the points it
-    claims (a mask over the free points).
+def _grow(free: _FreePoints, claimed: np.ndarray, h: float, t: float, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refine line (h, t) on the ``free`` points near it (those not ``claimed``); returns the line and the
+    points it claims (indices into the free points, ascending).
 
     Only the points within ``_GROW_BAND`` gates of the peak's line are looked at while each refined line
     stays within two gates of it over the points' distances, so that its own gate stays inside the band;
     a line that moves farther looks at every point.
     """
     d, z = free.d, free.z
-    idx = np.flatnonzero(alive & (np.abs(z - h - d * t) <= free.band))
+    idx = np.flatnonzero(np.abs(z - h - d * t) <= free.band)
+    idx = idx[~claimed[idx]]
     dn, zn, gate = d[idx], z[idx], free.gate[idx]
     take = np.abs(zn - h - dn * t) <= gate
     line = np.array([h, t])
     for _ in range(3):
         n = int(take.sum())
         if n < 3:
-            return None, _mask(len(d), idx[take])
+            return None, idx[take]
         dd, zz = dn[take], zn[take]
         dm, zm = dd.sum() / n, zz.sum() / n  # the bits of np.mean
         var = float(((dd - dm) ** 2).sum() / n)
@@ -530,28 +531,21 @@ def _grow(free: _FreePoints, alive: np.ndarray, h: float, t: float, cfg: HoughCo
         else:
             line = np.array([zm - line[1] * dm, line[1]])
         if not cfg.height_range[0] <= line[0] <= cfg.height_range[1]:
-            return None, _mask(len(d), idx[take])  # drifted off the lasers' heights: a flat surface (the ground)
+            return None, idx[take]  # drifted off the lasers' heights: a flat surface (the ground), not a laser
         if len(idx) < len(d) and not _stays_near(line, h, t, free.reach, cfg):
-            take = _mask(len(d), idx[take])[alive]
-            idx = np.flatnonzero(alive)
-            dn, zn, gate = d[idx], z[idx], free.gate[idx]
+            everywhere = np.flatnonzero(~claimed)
+            take = np.isin(everywhere, idx[take], assume_unique=True)
+            idx, dn, zn, gate = everywhere, d[everywhere], z[everywhere], free.gate[everywhere]
         e = zn - line[0] - dn * line[1]
         sigma = 1.4826 * float(np.median(np.abs(e[take])))
         take = np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * dn, gate)
-    return line, _mask(len(d), idx[take])
+    return line, idx[take]
 
 
 def _stays_near(line: np.ndarray, h: float, t: float, reach: tuple[float, float], cfg: HoughConfig) -> bool:
     """Whether ``line`` (height m, slope) lies within two gates of the line (h, t) at every distance in ``reach`` (m)."""
     return all(abs(line[0] - h + (line[1] - t) * dist) <= (_GROW_BAND - 2.0) * (cfg.height_step + cfg.tan_step * dist)
                for dist in reach)
-
-
-def _mask(n: int, where: np.ndarray) -> np.ndarray:
-    """A boolean mask of ``n`` entries, True at the indices ``where``."""
-    mask = np.zeros(n, dtype=bool)
-    mask[where] = True
-    return mask
 
 
 def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughConfig) -> np.ndarray:
