@@ -472,11 +472,13 @@ def _peaks(smooth: np.ndarray, threshold: float, most: int = 64) -> list[tuple[i
     skipped (the peaks of scikit-image's ``peak_local_max`` with ``min_distance=2``).
     """
     top = cv2.dilate(smooth, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
-    is_max = smooth == top
-    if is_max.all() and smooth.size > 1:  # a flat accumulator has no peak (a single cell is its own)
+    hi, ti = np.nonzero(smooth > threshold)
+    strength = smooth[hi, ti]
+    is_max = strength == top[hi, ti]
+    if len(hi) == smooth.size > 1 and is_max.all():  # every cell a maximum: a flat accumulator has no peak
         return []
-    hi, ti = np.nonzero(is_max & (smooth > threshold))
-    order = np.argsort(-smooth[hi, ti], kind="stable")
+    hi, ti = hi[is_max], ti[is_max]
+    order = np.argsort(-strength[is_max], kind="stable")
     peaks: list[tuple[int, int]] = []
     blocked: set[tuple[int, int]] = set()
     for cell in zip(hi[order].tolist(), ti[order].tolist()):
