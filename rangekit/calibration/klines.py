@@ -77,10 +77,11 @@ class KLines:
     def residual(self, lines: np.ndarray) -> np.ndarray:
         return self.z - lines[self.row, 0] - self.d * lines[self.row, 1]
 
-    def gate(self) -> np.ndarray:
-        """Per-point inlier bound on |residual| (m): 4 robust sigmas, growing with distance."""
+    def gate(self, d: np.ndarray | None = None) -> np.ndarray:
+        """Per-point inlier bound on |residual| (m): 4 robust sigmas, growing with distance ``d`` (m; default:
+        every point's)."""
         sz, sa = self.sigma
-        return 4.0 * (sz + sa * self.d) + 5e-4
+        return 4.0 * (sz + sa * (self.d if d is None else d)) + 5e-4
 
     def run(self, lines: np.ndarray, first: bool = True, iterations: int | None = None) -> np.ndarray:
         """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending.
@@ -227,9 +228,13 @@ class KLines:
         n_l = len(lines)
         if n_l < 2:
             return lines
+        # The inliers line by line (a stable order: the sums per line run as over the inliers in place).
         idx = np.flatnonzero(self.inlier)
-        rows, dd, zz = self.row[idx], self.d[idx], self.z[idx]
-        gate = self.gate()[idx]
+        rows = self.row[idx]
+        order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
+        idx, rows = idx[order], rows[order]
+        dd, zz = self.d[idx], self.z[idx]
+        gate = self.gate(dd)
         m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
         # Cheap screen on moments over every pair: each set's RMS about the pooled line must be near the noise.
         screen = 3.0 * float(np.median(gate))
@@ -243,8 +248,6 @@ class KLines:
         if len(ok) == 0:
             return lines
         candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
-        order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
-        rows, dd, zz, gate = rows[order], dd[order], zz[order], gate[order]
         starts = np.searchsorted(rows, np.arange(n_l + 1))
         points = [(dd[lo:hi], zz[lo:hi], gate[lo:hi]) for lo, hi in zip(starts[:-1], starts[1:])]
         lines = lines.copy()
