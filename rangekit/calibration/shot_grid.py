@@ -145,8 +145,9 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
     shift = np.zeros(len(gap))
     # Least squares on gaps of whole shots, letting in longer gaps (more shots, finer spacing) as it firms up.
     for it, max_shots in enumerate((_MAX_GAP_SHOTS, _MAX_GAP_SHOTS, 4 * _MAX_GAP_SHOTS, 16 * _MAX_GAP_SHOTS)):
-        k = np.rint((gap - shift) / step)
-        fit = (k >= 1) & (k <= max_shots) & (np.abs((gap - shift) / step - k) < 0.25)
+        shots = (gap - shift) / step
+        k = np.rint(shots)
+        fit = (k >= 1) & (k <= max_shots) & (np.abs(shots - k) < 0.25)
         if fit.sum() < 20:
             return None, 0.0, len(gap)
         g, kk, dd, ll = gap[fit], k[fit], ds[fit], laser[fit]
