@@ -87,11 +87,13 @@ class KLines:
         """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending.
 
         ``first``: the lines come straight from the accumulator (the first gate is its bin size);
-        ``iterations`` defaults to the config's.
+        ``iterations`` defaults to the config's. A pass that leaves the lines, the noise scales and the
+        supports exactly as they were ends the passes early: every later one would repeat it.
         """
         lines = sort_by_slope(lines)
         self.support = np.zeros(0, dtype=np.int64)
         for it in range(self.cfg.iterations if iterations is None else iterations):
+            before = (lines, self.sigma, self.support)
             self.assign(lines)
             e = self.residual(lines)
             gate = self.cfg.height_step + self.cfg.tan_step * self.d if first and it == 0 else self.gate()
@@ -102,6 +104,10 @@ class KLines:
             if it < 2 and self.curve is None:  # the check moves a tilted line at once; later iterations only polish
                 lines = self._trust_the_core(lines, self.inlier)
             lines = self._prune(self._merge(lines))
+            # From the third pass (with a height curve, the second), every pass does the same steps.
+            steady = not (first and it == 0) and (it >= 2 or self.curve is not None)
+            if steady and _same_state(before, (lines, self.sigma, self.support)):
+                break
         self.assign(lines)
         self.inlier = np.abs(self.residual(lines)) <= self.gate()
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
@@ -274,6 +280,11 @@ class KLines:
         order = np.argsort(-lines[:, 1], kind="stable")
         self.support = support[order]  # stays aligned with the lines until the next assignment
         return lines[order]
+
+
+def _same_state(a: tuple, b: tuple) -> bool:
+    """Whether two (lines, noise scales, supports) states of :meth:`KLines.run` are equal to the bit."""
+    return a[1] == b[1] and np.array_equal(a[0], b[0]) and np.array_equal(a[2], b[2])
 
 
 def _merged_line(first: tuple[np.ndarray, ...], second: tuple[np.ndarray, ...],
