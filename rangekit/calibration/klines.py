@@ -107,9 +107,10 @@ class KLines:
             # From the third pass (with a height curve, the second), every pass does the same steps.
             steady = not (first and it == 0) and (it >= 2 or self.curve is not None)
             if steady and _same_state(before, (lines, self.sigma, self.support)):
-                break
-        self.assign(lines)
-        self.inlier = np.abs(self.residual(lines)) <= self.gate()
+                break  # this pass's rows and inliers are already those of its lines
+        else:
+            self.assign(lines)
+            self.inlier = np.abs(self.residual(lines)) <= self.gate()
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
         return lines
 
