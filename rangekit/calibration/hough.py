@@ -360,40 +360,46 @@ def accumulate(d: np.ndarray, z: np.ndarray, config: HoughConfig | None = None) 
     return acc
 
 
-_FLAT_VOTES = 750_000
+_FLAT_VOTES = 1_500_000
 """Votes (points x height bins) up to which :func:`_vote` counts them all at once, beyond it row by row."""
 
 
 def _vote(acc: HoughAccumulator, d: np.ndarray, z: np.ndarray, weight: float, tan_step: float) -> None:
     """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin.
 
-    A few points (the votes removed in a round of extraction) are counted at once; many are counted height
-    bin by height bin (each row's counts stay in cache, and no points x heights array is made).
+    A few points (the votes removed in a round of extraction) are counted at once over the slope bins they
+    reach; many are counted height bin by height bin (each row's counts stay in cache, and no points x
+    heights array is made).
     """
     n_h, n_t = acc.votes.shape
     offset = (acc.tans[0] - 0.5 * tan_step) / tan_step
     scale = 1.0 / (d * tan_step)
     start = z * scale - offset
     count = _counts_at_once if len(d) * n_h <= _FLAT_VOTES else _counts_by_row
-    # one spill column each side takes the votes that leave the slope range
-    acc.votes += (weight * count(start, scale, acc.heights, n_t)[:, 1:-1]).astype(np.float32)
+    counts, first = count(start, scale, acc.heights, n_t)
+    inside = slice(max(0, -first), min(counts.shape[1], n_t - first))  # the spill bins -1 and n_t stay out
+    acc.votes[:, max(first, 0) : min(first + counts.shape[1], n_t)] += (weight * counts[:, inside]).astype(np.float32)
 
 
-def _counts_at_once(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_t: int) -> np.ndarray:
-    """Per height bin (m) and slope bin (with a spill column each side), how many points' lines cross it.
+def _counts_at_once(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_t: int) -> tuple[np.ndarray, int]:
+    """Per height bin (m) and slope bin, how many points' lines cross it, over the slope bins the points
+    reach (from the returned first one on; -1 and n_t are the spill bins beyond the slope range).
 
     A point's slope bin at height h is floor(start - scale h), clipped to -1..n_t (``start`` and
     ``scale`` per point, in slope bins).
     """
-    width = n_t + 2
     t_bin = start[:, None] - scale[:, None] * heights[None, :]
     t_bin = np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin).astype(np.intp)
-    cell = t_bin + (np.arange(len(heights), dtype=np.intp) * width + 1)[None, :]
-    return np.bincount(cell.reshape(-1), minlength=len(heights) * width).reshape(len(heights), width)
+    if not t_bin.size:
+        return np.zeros((len(heights), 0), dtype=np.int64), 0
+    first = int(t_bin.min())
+    width = int(t_bin.max()) - first + 1
+    cell = t_bin + (np.arange(len(heights), dtype=np.intp) * width - first)[None, :]
+    return np.bincount(cell.reshape(-1), minlength=len(heights) * width).reshape(len(heights), width), first
 
 
-def _counts_by_row(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_t: int) -> np.ndarray:
-    """:func:`_counts_at_once`, one height bin at a time."""
+def _counts_by_row(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_t: int) -> tuple[np.ndarray, int]:
+    """:func:`_counts_at_once` over every slope bin (from the spill bin -1), one height bin at a time."""
     total = np.empty((len(heights), n_t + 2), dtype=np.int64)
     t_bin = np.empty(len(start))
     cell = np.empty(len(start), dtype=np.intp)
@@ -403,7 +409,7 @@ def _counts_by_row(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_
         np.copyto(cell, t_bin, casting="unsafe")
         cell += 1
         total[row] = np.bincount(cell, minlength=n_t + 2)
-    return total
+    return total, -1
 
 
 def _smoothed(votes: np.ndarray) -> np.ndarray:
