@@ -358,7 +358,7 @@ class RowTable:
         q1 = min(float(line_q.max()) + margin, _LUT_Q_LIMIT)
         n_q = int(math.ceil((q1 - q0) / q_step))
         q_edges = q0 + np.arange(n_q + 1) * q_step
-        corner = _nearest_line(line_q, q_edges)  # (S+1, Q+1)
+        corner = _nearest_line(line_q, q_edges).astype(np.int16)  # (S+1, Q+1); the corner min / max run on 16 bits
         c00, c01, c10, c11 = corner[:-1, :-1], corner[:-1, 1:], corner[1:, :-1], corner[1:, 1:]
         lo = np.minimum(np.minimum(c00, c01), np.minimum(c10, c11))
         hi = np.maximum(np.maximum(c00, c01), np.maximum(c10, c11))

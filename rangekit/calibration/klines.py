@@ -122,7 +122,7 @@ class KLines:
         """
         use = self.inlier
         if len(self.support) == self.n_lines and self.support.max() > 0:
-            use = use & (self.support[self.row] >= np.median(self.support))
+            use = use & (self.support >= np.median(self.support))[self.row]
         a = np.abs(e[use])
         dd = self.d[use]
         near, far = dd < 10.0, dd >= 10.0
