@@ -69,11 +69,13 @@ def estimate_shot_grid(
     """
     frame = np.zeros(len(row), dtype=np.int64) if frame is None else np.asarray(frame)
     sweep_row = row + num_lasers * frame  # one row per laser and frame
-    order = _sorted_within(sweep_row, azimuth)
+    by_azimuth = np.argsort(azimuth, kind="stable")
+    order = _sorted_within(sweep_row, by_azimuth)
     steps, steps_score, pairs = _steps(azimuth[order], inv_d[order], sweep_row[order])
     if steps is None:
         return None
-    order = _sorted_within(row, azimuth)
+    if frame.any():  # with one frame, the rows of the sweeps are the lasers' rows
+        order = _sorted_within(row, by_azimuth)
     a, s, r = azimuth[order], inv_d[order], row[order]
     offset = np.zeros(num_lasers)
     horizontal = np.full(num_lasers, np.nan)
@@ -108,10 +110,10 @@ def estimate_shot_grid(
     return ShotGrid(steps, offset, horizontal, score, steps_score, pairs)
 
 
-def _sorted_within(group: np.ndarray, value: np.ndarray) -> np.ndarray:
-    """Indices that sort by integer ``group`` (>= 0), then by ``value``: ``np.lexsort((value, group))``, in two
-    stable passes (the group pass on 16-bit keys where they fit, which numpy radix-sorts)."""
-    by_value = np.argsort(value, kind="stable")
+def _sorted_within(group: np.ndarray, by_value: np.ndarray) -> np.ndarray:
+    """Indices that sort by integer ``group`` (>= 0), then by value, given ``by_value``, the indices that sort
+    by value stably: ``np.lexsort((value, group))``, the group pass on 16-bit keys where they fit (which
+    numpy radix-sorts)."""
     keys = group[by_value]
     if len(keys) and int(keys.max()) < 2**15:
         keys = keys.astype(np.int16)
