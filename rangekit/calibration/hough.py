@@ -527,14 +527,14 @@ def _grow(free: _FreePoints, claimed: np.ndarray, h: float, t: float, cfg: Hough
     take = np.abs(zn - h - dn * t) <= gate
     line = np.array([h, t])
     for _ in range(3):
-        n = int(take.sum())
+        n = np.count_nonzero(take)
         if n < 3:
             return None, idx[take]
         dd, zz = dn[take], zn[take]
-        dm, zm = dd.sum() / n, zz.sum() / n  # the bits of np.mean
-        var = float(((dd - dm) ** 2).sum() / n)
+        dm, zm = np.add.reduce(dd) / n, np.add.reduce(zz) / n  # the bits of np.mean, as in fit_line
+        var = float(np.add.reduce((dd - dm) ** 2) / n)
         if var > 1e-8:
-            slope = float(((dd - dm) * (zz - zm)).sum() / n / var)
+            slope = float(np.add.reduce((dd - dm) * (zz - zm)) / n / var)
             line = np.array([zm - slope * dm, slope])
         else:
             line = np.array([zm - line[1] * dm, line[1]])

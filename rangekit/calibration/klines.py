@@ -301,11 +301,11 @@ def _merged_line(first: tuple[np.ndarray, ...], second: tuple[np.ndarray, ...],
     if line is None:
         return None
     near = np.abs(z - line[0] - d * line[1]) <= gate
-    line = fit_line(d[near], z[near]) if near.sum() >= 3 else None
+    line = fit_line(d[near], z[near]) if np.count_nonzero(near) >= 3 else None
     if line is None or not height_range[0] <= line[0] <= height_range[1]:
         return None
     for d_set, z_set, gate_set in sorted((first, second), key=lambda part: len(part[0])):
-        if int((np.abs(z_set - line[0] - d_set * line[1]) <= gate_set).sum()) / len(d_set) < 0.9:
+        if np.count_nonzero(np.abs(z_set - line[0] - d_set * line[1]) <= gate_set) / len(d_set) < 0.9:
             return None
     return line
 
@@ -328,19 +328,19 @@ def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tupl
 def fit_line(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
     """Least-squares (height, slope) of z = h + d t; None when the distances do not vary.
 
-    Means are sums over the count (the same bits as ``np.mean``, without its per-call overhead: this runs
-    for every candidate pair of :meth:`KLines._merge`).
+    Means are sums (``np.add.reduce``, what ``sum`` calls) over the count: the same bits as ``np.mean``,
+    without its per-call overhead (this runs for every candidate pair of :meth:`KLines._merge`).
     """
     n = len(d)
     if n < 3:
         return None
-    dm = d.sum() / n
+    dm = np.add.reduce(d) / n
     dc = d - dm
-    var = float((dc * dc).sum() / n)
+    var = float(np.add.reduce(dc * dc) / n)
     if var <= 1e-10:
         return None
-    zm = z.sum() / n
-    slope = float((dc * (z - zm)).sum() / n / var)
+    zm = np.add.reduce(z) / n
+    slope = float(np.add.reduce(dc * (z - zm)) / n / var)
     return np.array([float(zm) - slope * dm, slope])
 
 
