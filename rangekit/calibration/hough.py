@@ -251,10 +251,28 @@ def _frame_lines(z: np.ndarray, d: np.ndarray, cfg: HoughConfig) -> tuple[np.nda
 
 def _prepare(xyz: np.ndarray, cfg: HoughConfig) -> tuple[np.ndarray, np.ndarray]:
     """One frame in canonical (lexicographic) order, without the returns nearer than ``min_distance``."""
-    xyz = xyz[np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))]
+    xyz = xyz[_canonical_order(xyz)]
     d = np.hypot(xyz[:, 0], xyz[:, 1])
     near = d >= cfg.min_distance
     return xyz[near], d[near]
+
+
+def _canonical_order(xyz: np.ndarray) -> np.ndarray:
+    """Indices that sort the points by x, then y, then z, stably: ``np.lexsort((z, y, x))``.
+
+    One stable sort of x + iy (numpy orders complex numbers by real part, then imaginary part), then the
+    few runs of equal (x, y) by z.
+    """
+    xy = np.empty(len(xyz), dtype=np.complex128)
+    xy.real, xy.imag = xyz[:, 0], xyz[:, 1]
+    order = np.argsort(xy, kind="stable")
+    ordered = xy[order]
+    same = ordered[1:] == ordered[:-1]
+    if same.any():
+        run = np.cumsum(np.r_[True, ~same])
+        tied = np.flatnonzero(np.r_[same, False] | np.r_[False, same])
+        order[tied] = order[tied][np.lexsort((xyz[order[tied], 2], run[tied]))]
+    return order
 
 
 # --------------------------------------------------------------------- input
@@ -342,20 +360,56 @@ def accumulate(d: np.ndarray, z: np.ndarray, config: HoughConfig | None = None) 
     return acc
 
 
+_FLAT_VOTES = 1_500_000
+"""Votes (points x height bins) up to which :func:`_vote` counts them all at once, beyond it row by row."""
+
+
 def _vote(acc: HoughAccumulator, d: np.ndarray, z: np.ndarray, weight: float, tan_step: float) -> None:
-    """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin."""
+    """Add ``weight`` to the accumulator along the line h = z - d t of every point, one cell per height bin.
+
+    A few points (the votes removed in a round of extraction) are counted at once over the slope bins they
+    reach; many are counted height bin by height bin (each row's counts stay in cache, and no points x
+    heights array is made).
+    """
     n_h, n_t = acc.votes.shape
     offset = (acc.tans[0] - 0.5 * tan_step) / tan_step
-    width = n_t + 2  # one spill column each side takes the votes that leave the slope range
-    base = np.arange(n_h, dtype=np.intp)[None, :] * width + 1
-    chunk = max(1, 2_000_000 // n_h)
-    total = np.zeros(n_h * width, dtype=np.int64)
-    for start in range(0, len(d), chunk):
-        scale = 1.0 / (d[start : start + chunk] * tan_step)
-        t_bin = (z[start : start + chunk] * scale - offset)[:, None] - scale[:, None] * acc.heights[None, :]
-        t_bin = np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin).astype(np.intp)
-        total += np.bincount((t_bin + base).reshape(-1), minlength=n_h * width)
-    acc.votes += (weight * total.reshape(n_h, width)[:, 1:-1]).astype(np.float32)
+    scale = 1.0 / (d * tan_step)
+    start = z * scale - offset
+    count = _counts_at_once if len(d) * n_h <= _FLAT_VOTES else _counts_by_row
+    counts, first = count(start, scale, acc.heights, n_t)
+    inside = slice(max(0, -first), min(counts.shape[1], n_t - first))  # the spill bins -1 and n_t stay out
+    acc.votes[:, max(first, 0) : min(first + counts.shape[1], n_t)] += (weight * counts[:, inside]).astype(np.float32)
+
+
+def _counts_at_once(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_t: int) -> tuple[np.ndarray, int]:
+    """Per height bin (m) and slope bin, how many points' lines cross it, over the slope bins the points
+    reach (from the returned first one on; -1 and n_t are the spill bins beyond the slope range).
+
+    A point's slope bin at height h is floor(start - scale h), clipped to -1..n_t (``start`` and
+    ``scale`` per point, in slope bins).
+    """
+    t_bin = start[:, None] - scale[:, None] * heights[None, :]
+    t_bin = np.clip(np.floor(t_bin, out=t_bin), -1, n_t, out=t_bin).astype(np.intp)
+    if not t_bin.size:
+        return np.zeros((len(heights), 0), dtype=np.int64), 0
+    first = int(t_bin.min())
+    width = int(t_bin.max()) - first + 1
+    cell = t_bin + (np.arange(len(heights), dtype=np.intp) * width - first)[None, :]
+    return np.bincount(cell.reshape(-1), minlength=len(heights) * width).reshape(len(heights), width), first
+
+
+def _counts_by_row(start: np.ndarray, scale: np.ndarray, heights: np.ndarray, n_t: int) -> tuple[np.ndarray, int]:
+    """:func:`_counts_at_once` over every slope bin (from the spill bin -1), one height bin at a time."""
+    total = np.empty((len(heights), n_t + 2), dtype=np.int64)
+    t_bin = np.empty(len(start))
+    cell = np.empty(len(start), dtype=np.intp)
+    for row, height in enumerate(heights):
+        np.subtract(start, np.multiply(scale, height, out=t_bin), out=t_bin)
+        np.minimum(np.maximum(np.floor(t_bin, out=t_bin), -1, out=t_bin), n_t, out=t_bin)  # clip, without its wrapper
+        np.copyto(cell, t_bin, casting="unsafe")
+        cell += 1
+        total[row] = np.bincount(cell, minlength=n_t + 2)
+    return total, -1
 
 
 def _smoothed(votes: np.ndarray) -> np.ndarray:
@@ -373,8 +427,6 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
     a peak, ridges of a laser seen over a short distance span vanish with
     it). Peaks that attract too few points are suppressed.
     """
-    from skimage.feature import peak_local_max  # scikit-image pulls in scipy: ~0.3 s, paid only by estimation
-
     votes = acc.votes.copy()
     work = HoughAccumulator(votes, acc.heights, acc.tans)
     alive = np.ones(len(d), dtype=bool)
@@ -388,24 +440,26 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
         top = float(smooth.max())
         if top < floor or len(lines) >= cfg.max_lasers:
             break
-        peaks = peak_local_max(smooth, min_distance=2, threshold_abs=max(floor, 0.5 * top), exclude_border=False, num_peaks=64)
+        peaks = _peaks(smooth, max(floor, 0.5 * top))
         free = np.flatnonzero(alive)
         d_free, z_free = d[free], z[free]
         claimed = np.zeros(len(free), dtype=bool)
         ground = np.zeros(len(free), dtype=bool)
+        free_points = _FreePoints(d_free, z_free, cfg)
+        need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
         for hi, ti in peaks:
-            need = max(3, cfg.support_fraction * float(np.median(members))) if members else 3
-            line, take = _grow(d_free, z_free, ~claimed, acc.heights[hi], acc.tans[ti], cfg)
-            if line is None or take.sum() < need:
+            line, take = _grow(free_points, claimed, acc.heights[hi], acc.tans[ti], cfg)
+            if line is None or len(take) < need:
                 dead[max(hi - 1, 0) : hi + 2, max(ti - 1, 0) : ti + 2] = True
-                if line is None and take.sum() >= max(need, cfg.min_laser_points):
-                    ground |= take  # a ridge of road points (rings): their votes go, their lasers come from seeding
+                if line is None and len(take) >= max(need, cfg.min_laser_points):
+                    ground[take] = True  # a ridge of road points (rings): their votes go, their lasers come from seeding
                 continue
             lines.append(line)
             strengths.append(float(smooth[hi, ti]))
-            members.append(int(take.sum()))
+            members.append(len(take))
+            need = max(3, cfg.support_fraction * float(np.median(members)))
             peaks_seen.append((hi, ti))
-            claimed |= take
+            claimed[take] = True
         gone = claimed | ground
         if gone.any():
             _vote(work, d_free[gone], z_free[gone], -1.0, cfg.tan_step)
@@ -416,28 +470,90 @@ def _extract(d: np.ndarray, z: np.ndarray, acc: HoughAccumulator, cfg: HoughConf
     return np.array(lines), np.array(strengths)
 
 
-def _grow(d, z, alive, h, t, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
-    """Refine line (h, t) on the free points near it; returns the line and the points it claims."""
-    gate = cfg.height_step + cfg.tan_step * d
-    take = alive & (np.abs(z - h - d * t) <= gate)
+def _peaks(smooth: np.ndarray, threshold: float, most: int = 64) -> list[tuple[int, int]]:
+    """The ``most`` strongest local maxima (height bin, slope bin) of ``smooth`` above ``threshold``, strongest first.
+
+    A local maximum is a cell no lower than any within 2 bins (edges repeated); among equally strong ones,
+    the first in row-major order comes first, and a maximum next to (within one bin of) one already taken is
+    skipped (the peaks of scikit-image's ``peak_local_max`` with ``min_distance=2``).
+    """
+    top = cv2.dilate(smooth, np.ones((5, 5), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    hi, ti = np.nonzero(smooth > threshold)
+    strength = smooth[hi, ti]
+    is_max = strength == top[hi, ti]
+    if len(hi) == smooth.size > 1 and is_max.all():  # every cell a maximum: a flat accumulator has no peak
+        return []
+    hi, ti = hi[is_max], ti[is_max]
+    order = np.argsort(-strength[is_max], kind="stable")
+    peaks: list[tuple[int, int]] = []
+    blocked: set[tuple[int, int]] = set()
+    for cell in zip(hi[order].tolist(), ti[order].tolist()):
+        if cell in blocked:
+            continue
+        peaks.append(cell)
+        if len(peaks) == most:
+            break
+        blocked.update((cell[0] + i, cell[1] + j) for i in (-1, 0, 1) for j in (-1, 0, 1))
+    return peaks
+
+
+_GROW_BAND = 4.0
+"""Gates (``height_step + tan_step * d``) around a peak's line within which :func:`_grow` looks for its points."""
+
+
+class _FreePoints:
+    """The points still free in a round of :func:`_extract`: distances ``d`` and heights ``z`` (m), each point's
+    gate (m) and ``_GROW_BAND`` gates, and the least and greatest distance (``reach``, m)."""
+
+    def __init__(self, d: np.ndarray, z: np.ndarray, cfg: HoughConfig):
+        self.d, self.z = d, z
+        self.gate = cfg.height_step + cfg.tan_step * d
+        self.band = _GROW_BAND * self.gate
+        self.reach = (float(d.min()), float(d.max())) if len(d) else (0.0, 0.0)
+
+
+def _grow(free: _FreePoints, claimed: np.ndarray, h: float, t: float, cfg: HoughConfig) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refine line (h, t) on the ``free`` points near it (those not ``claimed``); returns the line and the
+    points it claims (indices into the free points, ascending).
+
+    Only the points within ``_GROW_BAND`` gates of the peak's line are looked at while each refined line
+    stays within two gates of it over the points' distances, so that its own gate stays inside the band;
+    a line that moves farther looks at every point.
+    """
+    d, z = free.d, free.z
+    idx = np.flatnonzero(np.abs(z - h - d * t) <= free.band)
+    idx = idx[~claimed[idx]]
+    dn, zn, gate = d[idx], z[idx], free.gate[idx]
+    take = np.abs(zn - h - dn * t) <= gate
     line = np.array([h, t])
     for _ in range(3):
-        if take.sum() < 3:
-            return None, take
-        dd, zz = d[take], z[take]
-        dm = dd.mean()
-        var = float(np.mean((dd - dm) ** 2))
+        n = np.count_nonzero(take)
+        if n < 3:
+            return None, idx[take]
+        dd, zz = dn[take], zn[take]
+        dm, zm = np.add.reduce(dd) / n, np.add.reduce(zz) / n  # the bits of np.mean, as in fit_line
+        var = float(np.add.reduce((dd - dm) ** 2) / n)
         if var > 1e-8:
-            slope = float(np.mean((dd - dm) * (zz - zz.mean())) / var)
-            line = np.array([zz.mean() - slope * dm, slope])
+            slope = float(np.add.reduce((dd - dm) * (zz - zm)) / n / var)
+            line = np.array([zm - slope * dm, slope])
         else:
-            line = np.array([zz.mean() - line[1] * dm, line[1]])
+            line = np.array([zm - line[1] * dm, line[1]])
         if not cfg.height_range[0] <= line[0] <= cfg.height_range[1]:
-            return None, take  # drifted off the lasers' heights: a flat surface (the ground), not a laser
-        e = z - line[0] - d * line[1]
+            return None, idx[take]  # drifted off the lasers' heights: a flat surface (the ground), not a laser
+        if len(idx) < len(d) and not _stays_near(line, h, t, free.reach, cfg):
+            everywhere = np.flatnonzero(~claimed)
+            take = np.isin(everywhere, idx[take], assume_unique=True)
+            idx, dn, zn, gate = everywhere, d[everywhere], z[everywhere], free.gate[everywhere]
+        e = zn - line[0] - dn * line[1]
         sigma = 1.4826 * float(np.median(np.abs(e[take])))
-        take = alive & (np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * d, gate))
-    return line, take
+        take = np.abs(e) <= np.minimum(np.maximum(4.0 * sigma, 1e-3) + 0.25 * cfg.tan_step * dn, gate)
+    return line, idx[take]
+
+
+def _stays_near(line: np.ndarray, h: float, t: float, reach: tuple[float, float], cfg: HoughConfig) -> bool:
+    """Whether ``line`` (height m, slope) lies within two gates of the line (h, t) at every distance in ``reach`` (m)."""
+    return all(abs(line[0] - h + (line[1] - t) * dist) <= (_GROW_BAND - 2.0) * (cfg.height_step + cfg.tan_step * dist)
+               for dist in reach)
 
 
 def _choose(fit: KLines, lines: np.ndarray, num_lasers: int | None, cfg: HoughConfig) -> np.ndarray:

@@ -62,9 +62,13 @@ class KLines:
         chunk = max(1, 4_000_000 // len(lines))
         h, t = lines[:, 0].astype(np.float32), lines[:, 1].astype(np.float32)
         d32, z32 = self.d.astype(np.float32), self.z.astype(np.float32)
+        err_rows = np.empty((min(chunk, len(d32)), len(lines)), dtype=np.float32)
+        rise_rows = np.empty_like(err_rows)
         for start in range(0, len(self.d), chunk):
             part = slice(start, start + chunk)
-            err = np.abs((z32[part, None] - h[None, :]) - d32[part, None] * t[None, :])
+            err, rise = err_rows[: len(d32[part])], rise_rows[: len(d32[part])]  # (z - h) - d t, in place
+            np.subtract(z32[part, None], h[None, :], out=err)
+            np.abs(np.subtract(err, np.multiply(d32[part, None], t[None, :], out=rise), out=err), out=err)
             best = np.argmin(err, axis=1)
             self.row[part] = best
             err[np.arange(len(best)), best] = np.inf
@@ -73,20 +77,23 @@ class KLines:
     def residual(self, lines: np.ndarray) -> np.ndarray:
         return self.z - lines[self.row, 0] - self.d * lines[self.row, 1]
 
-    def gate(self) -> np.ndarray:
-        """Per-point inlier bound on |residual| (m): 4 robust sigmas, growing with distance."""
+    def gate(self, d: np.ndarray | None = None) -> np.ndarray:
+        """Per-point inlier bound on |residual| (m): 4 robust sigmas, growing with distance ``d`` (m; default:
+        every point's)."""
         sz, sa = self.sigma
-        return 4.0 * (sz + sa * self.d) + 5e-4
+        return 4.0 * (sz + sa * (self.d if d is None else d)) + 5e-4
 
     def run(self, lines: np.ndarray, first: bool = True, iterations: int | None = None) -> np.ndarray:
         """Refine ``lines`` (K, 2) of (height, slope); returns the surviving lines sorted by slope, descending.
 
         ``first``: the lines come straight from the accumulator (the first gate is its bin size);
-        ``iterations`` defaults to the config's.
+        ``iterations`` defaults to the config's. A pass that leaves the lines, the noise scales and the
+        supports exactly as they were ends the passes early: every later one would repeat it.
         """
         lines = sort_by_slope(lines)
         self.support = np.zeros(0, dtype=np.int64)
         for it in range(self.cfg.iterations if iterations is None else iterations):
+            before = (lines, self.sigma, self.support)
             self.assign(lines)
             e = self.residual(lines)
             gate = self.cfg.height_step + self.cfg.tan_step * self.d if first and it == 0 else self.gate()
@@ -97,8 +104,13 @@ class KLines:
             if it < 2 and self.curve is None:  # the check moves a tilted line at once; later iterations only polish
                 lines = self._trust_the_core(lines, self.inlier)
             lines = self._prune(self._merge(lines))
-        self.assign(lines)
-        self.inlier = np.abs(self.residual(lines)) <= self.gate()
+            # From the third pass (with a height curve, the second), every pass does the same steps.
+            steady = not (first and it == 0) and (it >= 2 or self.curve is not None)
+            if steady and _same_state(before, (lines, self.sigma, self.support)):
+                break  # this pass's rows and inliers are already those of its lines
+        else:
+            self.assign(lines)
+            self.inlier = np.abs(self.residual(lines)) <= self.gate()
         self.support = np.bincount(self.row[self.inlier], minlength=len(lines))
         return lines
 
@@ -110,7 +122,7 @@ class KLines:
         """
         use = self.inlier
         if len(self.support) == self.n_lines and self.support.max() > 0:
-            use = use & (self.support[self.row] >= np.median(self.support))
+            use = use & (self.support >= np.median(self.support))[self.row]
         a = np.abs(e[use])
         dd = self.d[use]
         near, far = dd < 10.0, dd >= 10.0
@@ -223,9 +235,13 @@ class KLines:
         n_l = len(lines)
         if n_l < 2:
             return lines
+        # The inliers line by line (a stable order: the sums per line run as over the inliers in place).
         idx = np.flatnonzero(self.inlier)
-        rows, dd, zz = self.row[idx], self.d[idx], self.z[idx]
-        gate = self.gate()[idx]
+        rows = self.row[idx]
+        order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
+        idx, rows = idx[order], rows[order]
+        dd, zz = self.d[idx], self.z[idx]
+        gate = self.gate(dd)
         m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
         # Cheap screen on moments over every pair: each set's RMS about the pooled line must be near the noise.
         screen = 3.0 * float(np.median(gate))
@@ -239,30 +255,17 @@ class KLines:
         if len(ok) == 0:
             return lines
         candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
-        order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
-        rows, dd, zz, gate = rows[order], dd[order], zz[order], gate[order]
         starts = np.searchsorted(rows, np.arange(n_l + 1))
+        points = [(dd[lo:hi], zz[lo:hi], gate[lo:hi]) for lo, hi in zip(starts[:-1], starts[1:])]
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
         for a, b in candidates:
             if gone[a] or gone[b]:
                 continue
-            sa, sb = slice(starts[a], starts[a + 1]), slice(starts[b], starts[b + 1])
-            d2, z2, g2 = (np.concatenate([v[sa], v[sb]]) for v in (dd, zz, gate))
-            line = fit_line(d2, z2)
+            line = _merged_line(points[a], points[b], self.cfg.height_range)
             if line is None:
                 continue
-            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
-            line = fit_line(d2[near], z2[near]) if near.sum() >= 3 else None
-            if line is None:
-                continue
-            if not lo_h <= line[0] <= hi_h:
-                continue
-            near = np.abs(z2 - line[0] - d2 * line[1]) <= g2
-            n_a = starts[a + 1] - starts[a]
-            if near[:n_a].mean() < 0.9 or near[n_a:].mean() < 0.9:
-                continue
-            keep, drop = (a, b) if n_a >= len(near) - n_a else (b, a)
+            keep, drop = (a, b) if len(points[a][0]) >= len(points[b][0]) else (b, a)
             lines[keep] = line
             gone[drop] = True
             self.support[keep] += self.support[drop]
@@ -278,6 +281,33 @@ class KLines:
         order = np.argsort(-lines[:, 1], kind="stable")
         self.support = support[order]  # stays aligned with the lines until the next assignment
         return lines[order]
+
+
+def _same_state(a: tuple, b: tuple) -> bool:
+    """Whether two (lines, noise scales, supports) states of :meth:`KLines.run` are equal to the bit."""
+    return a[1] == b[1] and np.array_equal(a[0], b[0]) and np.array_equal(a[2], b[2])
+
+
+def _merged_line(first: tuple[np.ndarray, ...], second: tuple[np.ndarray, ...],
+                 height_range: tuple[float, float]) -> np.ndarray | None:
+    """The line (height m, slope) that explains two lines' points within their gates; None if none does.
+
+    ``first``, ``second``: each line's distances, heights and gates (m). Their pooled least-squares line,
+    refitted once on the pooled points within the gate, must lie in ``height_range`` and keep 90% of each
+    line's points within the gate (the smaller set is checked first: it fails more cheaply).
+    """
+    d, z, gate = (np.concatenate(pair) for pair in zip(first, second))
+    line = fit_line(d, z)
+    if line is None:
+        return None
+    near = np.abs(z - line[0] - d * line[1]) <= gate
+    line = fit_line(d[near], z[near]) if np.count_nonzero(near) >= 3 else None
+    if line is None or not height_range[0] <= line[0] <= height_range[1]:
+        return None
+    for d_set, z_set, gate_set in sorted((first, second), key=lambda part: len(part[0])):
+        if np.count_nonzero(np.abs(z_set - line[0] - d_set * line[1]) <= gate_set) / len(d_set) < 0.9:
+            return None
+    return line
 
 
 def _free_fit(lines: np.ndarray, n, sd, sdd, sz, sdz) -> np.ndarray:
@@ -296,15 +326,22 @@ def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tupl
 
 
 def fit_line(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
-    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary."""
-    if len(d) < 3:
+    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary.
+
+    Means are sums (``np.add.reduce``, what ``sum`` calls) over the count: the same bits as ``np.mean``,
+    without its per-call overhead (this runs for every candidate pair of :meth:`KLines._merge`).
+    """
+    n = len(d)
+    if n < 3:
         return None
-    dm = d.mean()
-    var = float(np.mean((d - dm) ** 2))
+    dm = np.add.reduce(d) / n
+    dc = d - dm
+    var = float(np.add.reduce(dc * dc) / n)
     if var <= 1e-10:
         return None
-    slope = float(np.mean((d - dm) * (z - z.mean())) / var)
-    return np.array([float(z.mean()) - slope * dm, slope])
+    zm = np.add.reduce(z) / n
+    slope = float(np.add.reduce(dc * (z - zm)) / n / var)
+    return np.array([float(zm) - slope * dm, slope])
 
 
 def pooled_fit(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -68,11 +68,14 @@ def estimate_shot_grid(
     sit on one grid).
     """
     frame = np.zeros(len(row), dtype=np.int64) if frame is None else np.asarray(frame)
-    order = np.lexsort((azimuth, row, frame))
-    steps, steps_score, pairs = _steps(azimuth[order], inv_d[order], row[order] + (num_lasers * frame[order]))
+    sweep_row = row + num_lasers * frame  # one row per laser and frame
+    by_azimuth = np.argsort(azimuth, kind="stable")
+    order = _sorted_within(sweep_row, by_azimuth)
+    steps, steps_score, pairs = _steps(azimuth[order], inv_d[order], sweep_row[order])
     if steps is None:
         return None
-    order = np.lexsort((azimuth, row))
+    if frame.any():  # with one frame, the rows of the sweeps are the lasers' rows
+        order = _sorted_within(row, by_azimuth)
     a, s, r = azimuth[order], inv_d[order], row[order]
     offset = np.zeros(num_lasers)
     horizontal = np.full(num_lasers, np.nan)
@@ -107,13 +110,24 @@ def estimate_shot_grid(
     return ShotGrid(steps, offset, horizontal, score, steps_score, pairs)
 
 
+def _sorted_within(group: np.ndarray, by_value: np.ndarray) -> np.ndarray:
+    """Indices that sort by integer ``group`` (>= 0), then by value, given ``by_value``, the indices that sort
+    by value stably: ``np.lexsort((value, group))``, the group pass on 16-bit keys where they fit (which
+    numpy radix-sorts)."""
+    keys = group[by_value]
+    if len(keys) and int(keys.max()) < 2**15:
+        keys = keys.astype(np.int16)
+    return by_value[np.argsort(keys, kind="stable")]
+
+
 def _phasor(a: np.ndarray, s: np.ndarray, horizontal: float, steps: int) -> complex:
     """Mean of exp(i steps * firing azimuth) over one laser's points, for a horizontal offset (m)."""
     return complex(np.exp(1j * steps * (a - np.arcsin(np.clip(horizontal * s, -1.0, 1.0)))).mean())
 
 
 def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, float, int]:
-    """Shots per revolution from the azimuth gaps between neighbours of one laser.
+    """Shots per revolution from the azimuth gaps between neighbours of one laser (points sorted by row ``r``,
+    then azimuth ``a``).
 
     Model: gap = k * step + offset_l * (change of 1/d), k whole shots and
     offset_l the laser's horizontal offset (the asin shift, linearised),
@@ -127,14 +141,15 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
     gap, ds, laser = gap[same], ds[same], r[1:][same]
     if len(gap) < 50:
         return None, 0.0, len(gap)
-    laser = np.unique(laser, return_inverse=True)[1]
+    laser = np.cumsum(np.r_[0, laser[1:] != laser[:-1]])  # rows sorted: their ranks among the rows present
     n_l = int(laser.max()) + 1
     step = _smallest_cluster(gap)
     shift = np.zeros(len(gap))
     # Least squares on gaps of whole shots, letting in longer gaps (more shots, finer spacing) as it firms up.
     for it, max_shots in enumerate((_MAX_GAP_SHOTS, _MAX_GAP_SHOTS, 4 * _MAX_GAP_SHOTS, 16 * _MAX_GAP_SHOTS)):
-        k = np.rint((gap - shift) / step)
-        fit = (k >= 1) & (k <= max_shots) & (np.abs((gap - shift) / step - k) < 0.25)
+        shots = (gap - shift) / step
+        k = np.rint(shots)
+        fit = (k >= 1) & (k <= max_shots) & (np.abs(shots - k) < 0.25)
         if fit.sum() < 20:
             return None, 0.0, len(gap)
         g, kk, dd, ll = gap[fit], k[fit], ds[fit], laser[fit]
@@ -151,7 +166,8 @@ def _steps(a: np.ndarray, s: np.ndarray, r: np.ndarray) -> tuple[int | None, flo
     base = int(round(TWO_PI / step))
     candidates = sorted({base * m // n for m in (1, 2, 3, 4) for n in (1, 2, 3, 4) if base * m % n == 0 and base * m // n >= 8})
     # Gaps are whole multiples of the shot spacing: c * gap should be a multiple of 2 pi (phase 0, not any phase).
-    scores = {c: float(np.cos(c * (gap - shift)).mean()) for c in candidates}
+    whole = gap - shift
+    scores = {c: float(np.cos(c * whole).mean()) for c in candidates}
     best = max(scores.values())
     if best < 0.5:
         return None, best, len(gap)
