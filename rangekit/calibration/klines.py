@@ -100,10 +100,12 @@ class KLines:
             self.inlier = np.abs(e) <= gate
             self._update_sigma(e)
             fit = self.inlier & (self.second > gate) if self.exhaustive else self.inlier
-            lines = self._refit(lines, fit)
+            sums = moments(self.row[fit], self.d[fit], self.z[fit], len(lines))
+            lines = self._refit(lines, fit, sums)
             if it < 2 and self.curve is None:  # the check moves a tilted line at once; later iterations only polish
                 lines = self._trust_the_core(lines, self.inlier)
-            lines = self._prune(self._merge(lines))
+            inlier_sums = sums if fit is self.inlier else self._inlier_moments(len(lines))
+            lines = self._prune(self._merge(lines, inlier_sums))
             # From the third pass (with a height curve, the second), every pass does the same steps.
             steady = not (first and it == 0) and (it >= 2 or self.curve is not None)
             if steady and _same_state(before, (lines, self.sigma, self.support)):
@@ -130,13 +132,13 @@ class KLines:
         sa = 1.4826 * float(np.median(a[far] / dd[far])) if far.sum() > 50 else self.sigma[1]
         self.sigma = (max(sz, 1e-5), max(sa, 1e-7))
 
-    def _refit(self, lines: np.ndarray, use: np.ndarray) -> np.ndarray:
-        """Least-squares (h, t) of every line on its points ``use``; lines with a degenerate fit keep their values.
+    def _refit(self, lines: np.ndarray, use: np.ndarray, sums: tuple[np.ndarray, ...]) -> np.ndarray:
+        """Least-squares (h, t) of every line on its points ``use`` (their :func:`moments`: ``sums``); lines with
+        a degenerate fit keep their values.
 
         With a height curve, each line's height is the inverse-variance mean of its own least-squares
         height and the curve's, and its slope is refitted with the height held there.
         """
-        sums = moments(self.row[use], self.d[use], self.z[use], len(lines))
         n, sd, sdd, sz, sdz = sums
         new = _free_fit(lines, *sums)
         if self.curve is not None:
@@ -222,7 +224,12 @@ class KLines:
                 lines[j] = line
         return lines
 
-    def _merge(self, lines: np.ndarray) -> np.ndarray:
+    def _inlier_moments(self, n_lines: int) -> tuple[np.ndarray, ...]:
+        """:func:`moments` of every line's inliers."""
+        use = self.inlier
+        return moments(self.row[use], self.d[use], self.z[use], n_lines)
+
+    def _merge(self, lines: np.ndarray, sums: tuple[np.ndarray, ...]) -> np.ndarray:
         """Merge pairs of lines that one line explains within the noise.
 
         Two candidates can share one laser: each half of its noise band, or
@@ -230,21 +237,16 @@ class KLines:
         other the rest. Their pooled line (least squares on both point sets,
         refitted once on the pooled points within the gate) then keeps 90%
         of each set within the gate; the pair becomes that line. Two
-        distinct lasers fail: the pooled line misses one of them.
+        distinct lasers fail: the pooled line misses one of them. ``sums``: the :func:`moments` of every
+        line's inliers.
         """
         n_l = len(lines)
         if n_l < 2:
             return lines
-        # The inliers line by line (a stable order: the sums per line run as over the inliers in place).
-        idx = np.flatnonzero(self.inlier)
-        rows = self.row[idx]
-        order = np.argsort(rows.astype(np.int16 if n_l < 2**15 else np.int64), kind="stable")
-        idx, rows = idx[order], rows[order]
-        dd, zz = self.d[idx], self.z[idx]
-        gate = self.gate(dd)
-        m = np.stack([np.bincount(rows, weights=w, minlength=n_l) for w in (None, dd, dd * dd, zz, dd * zz, zz * zz)])
+        z_in = self.z[self.inlier]
+        m = np.stack([*sums, np.bincount(self.row[self.inlier], weights=z_in * z_in, minlength=n_l)])
         # Cheap screen on moments over every pair: each set's RMS about the pooled line must be near the noise.
-        screen = 3.0 * float(np.median(gate))
+        screen = 3.0 * float(np.median(self.gate(self.d[self.inlier])))
         i, j = np.triu_indices(n_l, 1)
         line, _ = pooled_fit(m[:, i] + m[:, j])
         rms = np.maximum(rms_about(m[:, i], line), rms_about(m[:, j], line))
@@ -255,8 +257,7 @@ class KLines:
         if len(ok) == 0:
             return lines
         candidates = [(int(i[k]), int(j[k])) for k in ok[np.argsort(rms[ok], kind="stable")]]
-        starts = np.searchsorted(rows, np.arange(n_l + 1))
-        points = [(dd[lo:hi], zz[lo:hi], gate[lo:hi]) for lo, hi in zip(starts[:-1], starts[1:])]
+        points = self._points_by_line(n_l)
         lines = lines.copy()
         gone = np.zeros(n_l, dtype=bool)
         for a, b in candidates:
@@ -271,6 +272,17 @@ class KLines:
             self.support[keep] += self.support[drop]
         self.support = self.support[~gone]
         return lines[~gone]
+
+    def _points_by_line(self, n_lines: int) -> list[tuple[np.ndarray, ...]]:
+        """Every line's inliers: distances, heights and gates (m), each in point order."""
+        idx = np.flatnonzero(self.inlier)
+        rows = self.row[idx]
+        order = np.argsort(rows.astype(np.int16 if n_lines < 2**15 else np.int64), kind="stable")
+        idx, rows = idx[order], rows[order]
+        dd, zz = self.d[idx], self.z[idx]
+        gate = self.gate(dd)
+        starts = np.searchsorted(rows, np.arange(n_lines + 1))
+        return [(dd[lo:hi], zz[lo:hi], gate[lo:hi]) for lo, hi in zip(starts[:-1], starts[1:])]
 
     def _prune(self, lines: np.ndarray) -> np.ndarray:
         """Drop lines with too little support; the rest sorted by slope, descending."""
