@@ -326,7 +326,7 @@ def test_train_rcd_reports_a_missing_shard_folder_in_one_line(tmp_path):
 MEMORISE_CAR_AP = 0.3
 """Reached: 0.446 (seed 0; 0.35 before fragments merged at BEV IoU 0.1); 0.75 is the most the crop allows (4 of
 16 moderate cars have no pixel in it)."""
-MEMORISE = TrainConfig(epochs=300, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
+MEMORISE = TrainConfig(epochs=300, workers=0, threads=1, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
 """The CI memorisation run: the two fixture frames' front 30 degrees, a narrow network, one thread (about 45 s of CPU)."""
 
 
@@ -343,7 +343,7 @@ def test_memorises_the_fixture_frames(fixture_shards, tmp_path):
     assert trained["per_class"]["Car"] >= MEMORISE_CAR_AP, trained
 
 
-GENERALISE = TrainConfig(epochs=60, workers=0, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
+GENERALISE = TrainConfig(epochs=60, workers=0, threads=1, widths=(8, 12, 16, 24), rcd_channels=4, learning_rate=5e-3)
 """The CI generalisation run: 16 simulator frames' front 30 degrees, the narrow network (about 80 s of CPU)."""
 GENERALISE_CAR_AP = 0.1
 """Reached: 0.176 (seed 0) on the 4 held-out frames, whose 9 moderate cars an untrained network scores 0 on."""

@@ -44,7 +44,9 @@ class TrainConfig:
     smoother gradients (fixtures' front 90 degrees, 150 epochs: Car BEV AP 0.114 against 0.064 with two)."""
     learning_rate: float = 5e-3
     workers: int = 1
-    threads: int = 1
+    threads: int = 2
+    """torch CPU threads. Two: the memorisation run on 2 cores took 563 s against about 710 s with one (idle
+    machine, same hour). The weights depend on the thread count (summation order), not on anything else."""
     seed: int = 0
     augment: bool = True
     device: str = "cpu"
