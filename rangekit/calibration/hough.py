@@ -34,7 +34,7 @@ import numpy as np
 from ..errors import ConfigError, EstimationError, InputError
 from ..point_checks import GARBAGE_FRACTION, MAX_RANGE_M, MIN_MAGNITUDE_M, beyond_max_range, implausible_fraction
 from .height_prior import HeightPrior, apply_height_prior
-from .klines import KLines, moments
+from .klines import KLines, centred_moments, moments
 from .seeding import height_curve, seed_lasers
 from ..sensor import LaserIntrinsics
 from .shot_grid import estimate_shot_grid
@@ -530,11 +530,9 @@ def _grow(free: _FreePoints, claimed: np.ndarray, h: float, t: float, cfg: Hough
         n = np.count_nonzero(take)
         if n < 3:
             return None, idx[take]
-        dd, zz = dn[take], zn[take]
-        dm, zm = np.add.reduce(dd) / n, np.add.reduce(zz) / n  # the bits of np.mean, as in fit_line
-        var = float(np.add.reduce((dd - dm) ** 2) / n)
+        dm, zm, var, cov = centred_moments(dn[take], zn[take])
         if var > 1e-8:
-            slope = float(np.add.reduce((dd - dm) * (zz - zm)) / n / var)
+            slope = float(cov / var)
             line = np.array([zm - slope * dm, slope])
         else:
             line = np.array([zm - line[1] * dm, line[1]])

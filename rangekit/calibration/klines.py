@@ -337,22 +337,28 @@ def moments(row: np.ndarray, d: np.ndarray, z: np.ndarray, n_lines: int) -> tupl
     return tuple(np.bincount(row, weights=w, minlength=n_lines) for w in (None, d, d * d, z, d * z))
 
 
-def fit_line(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
-    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary.
+def centred_moments(d: np.ndarray, z: np.ndarray) -> tuple[float, float, float, float]:
+    """Means of distances ``d`` and heights ``z`` (m), the variance of d and the covariance of d and z (m^2).
 
     Means are sums (``np.add.reduce``, what ``sum`` calls) over the count: the same bits as ``np.mean``,
-    without its per-call overhead (this runs for every candidate pair of :meth:`KLines._merge`).
+    without its per-call overhead (this runs for every candidate pair of :meth:`KLines._merge` and every
+    refinement of a Hough peak).
     """
     n = len(d)
-    if n < 3:
-        return None
     dm = np.add.reduce(d) / n
     dc = d - dm
-    var = float(np.add.reduce(dc * dc) / n)
+    zm = np.add.reduce(z) / n
+    return dm, zm, float(np.add.reduce(dc * dc) / n), np.add.reduce(dc * (z - zm)) / n
+
+
+def fit_line(d: np.ndarray, z: np.ndarray) -> np.ndarray | None:
+    """Least-squares (height, slope) of z = h + d t; None when the distances do not vary."""
+    if len(d) < 3:
+        return None
+    dm, zm, var, cov = centred_moments(d, z)
     if var <= 1e-10:
         return None
-    zm = np.add.reduce(z) / n
-    slope = float(np.add.reduce(dc * (z - zm)) / n / var)
+    slope = float(cov / var)
     return np.array([float(zm) - slope * dm, slope])
 
 
