@@ -52,3 +52,27 @@ def test_scoring_joins_the_fragments_of_one_object_and_keeps_neighbours_apart():
     np.testing.assert_allclose(found["scores"], [0.85, 0.7], atol=1e-6)
     split = detect(outputs, image, mask, full_sweep=False, **{**config, "merge_iou": 0.5})
     assert len(split["boxes"]) == 3
+
+
+def test_scoring_normalises_each_frame_as_training_does():
+    """After training steps on frames of other statistics, the scoring outputs of a frame are its training outputs.
+
+    Trained a frame per step, BatchNorm scored with running averages over the
+    last frames instead of the frame's own statistics, which lost what training
+    had learnt (memorisation run, seed 1: Car BEV AP 0.694 against 1.0).
+    """
+    torch.manual_seed(0)
+    model = RCDRPN(RPNConfig(5, 3, 2 * math.pi / 256, 0.01, True, rcd_channels=4, widths=(8, 8, 8)))
+    optimiser = torch.optim.SGD(model.parameters(), lr=0.01)
+    model.train()
+    for scale in (0.5, 3.0, 10.0):  # frames whose feature statistics differ from the one scored below
+        out = model(scale * torch.rand(1, 5, 16, 256), 5.0 + 40.0 * torch.rand(1, 16, 256))
+        optimiser.zero_grad()
+        sum(value.mean() for value in out.values()).backward()
+        optimiser.step()
+    features, range_m = torch.rand(1, 5, 16, 256), 5.0 + 40.0 * torch.rand(1, 16, 256)
+    with torch.no_grad():
+        training = model.train()(features, range_m)
+        scoring = model.eval()(features, range_m)
+    for name, value in training.items():
+        torch.testing.assert_close(scoring[name], value, rtol=0, atol=1e-5, msg=name)

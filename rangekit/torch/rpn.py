@@ -57,8 +57,22 @@ class RPNConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
 
 
+def image_norm(channels: int) -> nn.GroupNorm:
+    """Each channel normalised by its mean and variance over the one image (a GroupNorm of one channel per
+    group), then scaled and shifted by learnt per-channel weights.
+
+    That is what BatchNorm computes in training on one frame per step, but
+    here scoring computes it too. BatchNorm scores with running averages over
+    the last steps' frames, which fit no one frame, and that lost what
+    training had learnt (memorisation run with BatchNorm, seed 1: BEV AP 0.565,
+    Car 0.694, with the running averages; 0.833, Car 1.0, with each frame's own
+    statistics; seed 0: 0.988 against 1.0).
+    """
+    return nn.GroupNorm(channels, channels)
+
+
 class RangeConv(nn.Module):
-    """3 x 3 convolution + BatchNorm + ELU; columns padded by wrapping on a full sweep, else zeros; rows with zeros.
+    """3 x 3 convolution + per-image norm (:func:`image_norm`) + ELU; columns padded by wrapping on a full sweep, else zeros; rows with zeros.
 
     ``row_dilation`` spreads the taps over more rows (the image has few),
     widening the vertical context at no extra cost.
@@ -69,7 +83,7 @@ class RangeConv(nn.Module):
         self.wrap_columns = wrap_columns
         self.row_dilation = row_dilation
         self.conv = nn.Conv2d(in_channels, out_channels, 3, dilation=(row_dilation, 1), bias=False)
-        self.norm = nn.BatchNorm2d(out_channels)
+        self.norm = image_norm(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = nn.functional.pad(x, (1, 1, 0, 0), mode="circular" if self.wrap_columns else "constant")

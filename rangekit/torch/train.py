@@ -11,6 +11,7 @@ shards and config give the same weights on the same machine.
 """
 from __future__ import annotations
 
+import io
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -20,9 +21,10 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..atomic import write_atomic
 from ..augment import AugmentPolicy
 from ..decode import detect, is_full_sweep
-from ..errors import ConfigError
+from ..errors import ConfigError, InputError
 from ..metrics import kitti_detection, waymo_detection
 from ..metrics.predictions import WAYMO_TYPES
 from ..shards import ShardDataset, collate
@@ -187,16 +189,37 @@ def train(dataset: ShardDataset, config: TrainConfig, out: Path | None = None,
 
 
 def save_checkpoint(path: Path, model: RCDRPN, optimiser: torch.optim.Optimizer, epochs: int, config: TrainConfig) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"model_config": model.config.to_dict(), "train_config": asdict(config), "epochs": epochs,
-                "model": model.state_dict(), "optimiser": optimiser.state_dict()}, path)
+    """Write a checkpoint atomically (a killed run leaves the previous one whole)."""
+    state = {"model_config": model.config.to_dict(), "train_config": asdict(config), "epochs": epochs,
+             "model": model.state_dict(), "optimiser": optimiser.state_dict()}
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_atomic(path, buffer.getvalue(), make_parents=True)
 
 
 def load_model(path: str | Path, device: str = "cpu") -> RCDRPN:
-    """An RCD-RPN from a checkpoint written by :func:`train`."""
-    state = torch.load(path, map_location=device, weights_only=True)
-    model = RCDRPN(RPNConfig.from_dict(state["model_config"]))
-    model.load_state_dict(state["model"])
+    """An RCD-RPN from a checkpoint written by :func:`train`; an :class:`InputError` naming the file if it is
+    none, or if its weights do not fit this version's network (a checkpoint of an older rangekit)."""
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise InputError("no such checkpoint", path) from None
+    except Exception as error:  # torch raises pickle, zip and runtime errors alike on a damaged file
+        raise InputError(f"not a readable torch checkpoint ({type(error).__name__}: {' '.join(str(error).split())[:200]})",
+                         path) from None
+    if not isinstance(state, dict) or not {"model_config", "model"} <= state.keys():
+        raise InputError("not a checkpoint of rangekit.torch.train (no model_config and model)", path)
+    try:
+        model = RCDRPN(RPNConfig.from_dict(state["model_config"]))
+    except (TypeError, ValueError) as error:
+        raise InputError(f"its model_config does not describe this version's RCD-RPN ({error})", path) from None
+    misfit = "its weights do not fit this version's RCD-RPN (a checkpoint of another rangekit?)"
+    try:
+        result = model.load_state_dict(state["model"], strict=False)
+    except RuntimeError as error:  # a weight of another shape
+        raise InputError(f"{misfit}: {' '.join(str(error).split())[:300]}", path) from None
+    if result.missing_keys or result.unexpected_keys:
+        raise InputError(f"{misfit}: missing {result.missing_keys[:3]}, unexpected {result.unexpected_keys[:3]}", path)
     return model.to(device)
 
 
