@@ -176,7 +176,7 @@ def test_range_gate_fades_taps_on_another_surface():
 # --- the RPN and its losses ------------------------------------------------------------------------------------
 
 from rangekit.torch.losses import focal_loss_sum, rpn_losses  # noqa: E402
-from rangekit.torch.rpn import RCDRPN, RPNConfig, decode_box, encode_box  # noqa: E402
+from rangekit.torch.rpn import RCDRPN, RangeConv, RPNConfig, decode_box, encode_box  # noqa: E402
 
 
 def test_focal_loss_values():
@@ -250,7 +250,15 @@ def _tiny_rpn(wrap: bool, width=64) -> RCDRPN:
 
 @pytest.mark.parametrize("wrap", [True, False])
 def test_rpn_shapes_and_seam(wrap):
+    """Convolutions, pooling and upsampling reach across the seam only on a full sweep.
+
+    The per-image norms are set aside: they spread every pixel's value over the
+    whole image on purpose (an image's statistics), on a crop too.
+    """
     model = _tiny_rpn(wrap)
+    for module in model.modules():
+        if isinstance(module, RangeConv):
+            module.norm = torch.nn.Identity()
     features = torch.zeros(1, 5, 4, 64)  # wider than the receptive field (about 40 columns)
     range_m = torch.full((1, 4, 64), 1000.0)  # far: RCD taps stay within a column
     with torch.no_grad():
