@@ -72,7 +72,8 @@ def image_norm(channels: int) -> nn.GroupNorm:
 
 
 class RangeConv(nn.Module):
-    """3 x 3 convolution + per-image norm (:func:`image_norm`) + ELU; columns padded by wrapping on a full sweep, else zeros; rows with zeros.
+    """3 x 3 convolution + per-image norm (:func:`image_norm`) + ELU; columns padded by wrapping on a full sweep,
+    else zeros; rows with zeros.
 
     ``row_dilation`` spreads the taps over more rows (the image has few),
     widening the vertical context at no extra cost.
