@@ -205,8 +205,7 @@ def load_model(path: str | Path, device: str = "cpu") -> RCDRPN:
     except FileNotFoundError:
         raise InputError("no such checkpoint", path) from None
     except Exception as error:  # torch raises pickle, zip and runtime errors alike on a damaged file
-        raise InputError(f"not a readable torch checkpoint ({type(error).__name__}: {' '.join(str(error).split())[:200]})",
-                         path) from None
+        raise InputError(f"not a readable torch checkpoint ({type(error).__name__}: {_one_line(error, 200)})", path) from None
     if not isinstance(state, dict) or not {"model_config", "model"} <= state.keys():
         raise InputError("not a checkpoint of rangekit.torch.train (no model_config and model)", path)
     try:
@@ -217,10 +216,15 @@ def load_model(path: str | Path, device: str = "cpu") -> RCDRPN:
     try:
         result = model.load_state_dict(state["model"], strict=False)
     except RuntimeError as error:  # a weight of another shape
-        raise InputError(f"{misfit}: {' '.join(str(error).split())[:300]}", path) from None
+        raise InputError(f"{misfit}: {_one_line(error, 300)}", path) from None
     if result.missing_keys or result.unexpected_keys:
         raise InputError(f"{misfit}: missing {result.missing_keys[:3]}, unexpected {result.unexpected_keys[:3]}", path)
     return model.to(device)
+
+
+def _one_line(error: Exception, limit: int) -> str:
+    """The first ``limit`` characters of an error's text on one line (torch's messages span many)."""
+    return " ".join(str(error).split())[:limit]
 
 
 @torch.no_grad()
